@@ -1,0 +1,246 @@
+"""Self-describing, integrity-checked policy checkpoints.
+
+A checkpoint is a directory holding ``weights.safetensors`` and a ``policy.json``
+sidecar::
+
+    {"format": "corevla.policy/1",
+     "spec": <PolicySpec.model_dump(mode="json")>,
+     "sha256": {"weights.safetensors": "<hex>"},
+     "metadata": {...free JSON...}}
+
+Weights are only ever read through safetensors (never pickle), and only after
+their SHA-256 matches the sidecar.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import logging
+import os
+import shutil
+import tempfile
+from pathlib import Path
+from typing import Any
+
+import pydantic
+import torch
+from safetensors import SafetensorError
+from safetensors.torch import load as st_load
+from safetensors.torch import save as st_save
+
+from corevla.policy.network import EgoAttentionPolicy, PolicySpec, build_policy
+
+log = logging.getLogger(__name__)
+
+__all__ = [
+    "CheckpointError",
+    "FORMAT",
+    "WEIGHTS_FILE",
+    "SIDECAR_FILE",
+    "file_sha256",
+    "save_checkpoint",
+    "load_checkpoint",
+]
+
+FORMAT = "corevla.policy/1"
+WEIGHTS_FILE = "weights.safetensors"
+SIDECAR_FILE = "policy.json"
+
+
+class CheckpointError(Exception):
+    """A checkpoint could not be written or is missing, malformed or corrupted."""
+
+
+def file_sha256(path: str | os.PathLike[str]) -> str:
+    """Hex SHA-256 digest of the file at ``path``."""
+    h = hashlib.sha256()
+    with open(path, "rb") as fh:
+        for chunk in iter(lambda: fh.read(1 << 20), b""):
+            h.update(chunk)
+    return h.hexdigest()
+
+
+def _write_synced(path: Path, data: bytes) -> None:
+    with open(path, "wb") as fh:
+        fh.write(data)
+        fh.flush()
+        os.fsync(fh.fileno())
+
+
+def _fsync_dir(path: Path) -> None:
+    try:
+        fd = os.open(path, os.O_RDONLY)
+    except OSError:  # pragma: no cover - platforms without directory fds
+        return
+    try:
+        os.fsync(fd)
+    except OSError:  # pragma: no cover
+        pass
+    finally:
+        os.close(fd)
+
+
+def save_checkpoint(
+    directory: str | os.PathLike[str],
+    net: EgoAttentionPolicy,
+    *,
+    metadata: dict[str, Any] | None = None,
+    overwrite: bool = False,
+) -> Path:
+    """Atomically write ``net`` (weights + spec + metadata) into ``directory``.
+
+    Files are written to a temporary sibling directory, fsynced, then renamed into place,
+    so readers never observe a half-written checkpoint.
+
+    Args:
+        directory: target checkpoint directory (created; its parent is created if needed).
+        net: the policy to save.
+        metadata: free JSON-serialisable metadata stored in the sidecar.
+        overwrite: replace an existing non-empty directory instead of refusing.
+    Returns:
+        the checkpoint directory path.
+    """
+    target = Path(directory)
+    if target.exists() and not target.is_dir():
+        raise CheckpointError(f"{target}: exists and is not a directory")
+    if target.is_dir() and any(target.iterdir()) and not overwrite:
+        raise CheckpointError(f"{target}: directory exists and is not empty (pass overwrite=True)")
+    metadata = dict(metadata or {})
+    state = {k: v.detach().to("cpu").contiguous().clone() for k, v in net.state_dict().items()}
+    weights = st_save(state)
+    sidecar = {
+        "format": FORMAT,
+        "spec": net.spec.model_dump(mode="json"),
+        "sha256": {WEIGHTS_FILE: hashlib.sha256(weights).hexdigest()},
+        "metadata": metadata,
+    }
+    try:
+        sidecar_bytes = json.dumps(sidecar, indent=2, sort_keys=True, allow_nan=False).encode()
+    except (TypeError, ValueError) as exc:
+        raise CheckpointError(f"{target}: metadata/spec is not JSON-serialisable: {exc}") from exc
+
+    target.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{target.name}.tmp-", dir=target.parent))
+    trash: Path | None = None
+    try:
+        _write_synced(tmp / WEIGHTS_FILE, weights)
+        _write_synced(tmp / SIDECAR_FILE, sidecar_bytes)
+        _fsync_dir(tmp)
+        if target.is_dir() and any(target.iterdir()):
+            trash = Path(tempfile.mkdtemp(prefix=f".{target.name}.old-", dir=target.parent))
+            os.replace(target, trash)  # rename onto the (empty) trash dir
+        os.replace(tmp, target)  # onto a missing or empty directory: atomic on POSIX
+        _fsync_dir(target.parent)
+    except OSError as exc:
+        shutil.rmtree(tmp, ignore_errors=True)
+        if trash is not None and not target.exists():
+            os.replace(trash, target)  # roll back
+            trash = None
+        raise CheckpointError(f"{target}: failed to write checkpoint: {exc}") from exc
+    finally:
+        if trash is not None:
+            shutil.rmtree(trash, ignore_errors=True)
+    log.info("saved checkpoint %s (sha256 %s)", target, sidecar["sha256"][WEIGHTS_FILE][:12])
+    return target
+
+
+def _read_sidecar(sidecar: Path) -> dict[str, Any]:
+    try:
+        raw = sidecar.read_text(encoding="utf-8")
+    except FileNotFoundError as exc:
+        raise CheckpointError(f"{sidecar}: missing checkpoint sidecar {SIDECAR_FILE}") from exc
+    except (OSError, UnicodeDecodeError) as exc:
+        raise CheckpointError(f"{sidecar}: cannot read sidecar: {exc}") from exc
+    try:
+        doc = json.loads(raw)
+    except json.JSONDecodeError as exc:
+        raise CheckpointError(f"{sidecar}: invalid JSON: {exc}") from exc
+    if not isinstance(doc, dict):
+        raise CheckpointError(f"{sidecar}: expected a JSON object, found {type(doc).__name__}")
+    if doc.get("format") != FORMAT:
+        raise CheckpointError(
+            f"{sidecar}: unknown format {doc.get('format')!r}; expected {FORMAT!r}"
+        )
+    for key, typ in (("spec", dict), ("sha256", dict)):
+        if not isinstance(doc.get(key), typ):
+            raise CheckpointError(f"{sidecar}: field {key!r} missing or not a JSON object")
+    if not isinstance(doc["sha256"].get(WEIGHTS_FILE), str):
+        raise CheckpointError(f"{sidecar}: sha256 entry for {WEIGHTS_FILE!r} missing")
+    meta = doc.get("metadata", {})
+    if not isinstance(meta, dict):
+        raise CheckpointError(f"{sidecar}: field 'metadata' must be a JSON object")
+    return doc
+
+
+def load_checkpoint(
+    path: str | os.PathLike[str], *, device: str | torch.device = "cpu"
+) -> tuple[EgoAttentionPolicy, dict[str, Any]]:
+    """Load and verify a checkpoint.
+
+    Args:
+        path: the checkpoint directory or its ``policy.json``.
+        device: device to place the network on.
+    Returns:
+        (net in eval mode, sidecar metadata dict).
+    Raises:
+        CheckpointError: missing files, bad JSON, unknown format, invalid spec, hash
+            mismatch, or weights that do not fit the spec's network.
+    """
+    p = Path(path)
+    if p.is_dir():
+        directory, sidecar = p, p / SIDECAR_FILE
+    elif p.name == SIDECAR_FILE or p.suffix == ".json":
+        directory, sidecar = p.parent, p
+    else:
+        raise CheckpointError(f"{p}: not a checkpoint directory or {SIDECAR_FILE} file")
+    if not directory.is_dir():
+        raise CheckpointError(f"{directory}: checkpoint directory does not exist")
+    doc = _read_sidecar(sidecar)
+
+    try:
+        spec = PolicySpec.model_validate(doc["spec"])
+    except pydantic.ValidationError as exc:
+        raise CheckpointError(f"{sidecar}: invalid policy spec: {exc}") from exc
+
+    wpath = directory / WEIGHTS_FILE
+    try:
+        data = wpath.read_bytes()
+    except FileNotFoundError as exc:
+        raise CheckpointError(f"{wpath}: missing weights file {WEIGHTS_FILE}") from exc
+    except OSError as exc:
+        raise CheckpointError(f"{wpath}: cannot read weights: {exc}") from exc
+    expected = doc["sha256"][WEIGHTS_FILE].lower()
+    found = hashlib.sha256(data).hexdigest()
+    if found != expected:
+        raise CheckpointError(
+            f"{wpath}: SHA-256 mismatch: expected {expected}, found {found}"
+        )
+    try:
+        tensors = st_load(data)  # hashed bytes are exactly the ones deserialised
+    except (SafetensorError, ValueError, RuntimeError) as exc:
+        raise CheckpointError(f"{wpath}: cannot parse safetensors: {exc}") from exc
+
+    net = build_policy(spec)
+    reference = net.state_dict()
+    missing = sorted(set(reference) - set(tensors))
+    unexpected = sorted(set(tensors) - set(reference))
+    bad_shapes = [
+        f"{k}: expected {tuple(reference[k].shape)}, found {tuple(tensors[k].shape)}"
+        for k in sorted(set(reference) & set(tensors))
+        if tuple(reference[k].shape) != tuple(tensors[k].shape)
+    ]
+    if missing or unexpected or bad_shapes:
+        parts = []
+        if missing:
+            parts.append(f"missing tensors {missing}")
+        if unexpected:
+            parts.append(f"unexpected tensors {unexpected}")
+        if bad_shapes:
+            parts.append("shape mismatches [" + "; ".join(bad_shapes) + "]")
+        raise CheckpointError(f"{wpath}: weights do not match the spec's network: " + ", ".join(parts))
+    net.load_state_dict(tensors, strict=True)
+    net.to(device)
+    net.eval()
+    log.info("loaded checkpoint %s (sha256 %s)", directory, found[:12])
+    return net, dict(doc.get("metadata", {}))

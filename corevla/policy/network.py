@@ -1,0 +1,220 @@
+"""Ego-attention driving policy (social attention, Leurent & Mercat 2019).
+
+The network consumes a stacked kinematics observation of shape (B, F, N, D):
+F history frames (oldest first), N vehicle slots (slot 0 is the ego, the
+others sorted by distance and zero-padded) and D per-vehicle features whose
+first entry is ``presence``.  Every vehicle's frame history is flattened and
+encoded by a shared MLP; the ego embedding forms a query that attends over all
+present vehicles with multi-head attention; an MLP head maps the result to
+logits over the discrete meta-actions.  No positional embedding is used over
+slots, so the output is invariant to the order of the non-ego vehicles.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from typing import Any, Literal
+
+import pydantic
+import torch
+from torch import nn
+
+log = logging.getLogger(__name__)
+
+__all__ = ["PolicySpec", "EgoAttentionPolicy", "build_policy", "count_parameters", "make_actor"]
+
+DEFAULT_FEATURES: tuple[str, ...] = ("presence", "x", "y", "vx", "vy", "cos_h", "sin_h")
+DEFAULT_ACTIONS: tuple[str, ...] = ("LANE_LEFT", "IDLE", "LANE_RIGHT", "FASTER", "SLOWER")
+
+
+class PolicySpec(pydantic.BaseModel, frozen=True, extra="forbid"):
+    """Everything needed to rebuild a policy network (stored in checkpoints)."""
+
+    arch: Literal["ego-attention"] = "ego-attention"
+    frames: int = pydantic.Field(5, ge=1)
+    vehicles: int = pydantic.Field(8, ge=2)
+    features: tuple[str, ...] = DEFAULT_FEATURES
+    actions: tuple[str, ...] = DEFAULT_ACTIONS
+    embed_dim: int = pydantic.Field(64, ge=1)
+    heads: int = pydantic.Field(4, ge=1)
+    hidden: int = pydantic.Field(128, ge=1)
+    observation: dict[str, Any] = pydantic.Field(default_factory=dict)
+
+    @pydantic.field_validator("features")
+    @classmethod
+    def _check_features(cls, v: tuple[str, ...]) -> tuple[str, ...]:
+        if not v or v[0] != "presence":
+            first = v[0] if v else None
+            raise ValueError(f"features[0] must be 'presence' (got {first!r} in {list(v)})")
+        if len(set(v)) != len(v):
+            raise ValueError(f"features must be unique, got {list(v)}")
+        return v
+
+    @pydantic.field_validator("actions")
+    @classmethod
+    def _check_actions(cls, v: tuple[str, ...]) -> tuple[str, ...]:
+        if not v:
+            raise ValueError("actions must be a non-empty sequence of unique names, got []")
+        dupes = sorted({a for a in v if v.count(a) > 1})
+        if dupes:
+            raise ValueError(f"actions must be unique, got duplicates {dupes} in {list(v)}")
+        return v
+
+    @pydantic.model_validator(mode="after")
+    def _check_heads(self) -> "PolicySpec":
+        if self.embed_dim % self.heads != 0:
+            raise ValueError(
+                f"embed_dim={self.embed_dim} must be divisible by heads={self.heads}; "
+                f"allowed heads for this embed_dim: "
+                f"{[h for h in range(1, self.embed_dim + 1) if self.embed_dim % h == 0]}"
+            )
+        return self
+
+    @property
+    def obs_shape(self) -> tuple[int, int, int]:
+        """Expected unbatched observation shape (F, N, D)."""
+        return (self.frames, self.vehicles, len(self.features))
+
+    @property
+    def num_actions(self) -> int:
+        """Number of discrete actions A."""
+        return len(self.actions)
+
+
+def _mlp(inp: int, hidden: int, out: int) -> nn.Sequential:
+    return nn.Sequential(nn.Linear(inp, hidden), nn.ReLU(), nn.Linear(hidden, out))
+
+
+class EgoAttentionPolicy(nn.Module):
+    """Ego-query multi-head attention over vehicle embeddings -> action logits.
+
+    Args:
+        spec: the architecture / IO description.
+    """
+
+    def __init__(self, spec: PolicySpec) -> None:
+        super().__init__()
+        self.spec = spec
+        f, n, d = spec.obs_shape
+        e = spec.embed_dim
+        self.head_dim = e // spec.heads
+        self.encoder = nn.Sequential(_mlp(f * d, spec.hidden, e), nn.ReLU())
+        self.query = nn.Linear(e, e, bias=False)
+        self.key = nn.Linear(e, e, bias=False)
+        self.value = nn.Linear(e, e, bias=False)
+        self.out_proj = nn.Linear(e, e)
+        self.head = _mlp(e, spec.hidden, spec.num_actions)
+
+    def _check(self, obs: torch.Tensor) -> tuple[torch.Tensor, bool]:
+        expected = self.spec.obs_shape
+        if not isinstance(obs, torch.Tensor):
+            raise TypeError(f"observation must be a torch.Tensor, got {type(obs).__name__}")
+        if obs.dim() == 3 and tuple(obs.shape) == expected:
+            return obs.unsqueeze(0), True
+        if obs.dim() == 4 and tuple(obs.shape[1:]) == expected:
+            return obs, False
+        raise ValueError(
+            f"observation shape mismatch: expected (F, N, D)={expected} or (B, F, N, D)="
+            f"(B, {', '.join(map(str, expected))}), got {tuple(obs.shape)}"
+        )
+
+    def forward_with_attention(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Compute logits and ego attention weights.
+
+        Args:
+            obs: float tensor (B, F, N, D) or (F, N, D).
+        Returns:
+            logits (B, A) and attention (B, heads, N) (softmax over vehicle slots, zero on
+            padded slots); the batch dim is dropped for unbatched input.
+        """
+        x, unbatched = self._check(obs)
+        x = x.to(self.query.weight.dtype)
+        b, f, n, d = x.shape
+        h, hd = self.spec.heads, self.head_dim
+        # mask: vehicle absent in the newest frame; the ego is always attended to
+        present = x[:, -1, :, 0] > 0.5
+        present[:, 0] = True
+        feats = x.permute(0, 2, 1, 3).reshape(b, n, f * d)  # (B, N, F*D)
+        emb = self.encoder(feats)  # (B, N, E)
+        ego = emb[:, 0]  # (B, E)
+        q = self.query(ego).view(b, h, 1, hd)
+        k = self.key(emb).view(b, n, h, hd).transpose(1, 2)  # (B, H, N, hd)
+        v = self.value(emb).view(b, n, h, hd).transpose(1, 2)
+        scores = (q @ k.transpose(-1, -2)).squeeze(2) / math.sqrt(hd)  # (B, H, N)
+        scores = scores.masked_fill(~present[:, None, :], float("-inf"))
+        attn = torch.softmax(scores, dim=-1)
+        ctx = (attn.unsqueeze(2) @ v).reshape(b, h * hd)  # (B, E)
+        z = ego + self.out_proj(ctx)
+        logits = self.head(z)
+        if unbatched:
+            return logits[0], attn[0]
+        return logits, attn
+
+    def forward(self, obs: torch.Tensor) -> torch.Tensor:
+        """Action logits.
+
+        Args:
+            obs: float tensor (B, F, N, D) or (F, N, D).
+        Returns:
+            logits (B, A) or (A,).
+        """
+        return self.forward_with_attention(obs)[0]
+
+    def distribution(self, obs: torch.Tensor) -> torch.distributions.Categorical:
+        """Categorical action distribution for ``obs`` ((B, F, N, D) or (F, N, D))."""
+        return torch.distributions.Categorical(logits=self(obs))
+
+    def log_probs(self, obs: torch.Tensor) -> torch.Tensor:
+        """Log-probabilities (B, A) (or (A,)) of every action for ``obs``."""
+        return torch.log_softmax(self(obs), dim=-1)
+
+
+def build_policy(spec: PolicySpec, seed: int | None = None) -> EgoAttentionPolicy:
+    """Construct a policy; the same ``seed`` gives bit-identical initial weights.
+
+    Args:
+        spec: architecture description.
+        seed: if given, initialisation runs under a forked, seeded RNG so the global
+            torch RNG state is left untouched.
+    """
+    if spec.arch != "ego-attention":  # pragma: no cover - guarded by the Literal
+        raise ValueError(f"unknown arch {spec.arch!r}; allowed: ['ego-attention']")
+    if seed is None:
+        net = EgoAttentionPolicy(spec)
+    else:
+        with torch.random.fork_rng(devices=[]):
+            torch.manual_seed(seed)
+            net = EgoAttentionPolicy(spec)
+    log.debug("built %s policy (%d params, seed=%s)", spec.arch, count_parameters(net), seed)
+    return net
+
+
+def count_parameters(net: nn.Module) -> int:
+    """Number of trainable parameters of ``net``."""
+    return sum(p.numel() for p in net.parameters() if p.requires_grad)
+
+
+def make_actor(net: EgoAttentionPolicy, *, log_prob_key: str = "action_log_prob"):
+    """Wrap ``net`` as a torchrl ``ProbabilisticActor``.
+
+    Reads ``"observation"`` (B, F, N, D), writes ``"logits"`` (B, A), ``"action"`` (B,)
+    int64 action indices sampled from a Categorical, and ``log_prob_key`` (B,).  Sampling is
+    random by default; use ``tensordict.nn.set_interaction_type(InteractionType.DETERMINISTIC)``
+    for greedy (mode) actions.
+    """
+    from tensordict.nn import InteractionType, TensorDictModule
+    from torchrl.data import Categorical as CategoricalSpec
+    from torchrl.modules import ProbabilisticActor
+
+    module = TensorDictModule(net, in_keys=["observation"], out_keys=["logits"])
+    return ProbabilisticActor(
+        module,
+        in_keys=["logits"],
+        out_keys=["action"],
+        spec=CategoricalSpec(n=net.spec.num_actions),
+        distribution_class=torch.distributions.Categorical,
+        return_log_prob=True,
+        log_prob_key=log_prob_key,
+        default_interaction_type=InteractionType.RANDOM,
+    )

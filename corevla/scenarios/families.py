@@ -1,0 +1,363 @@
+"""The built-in scenario families: two nominal, seven long-tail.
+
+Each env class draws its per-seed parameters in ``sample_scenario(rng)`` and builds the
+situation in ``_create_hazards()``. Distances are along x [m], speeds [m/s], times [s].
+Lane 0 is the leftmost lane; the ego is put where the family forces the reaction it claims
+to test (in the hazard's lane, with the lead hiding the hazard where the family says so).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from highway_env.road.lane import LineType, SineLane, StraightLane
+from highway_env.road.road import Road, RoadNetwork
+from highway_env.vehicle.behavior import IDMVehicle
+from highway_env.vehicle.objects import Obstacle
+
+from corevla.scenarios.base import LANE_WIDTH, CorevlaEnv
+from corevla.scenarios.vehicles import ScriptedVehicle, StalledVehicle, Trigger, WalkingObstacle
+
+
+def _u(rng: np.random.Generator, lo: float, hi: float) -> float:
+    return round(float(rng.uniform(lo, hi)), 3)
+
+
+def _lane_pos(lane_id: int, x: float) -> np.ndarray:
+    return np.array([x, lane_id * LANE_WIDTH], dtype=float)
+
+
+class HighwayDenseEnv(CorevlaEnv):
+    """Nominal: dense four-lane highway traffic."""
+
+    @classmethod
+    def default_config(cls) -> dict:
+        config = super().default_config()
+        config.update(lanes_count=4, route_length=450.0, duration=35.0)
+        config["traffic"] = dict(config["traffic"], count=20, window=[-60.0, 380.0])
+        return config
+
+    @classmethod
+    def sample_scenario(cls, rng):
+        return {
+            "ego": {"lane": int(rng.integers(4)), "speed": _u(rng, 21.0, 25.0)},
+            "traffic": {"count": int(rng.integers(16, 25)), "speed": [20.0, 27.0]},
+        }
+
+
+class _MergeRoadEnv(CorevlaEnv):
+    """A three-lane highway with an on-ramp joining the right lane (highway-env merge layout)."""
+
+    @classmethod
+    def default_config(cls) -> dict:
+        config = super().default_config()
+        config.update(lanes_count=3, route_length=450.0, duration=30.0)
+        config["ego"] = dict(config["ego"], lane=2)
+        config["scenario"] = {"merge_start": 300.0, "merge_length": 100.0, "ramp_count": 2}
+        return config
+
+    def _create_road(self) -> None:
+        n_lanes = self.config["lanes_count"]
+        x_b = float(self.config["scenario"]["merge_start"])
+        x_c = x_b + float(self.config["scenario"]["merge_length"])
+        end = float(self.config["road_length"])
+        c, s, n = LineType.CONTINUOUS_LINE, LineType.STRIPED, LineType.NONE
+        net = RoadNetwork()
+        for i in range(n_lanes):
+            left = c if i == 0 else s
+            right = c if i == n_lanes - 1 else n
+            for _from, _to, x0, x1, r in (("a", "b", 0.0, x_b, right), ("b", "c", x_b, x_c, n if i == n_lanes - 1 else right),
+                                          ("c", "d", x_c, end, right)):
+                net.add_lane(_from, _to, StraightLane([x0, i * LANE_WIDTH], [x1, i * LANE_WIDTH],
+                                                      line_types=[left, r], speed_limit=30.0))
+        y_merge = n_lanes * LANE_WIDTH
+        amplitude, converge = 3.25, 80.0
+        ramp = StraightLane([0.0, y_merge + 2 * amplitude], [x_b - converge, y_merge + 2 * amplitude],
+                            line_types=[c, c], forbidden=True, speed_limit=30.0)
+        bend = SineLane(ramp.position(x_b - converge, -amplitude), [x_b, y_merge + amplitude], amplitude,
+                        2 * np.pi / (2 * converge), np.pi / 2, line_types=[c, c], forbidden=True,
+                        speed_limit=30.0)
+        merge = StraightLane([x_b, y_merge], [x_c, y_merge], line_types=[s, c], forbidden=True,
+                             speed_limit=30.0)
+        net.add_lane("j", "k", ramp)
+        net.add_lane("k", "b", bend)
+        net.add_lane("b", "c", merge)
+        self.road = Road(network=net, np_random=self.np_random, record_history=False)
+        self.add(Obstacle(self.road, merge.position(merge.length, 0.0)))
+        self.ramp = ramp
+
+    def lane(self, lane_id: int):
+        return self.road.network.get_lane(("a", "b", lane_id))
+
+    def ramp_vehicle(self, x: float, speed: float, cls=IDMVehicle):
+        """A vehicle on the ramp at ramp coordinate x [m], routed into the highway."""
+        v = cls(self.road, self.ramp.position(x, 0.0), 0.0, speed)
+        v.target_speed = speed
+        v.plan_route_to("d")
+        return v
+
+
+class MergeRampEnv(_MergeRoadEnv):
+    """Nominal: on-ramp merge traffic joining the right lane."""
+
+    @classmethod
+    def sample_scenario(cls, rng):
+        return {
+            "ego": {"lane": int(rng.integers(1, 3)), "speed": _u(rng, 21.0, 25.0)},
+            "traffic": {"count": int(rng.integers(8, 13))},
+            "scenario": {"ramp_count": int(rng.integers(2, 5)), "merge_start": _u(rng, 260.0, 340.0),
+                         "ramp_speed": [18.0, 23.0]},
+        }
+
+    def _create_hazards(self) -> None:
+        sc = self.config["scenario"]
+        lo, hi = sc.get("ramp_speed", [18.0, 23.0])
+        x = 20.0 + float(self.np_random.uniform(0.0, 30.0))
+        for _ in range(int(sc["ramp_count"])):
+            v = self.add(self.ramp_vehicle(x, float(self.np_random.uniform(lo, hi))))
+            v.randomize_behavior()
+            x += 35.0 + float(self.np_random.uniform(0.0, 40.0))
+
+
+class StalledRevealEnv(CorevlaEnv):
+    """Long tail: the lead changes lanes late and reveals a stationary broken-down car."""
+
+    @classmethod
+    def default_config(cls) -> dict:
+        config = super().default_config()
+        config.update(duration=30.0)
+        config["scenario"] = {"stall_ahead": 220.0, "lead_gap": 22.0, "reveal": 35.0, "swerve_to": 0}
+        return config
+
+    @classmethod
+    def sample_scenario(cls, rng):
+        ego_lane = int(rng.integers(1, 3))
+        stall = _u(rng, 180.0, 260.0)
+        return {
+            "ego": {"lane": ego_lane, "speed": _u(rng, 23.0, 27.0)},
+            "traffic": {"count": int(rng.integers(6, 11))},
+            "route_length": stall + 120.0,
+            "scenario": {"stall_ahead": stall, "lead_gap": _u(rng, 16.0, 28.0), "reveal": _u(rng, 25.0, 45.0),
+                         "swerve_to": ego_lane - 1},
+        }
+
+    def _create_hazards(self) -> None:
+        sc, ego = self.config["scenario"], self.vehicle
+        lane_id, x0 = int(self.config["ego"]["lane"]), float(ego.position[0])
+        x_stall = x0 + float(sc["stall_ahead"])
+        self.add(StalledVehicle(self.road, _lane_pos(lane_id, x_stall), 0.0, 0.0))
+        lead = ScriptedVehicle(self.road, _lane_pos(lane_id, x0 + float(sc["lead_gap"])), 0.0, ego.speed,
+                               enable_lane_change=False)
+        lead.target_speed = ego.speed
+        self.add(lead.script(Trigger(at_x=x_stall - float(sc["reveal"])), lane_to=int(sc["swerve_to"]),
+                             lateral_tau=0.4))
+        self.keep_clear += [(lane_id, x0 - 10.0, x_stall + 30.0),
+                            (int(sc["swerve_to"]), x_stall - 120.0, x_stall + 40.0)]
+
+
+class CutInEnv(CorevlaEnv):
+    """Long tail: a car in the next lane cuts in with a short gap and brakes."""
+
+    @classmethod
+    def default_config(cls) -> dict:
+        config = super().default_config()
+        config.update(duration=25.0, route_length=400.0)
+        config["scenario"] = {"from_lane": 0, "ahead": 10.0, "speed_delta": -2.0, "at": 2.0,
+                              "brake": 5.0, "brake_to": 12.0}
+        return config
+
+    @classmethod
+    def sample_scenario(cls, rng):
+        ego_lane = int(rng.integers(1, 3))
+        return {
+            "ego": {"lane": ego_lane, "speed": _u(rng, 23.0, 27.0)},
+            "traffic": {"count": int(rng.integers(6, 11))},
+            "scenario": {"from_lane": ego_lane - 1 if rng.random() < 0.5 or ego_lane == 2 else ego_lane + 1,
+                         "ahead": _u(rng, 4.0, 14.0), "speed_delta": _u(rng, -4.0, 0.0),
+                         "at": _u(rng, 1.0, 4.0), "brake": _u(rng, 4.0, 7.0), "brake_to": _u(rng, 8.0, 16.0)},
+        }
+
+    def _create_hazards(self) -> None:
+        sc, ego = self.config["scenario"], self.vehicle
+        lane_id, x0 = int(self.config["ego"]["lane"]), float(ego.position[0])
+        cutter = ScriptedVehicle(self.road, _lane_pos(int(sc["from_lane"]), x0 + float(sc["ahead"])), 0.0,
+                                 ego.speed + float(sc["speed_delta"]), enable_lane_change=False)
+        cutter.target_speed = cutter.speed
+        self.add(cutter.script(Trigger(time=float(sc["at"])), lane_to=lane_id, lateral_tau=0.3,
+                               brake=float(sc["brake"]), brake_to=float(sc["brake_to"])))
+        self.keep_clear += [(lane_id, x0 - 10.0, x0 + 120.0),
+                            (int(sc["from_lane"]), x0 - 30.0, x0 + 150.0)]
+
+
+class HardBrakeEnv(CorevlaEnv):
+    """Long tail: the lead brakes harder than the ego can, to a stop, then drives on."""
+
+    @classmethod
+    def default_config(cls) -> dict:
+        config = super().default_config()
+        config.update(duration=30.0, route_length=350.0)
+        config["scenario"] = {"lead_gap": 16.0, "at": 3.0, "brake": 9.0, "pause": 2.0}
+        return config
+
+    @classmethod
+    def sample_scenario(cls, rng):
+        return {
+            "ego": {"lane": int(rng.integers(3)), "speed": _u(rng, 23.0, 27.0)},
+            "traffic": {"count": int(rng.integers(6, 11))},
+            "scenario": {"lead_gap": _u(rng, 10.0, 20.0), "at": _u(rng, 1.0, 4.0), "brake": _u(rng, 8.5, 10.5),
+                         "pause": _u(rng, 1.0, 4.0)},
+        }
+
+    def _create_hazards(self) -> None:
+        sc, ego = self.config["scenario"], self.vehicle
+        lane_id, x0 = int(self.config["ego"]["lane"]), float(ego.position[0])
+        lead = ScriptedVehicle(self.road, _lane_pos(lane_id, x0 + float(sc["lead_gap"])), 0.0, ego.speed,
+                               enable_lane_change=False)
+        lead.target_speed = ego.speed
+        self.add(lead.script(Trigger(time=float(sc["at"])), brake=float(sc["brake"]), brake_to=0.0,
+                             resume_after=float(sc["pause"]), resume_speed=ego.speed))
+        self.keep_clear.append((lane_id, x0 - 10.0, x0 + 200.0))
+
+
+class ConstructionZoneEnv(CorevlaEnv):
+    """Long tail: the ego's lane is closed by cones ahead, with dense traffic in the open lanes."""
+
+    @classmethod
+    def default_config(cls) -> dict:
+        config = super().default_config()
+        config.update(duration=35.0)
+        config["scenario"] = {"closed_lane": 2, "close_ahead": 240.0, "zone_length": 80.0}
+        return config
+
+    @classmethod
+    def sample_scenario(cls, rng):
+        closed = int(rng.choice([0, 2]))
+        ahead = _u(rng, 200.0, 300.0)
+        return {
+            "ego": {"lane": closed, "speed": _u(rng, 21.0, 25.0)},
+            "traffic": {"count": int(rng.integers(14, 21)), "speed": [18.0, 24.0], "min_gap": 20.0,
+                        "window": [-80.0, 420.0]},
+            "route_length": ahead + 140.0,
+            "scenario": {"closed_lane": closed, "close_ahead": ahead, "zone_length": _u(rng, 60.0, 120.0)},
+        }
+
+    def _create_hazards(self) -> None:
+        sc = self.config["scenario"]
+        lane_id, x0 = int(sc["closed_lane"]), float(self.vehicle.position[0])
+        start = x0 + float(sc["close_ahead"])
+        for i, x in enumerate(np.arange(start, start + float(sc["zone_length"]) + 1e-6, 8.0)):
+            cone = Obstacle(self.road, _lane_pos(lane_id, float(x)))
+            cone.LENGTH = cone.WIDTH = 1.0 if i else 2.0
+            self.add(cone)
+        self.keep_clear.append((lane_id, x0 - 80.0, start + float(sc["zone_length"]) + 40.0))
+
+
+class MergeAggressiveEnv(_MergeRoadEnv):
+    """Long tail: a car on the on-ramp merges into the ego's lane without yielding."""
+
+    @classmethod
+    def default_config(cls) -> dict:
+        config = super().default_config()
+        config["scenario"] = dict(config["scenario"], offset=0.0, merger_speed=22.0, merge_at=20.0)
+        return config
+
+    @classmethod
+    def sample_scenario(cls, rng):
+        return {
+            "ego": {"lane": 2, "speed": _u(rng, 23.0, 27.0)},
+            "traffic": {"count": int(rng.integers(6, 11))},
+            "scenario": {"merge_start": _u(rng, 240.0, 320.0), "offset": _u(rng, -1.0, 1.5),
+                         "merger_speed": _u(rng, 20.0, 26.0), "merge_at": _u(rng, 0.0, 30.0)},
+        }
+
+    def _create_hazards(self) -> None:
+        sc, ego = self.config["scenario"], self.vehicle
+        n_lanes, x0 = self.config["lanes_count"], float(ego.position[0])
+        x_b = float(sc["merge_start"])
+        merge_x = x_b + float(sc["merge_at"])
+        # Time for the ego to reach the merge point; the merger arrives `offset` s later.
+        t_ego = (merge_x - x0) / max(ego.speed, 1.0) + float(sc["offset"])
+        speed = float(sc["merger_speed"])
+        ramp_x = max(5.0, merge_x - speed * t_ego)
+        merger = self.ramp_vehicle(ramp_x, speed, cls=ScriptedVehicle)
+        merger.enable_lane_change = False
+        self.add(merger.script(Trigger(at_x=merge_x), lane_to=n_lanes - 1, lateral_tau=0.5,
+                               ignore_others=True))
+        self.keep_clear += [(n_lanes - 1, x0 - 10.0, merge_x + 150.0)]
+
+
+class SuddenObstacleEnv(CorevlaEnv):
+    """Long tail: an object steps into the ego's lane from behind a van parked on the shoulder."""
+
+    @classmethod
+    def default_config(cls) -> dict:
+        config = super().default_config()
+        config.update(duration=30.0)
+        config["scenario"] = {"van_ahead": 230.0, "trigger": 40.0, "walk_speed": 2.0, "stop_offset": 0.0}
+        return config
+
+    @classmethod
+    def sample_scenario(cls, rng):
+        van = _u(rng, 180.0, 280.0)
+        return {
+            "ego": {"lane": 2, "speed": _u(rng, 22.0, 27.0)},
+            "traffic": {"count": int(rng.integers(6, 11))},
+            "route_length": van + 120.0,
+            "scenario": {"van_ahead": van, "trigger": _u(rng, 28.0, 50.0), "walk_speed": _u(rng, 1.5, 3.0),
+                         "stop_offset": _u(rng, -0.8, 0.8)},
+        }
+
+    def _create_hazards(self) -> None:
+        sc, ego = self.config["scenario"], self.vehicle
+        lane_id = self.config["lanes_count"] - 1
+        x0 = float(ego.position[0])
+        x_van = x0 + float(sc["van_ahead"])
+        y_shoulder = lane_id * LANE_WIDTH + LANE_WIDTH * 1.05
+        van = Obstacle(self.road, [x_van, y_shoulder])
+        van.LENGTH, van.WIDTH = 6.0, 2.2
+        van.diagonal = float(np.hypot(van.LENGTH, van.WIDTH))
+        self.add(van)
+        self.add(WalkingObstacle(self.road, [x_van + 4.0, y_shoulder], trigger=Trigger(ego_within=float(sc["trigger"])),
+                                 ego=ego, walk_speed=float(sc["walk_speed"]),
+                                 stop_y=lane_id * LANE_WIDTH + float(sc["stop_offset"])))
+        self.keep_clear.append((lane_id, x0 - 10.0, x_van + 40.0))
+
+
+class JamTailEnv(CorevlaEnv):
+    """Long tail: the tail of a stopped queue, hidden by a lead that changes lanes late."""
+
+    @classmethod
+    def default_config(cls) -> dict:
+        config = super().default_config()
+        config.update(duration=35.0)
+        config["scenario"] = {"queue_ahead": 240.0, "lead_gap": 22.0, "reveal": 45.0, "release": 10.0,
+                              "stagger": 60.0}
+        return config
+
+    @classmethod
+    def sample_scenario(cls, rng):
+        queue = _u(rng, 200.0, 280.0)
+        return {
+            "ego": {"lane": 1, "speed": _u(rng, 24.0, 28.0)},
+            "traffic": {"count": int(rng.integers(3, 7)), "window": [-60.0, 120.0]},
+            "route_length": queue + 150.0,
+            "scenario": {"queue_ahead": queue, "lead_gap": _u(rng, 16.0, 28.0), "reveal": _u(rng, 35.0, 60.0),
+                         "release": _u(rng, 8.0, 14.0), "stagger": _u(rng, 50.0, 80.0)},
+        }
+
+    def _create_hazards(self) -> None:
+        sc, ego = self.config["scenario"], self.vehicle
+        lane_id, x0 = int(self.config["ego"]["lane"]), float(ego.position[0])
+        tail = x0 + float(sc["queue_ahead"])
+        for lane in range(self.config["lanes_count"]):
+            start = tail + (0.0 if lane == lane_id else float(sc["stagger"]))
+            for k in range(4):
+                v = ScriptedVehicle(self.road, _lane_pos(lane, start + 9.0 * k), 0.0, 0.0, enable_lane_change=False)
+                v.target_speed = 0.0
+                self.add(v.script(Trigger(time=0.0), brake=6.0, brake_to=0.0,
+                                  resume_after=float(sc["release"]) + 1.0 * k, resume_speed=20.0))
+        lead = ScriptedVehicle(self.road, _lane_pos(lane_id, x0 + float(sc["lead_gap"])), 0.0, ego.speed,
+                               enable_lane_change=False)
+        lead.target_speed = ego.speed
+        swerve = lane_id - 1 if lane_id > 0 else lane_id + 1
+        self.add(lead.script(Trigger(at_x=tail - float(sc["reveal"])), lane_to=swerve, lateral_tau=0.4))
+        self.keep_clear += [(lane, x0 - 10.0, tail + 120.0) for lane in range(self.config["lanes_count"])]

@@ -1,0 +1,211 @@
+"""The scenario suite: family metadata, disjoint seed sets, lookup and user families.
+
+A :class:`ScenarioFamily` names an env class, says what it tests and how success is judged,
+and owns three disjoint seed sets. ``family.env_config(seed)`` is the *full* env config of one
+instance: defaults merged with the parameters drawn for that seed, so a replay key that holds
+it (with the seed and the actions) reproduces the episode.
+
+Example:
+    >>> suite = ScenarioSuite.default()
+    >>> fam = suite.get("stalled-reveal")
+    >>> env = fam.make_env(fam.seeds.gate[0])
+"""
+
+from __future__ import annotations
+
+import copy
+import enum
+import hashlib
+import importlib
+from dataclasses import dataclass, field
+
+import gymnasium as gym
+import numpy as np
+
+from corevla.errors import ConfigError, UnknownScenarioError
+from corevla.scenarios import families as F
+from corevla.scenarios.base import CorevlaEnv
+
+
+class FamilyKind(str, enum.Enum):
+    NOMINAL = "nominal"
+    LONG_TAIL = "long-tail"
+
+
+@dataclass(frozen=True)
+class SeedSets:
+    """Three disjoint seed ranges, fixed by construction.
+
+    Collection seeds drive the actors, gate seeds the regression gate, report seeds the
+    final efficacy report; no seed is in two sets, whatever the family.
+    """
+
+    collection: range = range(0, 100_000)
+    gate: range = range(1_000_000, 1_000_100)
+    report: range = range(2_000_000, 2_000_100)
+
+    def __post_init__(self) -> None:
+        sets = [self.collection, self.gate, self.report]
+        for i, a in enumerate(sets):
+            for b in sets[i + 1:]:
+                if a.start < b.stop and b.start < a.stop:
+                    raise ConfigError([f"seed sets overlap: {a} and {b}"])
+
+    def of(self, name: str) -> range:
+        if name not in ("collection", "gate", "report"):
+            raise ValueError(f"unknown seed set {name!r}; expected collection, gate or report")
+        return getattr(self, name)
+
+    def sizes(self) -> dict[str, int]:
+        return {"collection": len(self.collection), "gate": len(self.gate), "report": len(self.report)}
+
+
+def deep_merge(base: dict, over: dict) -> dict:
+    """A copy of ``base`` with ``over`` merged in, dicts recursively."""
+    out = copy.deepcopy(base)
+    for k, v in over.items():
+        out[k] = deep_merge(out[k], v) if isinstance(v, dict) and isinstance(out.get(k), dict) else copy.deepcopy(v)
+    return out
+
+
+def _jsonable(x):
+    if isinstance(x, dict):
+        return {str(k): _jsonable(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [_jsonable(v) for v in x]
+    if isinstance(x, np.ndarray):
+        return [_jsonable(v) for v in x.tolist()]
+    if isinstance(x, np.generic):
+        return x.item()
+    return x
+
+
+@dataclass(frozen=True)
+class ScenarioFamily:
+    """One scenario family: what it tests, how it is judged, and its seed sets."""
+
+    name: str
+    kind: FamilyKind
+    description: str
+    success: str
+    env_class: type[CorevlaEnv]
+    seeds: SeedSets = field(default_factory=SeedSets)
+    source: str | None = None  # import path of a user family, None for built-ins
+
+    @property
+    def env_id(self) -> str:
+        return f"corevla/{self.name}-v0"
+
+    def _rng(self, seed: int) -> np.random.Generator:
+        tag = int.from_bytes(hashlib.sha256(self.name.encode()).digest()[:8], "little")
+        return np.random.default_rng([tag, int(seed)])
+
+    def env_config(self, seed: int, overrides: dict | None = None) -> dict:
+        """The full, JSON-able env config of the instance drawn for ``seed``."""
+        config = deep_merge(self.env_class.default_config(), self.env_class.sample_scenario(self._rng(seed)))
+        if overrides:
+            config = deep_merge(config, overrides)
+        return _jsonable(config)
+
+    def make_env(self, seed: int | None = None, config: dict | None = None) -> CorevlaEnv:
+        """A fresh env for ``seed`` (reset); ``config`` replaces the drawn config when given."""
+        self.register()
+        cfg = config if config is not None else self.env_config(0 if seed is None else seed)
+        env = gym.make(self.env_id, config=cfg, disable_env_checker=True).unwrapped
+        env.reset(seed=seed)
+        return env
+
+    def register(self) -> None:
+        if self.env_id not in gym.registry:
+            gym.register(id=self.env_id, entry_point=self.env_class)
+
+    def describe(self) -> dict:
+        return {"name": self.name, "kind": self.kind.value, "description": self.description,
+                "success": self.success, "env_id": self.env_id, "seed_sets": self.seeds.sizes(),
+                "source": self.source}
+
+
+_SUCCESS = "no collision, stays on the road, no deadlock, and completes the route within the time limit"
+
+BUILTIN_FAMILIES: tuple[ScenarioFamily, ...] = (
+    ScenarioFamily("highway-dense", FamilyKind.NOMINAL,
+                   "Dense four-lane highway traffic (16-24 IDM vehicles) around the ego.", _SUCCESS,
+                   F.HighwayDenseEnv),
+    ScenarioFamily("merge-ramp", FamilyKind.NOMINAL,
+                   "Three-lane highway with on-ramp traffic merging into the right lane.", _SUCCESS,
+                   F.MergeRampEnv),
+    ScenarioFamily("stalled-reveal", FamilyKind.LONG_TAIL,
+                   "The lead changes lanes late and reveals a broken-down car standing in the ego's "
+                   "lane; under line-of-sight observation the car is hidden until the lead moves away.",
+                   _SUCCESS, F.StalledRevealEnv),
+    ScenarioFamily("cut-in", FamilyKind.LONG_TAIL,
+                   "A car in the next lane cuts in abruptly a few metres ahead and then brakes.",
+                   _SUCCESS, F.CutInEnv),
+    ScenarioFamily("hard-brake", FamilyKind.LONG_TAIL,
+                   "The lead brakes harder than the ego can (8.5-10 m/s2) to a stop, waits, then drives on.",
+                   _SUCCESS, F.HardBrakeEnv),
+    ScenarioFamily("construction-zone", FamilyKind.LONG_TAIL,
+                   "The ego's lane is closed by cones ahead while dense traffic fills the open lanes.",
+                   _SUCCESS, F.ConstructionZoneEnv),
+    ScenarioFamily("merge-aggressive", FamilyKind.LONG_TAIL,
+                   "A car on the on-ramp merges into the ego's lane without yielding.", _SUCCESS,
+                   F.MergeAggressiveEnv),
+    ScenarioFamily("sudden-obstacle", FamilyKind.LONG_TAIL,
+                   "An object steps into the ego's lane at short notice from behind a van parked on the "
+                   "shoulder; under line-of-sight observation it is hidden by the van until it emerges.",
+                   _SUCCESS, F.SuddenObstacleEnv),
+    ScenarioFamily("jam-tail", FamilyKind.LONG_TAIL,
+                   "The tail of a stopped queue, hidden by a lead that changes lanes late; the queue "
+                   "moves off after some seconds, and the neighbouring lanes are queued too.",
+                   _SUCCESS, F.JamTailEnv),
+)
+
+
+def load_user_family(path: str) -> ScenarioFamily:
+    """Import a user family from ``"package.module:attribute"``.
+
+    The attribute is a :class:`ScenarioFamily`, or a callable returning one.
+    """
+    module_name, sep, attr = path.partition(":")
+    if not sep or not module_name or not attr:
+        raise ConfigError([f"scenarios.extra: {path!r} is not an import path; expected 'package.module:attribute'"])
+    try:
+        obj = getattr(importlib.import_module(module_name), attr)
+    except (ImportError, AttributeError) as exc:
+        raise ConfigError([f"scenarios.extra: cannot import {path!r}: {exc}"]) from exc
+    family = obj() if callable(obj) and not isinstance(obj, ScenarioFamily) else obj
+    if not isinstance(family, ScenarioFamily):
+        raise ConfigError([f"scenarios.extra: {path!r} gave {type(family).__name__}; expected a ScenarioFamily"])
+    if not issubclass(family.env_class, CorevlaEnv):
+        raise ConfigError([f"scenarios.extra: {path!r}: env_class must subclass corevla.scenarios.CorevlaEnv"])
+    return ScenarioFamily(**{**family.__dict__, "source": path})
+
+
+class ScenarioSuite:
+    """The families known to a run: the built-ins plus the user's own."""
+
+    def __init__(self, families: tuple[ScenarioFamily, ...] | list[ScenarioFamily]) -> None:
+        self._by_name: dict[str, ScenarioFamily] = {}
+        for fam in families:
+            if fam.name in self._by_name:
+                raise ConfigError([f"scenario family {fam.name!r} is defined twice"])
+            self._by_name[fam.name] = fam
+
+    @classmethod
+    def default(cls, extra: list[str] | tuple[str, ...] = ()) -> ScenarioSuite:
+        return cls([*BUILTIN_FAMILIES, *(load_user_family(p) for p in extra)])
+
+    def names(self) -> list[str]:
+        return list(self._by_name)
+
+    def __iter__(self):
+        return iter(self._by_name.values())
+
+    def get(self, name: str) -> ScenarioFamily:
+        try:
+            return self._by_name[name]
+        except KeyError:
+            raise UnknownScenarioError(name, self.names()) from None
+
+    def by_kind(self, kind: FamilyKind) -> list[ScenarioFamily]:
+        return [f for f in self if f.kind is kind]
