@@ -8,7 +8,7 @@ it (with the seed and the actions) reproduces the episode.
 Example:
     >>> suite = ScenarioSuite.default()
     >>> fam = suite.get("stalled-reveal")
-    >>> env = fam.make_env(fam.seeds.gate[0])
+    >>> env, obs = fam.make_env(fam.seeds.gate[0])
 """
 
 from __future__ import annotations
@@ -68,13 +68,13 @@ def deep_merge(base: dict, over: dict) -> dict:
     return out
 
 
-def _jsonable(x):
+def jsonable(x):
     if isinstance(x, dict):
-        return {str(k): _jsonable(v) for k, v in x.items()}
+        return {str(k): jsonable(v) for k, v in x.items()}
     if isinstance(x, (list, tuple)):
-        return [_jsonable(v) for v in x]
+        return [jsonable(v) for v in x]
     if isinstance(x, np.ndarray):
-        return [_jsonable(v) for v in x.tolist()]
+        return [jsonable(v) for v in x.tolist()]
     if isinstance(x, np.generic):
         return x.item()
     return x
@@ -105,15 +105,18 @@ class ScenarioFamily:
         config = deep_merge(self.env_class.default_config(), self.env_class.sample_scenario(self._rng(seed)))
         if overrides:
             config = deep_merge(config, overrides)
-        return _jsonable(config)
+        return jsonable(config)
 
-    def make_env(self, seed: int | None = None, config: dict | None = None) -> CorevlaEnv:
-        """A fresh env for ``seed`` (reset); ``config`` replaces the drawn config when given."""
+    def make_env(self, seed: int, config: dict | None = None) -> tuple[CorevlaEnv, np.ndarray]:
+        """A fresh env reset with ``seed``, and its first observation.
+
+        ``config`` replaces the config drawn for ``seed`` when given (a replay key's config).
+        """
         self.register()
-        cfg = config if config is not None else self.env_config(0 if seed is None else seed)
+        cfg = config if config is not None else self.env_config(seed)
         env = gym.make(self.env_id, config=cfg, disable_env_checker=True).unwrapped
-        env.reset(seed=seed)
-        return env
+        obs, _ = env.reset(seed=int(seed))
+        return env, obs
 
     def register(self) -> None:
         if self.env_id not in gym.registry:

@@ -1,0 +1,171 @@
+"""One closed-loop episode: policy → env → detectors → recording → replay key.
+
+:func:`run_episode` is the algorithm, free of any process or transport concern; the actor
+service and the ``corevla rollout`` command both call it.
+
+Example:
+    >>> from corevla.config import CorevlaConfig
+    >>> fam = ScenarioSuite.default().get("cut-in")
+    >>> res = run_episode(fam, fam.seeds.gate[0], make_policy("idm"), CorevlaConfig().detectors)
+    >>> res.success, res.failure_reason
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+from actors.detectors import StepContext, build_detectors, objects_ahead, worst
+from actors.metrics import episode_metrics
+from actors.recording import EpisodeRecorder
+from corevla.config import DetectorsSection
+from corevla.policy.builtin import Policy
+from corevla.replay import TrajectoryDigest, package_versions
+from corevla.scenarios import ACTIONS
+from corevla.scenarios.suite import ScenarioFamily, jsonable
+from corevla.schemas import Detection, FailureReason, FailureReport, ReplayKey
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class EpisodeResult:
+    """The outcome of one episode."""
+
+    family: str
+    seed: int
+    success: bool
+    failure_reason: FailureReason | None
+    steps: int
+    digest: str
+    replay_key: ReplayKey
+    detections: list[Detection]
+    metrics: dict
+    failure_report: FailureReport | None
+    mcap_path: Path | None
+    wall_s: float
+
+    def to_json(self) -> dict:
+        """The ``corevla rollout --json`` object."""
+        return {
+            "family": self.family, "seed": self.seed, "success": self.success,
+            "failure_reason": self.failure_reason.value if self.failure_reason else None,
+            "steps": self.steps, "digest": self.digest,
+            "mcap_path": str(self.mcap_path) if self.mcap_path else None,
+            "metrics": self.metrics,
+            "detections": [d.model_dump(mode="json") for d in self.detections],
+            "failure_report": self.failure_report.model_dump(mode="json", by_alias=True) if self.failure_report else None,
+        }
+
+
+def scene(env) -> tuple[dict, list[dict]]:
+    """The ego state and every other road object, as the recorder wants them."""
+    from actors.detectors import _kind
+
+    ego = env.vehicle
+    ego_d = {"x": float(ego.position[0]), "y": float(ego.position[1]), "heading": float(ego.heading),
+             "speed": float(ego.speed), "acceleration": float(ego.action.get("acceleration", 0.0)),
+             "lane": int(ego.lane_index[2]), "crashed": bool(ego.crashed), "on_road": bool(ego.on_road)}
+    others = [{"id": str(o.uid), "kind": _kind(o), "x": float(o.position[0]), "y": float(o.position[1]),
+               "heading": float(o.heading), "speed": float(o.speed), "length": float(o.LENGTH),
+               "width": float(o.WIDTH)} for o in env.road.vehicles + env.road.objects if o is not ego]
+    return ego_d, [{"id": str(ego.uid), "kind": "ego", **{k: ego_d[k] for k in ("x", "y", "heading", "speed")},
+                    "length": float(ego.LENGTH), "width": float(ego.WIDTH)}, *others]
+
+
+def key_header(family: ScenarioFamily, seed: int, config: dict, policy_version: str) -> dict:
+    """The part of a replay key known before the episode runs (written first to the MCAP)."""
+    return {"family": family.name, "family_source": family.source, "env_id": family.env_id, "config": config,
+            "seed": int(seed), "policy_version": policy_version, "versions": package_versions()}
+
+
+def run_episode(family: ScenarioFamily, seed: int, policy: Policy, detectors: DetectorsSection, *,
+                record_dir: Path | None = None, sender: str = "local", max_steps: int | None = None,
+                config_overrides: dict | None = None) -> EpisodeResult:
+    """Drive one episode of ``family`` on ``seed`` with ``policy`` and flag its failures.
+
+    Args:
+        record_dir: write ``<family>-<seed>-<episode id>.mcap`` there when given.
+        sender: the actor id that goes into the failure report.
+        max_steps: cap on decision steps (the family's duration applies otherwise).
+    """
+    t0 = time.perf_counter()
+    config = family.env_config(seed, config_overrides)
+    env, obs = family.make_env(seed, config=config)
+    config = jsonable(env.config)  # the full resolved config, defaults included
+    policy.reset(seed)
+    dets = build_detectors(detectors)
+    memory: dict = {}
+    digest = TrajectoryDigest()
+    digest.update(env)
+    actions: list[int] = []
+    found: list[Detection] = []
+    min_ttc = math.inf
+    header = key_header(family, seed, config, policy.version)
+    recorder = None
+    if record_dir is not None:
+        record_dir.mkdir(parents=True, exist_ok=True)
+        path = record_dir / f"{family.name}-{seed}-{int(time.time() * 1000)}.mcap"
+        recorder = EpisodeRecorder(path, header)
+    step, done, stopped = 0, False, False
+    try:
+        while not done:
+            decision = policy.act(obs, env)
+            if recorder is not None:
+                ego_d, vehicles = scene(env)
+                ego_d["digest"] = digest.steps[-1]
+                recorder.log_step(step, float(env.time), ego_d, vehicles, ACTIONS[decision.action],
+                                  decision.action, None if decision.probs is None else [float(p) for p in decision.probs],
+                                  policy.version)
+            memory["prev_ego_speed"] = float(env.vehicle.speed)
+            obs, _, terminated, truncated, _ = env.step(decision.action)
+            actions.append(int(decision.action))
+            digest.update(env)
+            step += 1
+            ctx = StepContext(env, step, float(env.time), decision, memory)
+            for _, detect in dets:
+                d = detect(ctx)
+                if d is not None:
+                    found.append(d)
+                    if recorder is not None:
+                        recorder.log_failure(d.step, d.time, d.reason.value, d.severity, d.score, d.detail)
+                    stopped |= d.reason.terminal
+            ahead = objects_ahead(env)
+            if ahead:
+                min_ttc = min(min_ttc, ahead[0].ttc)
+            done = terminated or truncated or stopped or (max_steps is not None and step >= max_steps)
+        completed = bool(env.route_completed)
+        success = completed and not any(d.reason.terminal for d in found) and not env.vehicle.crashed
+        key = ReplayKey(**header, actions=actions, digest=digest.hexdigest, step_digests=digest.steps)
+        metrics = episode_metrics(env, found, min_ttc, completed)
+        top = worst(found)
+        reason = None
+        if top is not None and top.reason.terminal:
+            reason = top.reason
+        elif not success:
+            reason = FailureReason.TIMEOUT  # route not completed in time; not flagged by itself
+        report = None
+        if top is not None:
+            report = FailureReport(episode_id=key.episode_id, sender=sender, reason=top.reason,
+                                   severity=top.severity, step=top.step, time=top.time,
+                                   policy_version=policy.version, trigger_score=top.score, detections=found,
+                                   replay_key=key, metrics=metrics, created_at=time.time())
+        if recorder is not None:
+            ego_d, vehicles = scene(env)
+            ego_d["digest"] = digest.steps[-1]
+            recorder.log_step(step, float(env.time), ego_d, vehicles, None, None, None, policy.version)
+            recorder.finish({"replay_key": key.model_dump(mode="json", by_alias=True), "success": success,
+                             "failure_reason": reason.value if reason else None, "metrics": metrics})
+    except BaseException:
+        if recorder is not None:
+            recorder.abort()
+        raise
+    finally:
+        env.close()
+    return EpisodeResult(family=family.name, seed=int(seed), success=success, failure_reason=reason, steps=step,
+                         digest=digest.hexdigest, replay_key=key, detections=found, metrics=metrics,
+                         failure_report=report, mcap_path=recorder.path if recorder else None,
+                         wall_s=time.perf_counter() - t0)

@@ -1,0 +1,83 @@
+"""The actor role: a process that drives episodes and publishes what it found over zenoh.
+
+The algorithm lives in :mod:`actors.rollout`; this is the thin shell around it: choose the
+next (family, seed) from the configured mix, run it, publish the episode summary and any
+failure report, beat a heartbeat, hold a liveliness token.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from pathlib import Path
+
+import numpy as np
+
+from actors.rollout import EpisodeResult, run_episode
+from corevla.config import CorevlaConfig
+from corevla.policy.builtin import make_policy
+from corevla.scenarios.suite import ScenarioSuite
+from corevla.schemas import EpisodeSummary, encode
+from corevla.transport import Heartbeat, Keys, open_session, put_reliable
+
+log = logging.getLogger(__name__)
+
+
+class EpisodePlan:
+    """Which (family, seed) an actor drives next: weighted families, seeds from one seed set.
+
+    Deterministic for a given run seed and actor index, and different across actors.
+    """
+
+    def __init__(self, cfg: CorevlaConfig, suite: ScenarioSuite, actor_index: int) -> None:
+        mix = cfg.scenarios.mix or {name: 1.0 for name in suite.names()}
+        self.families = [suite.get(n) for n, w in mix.items() if w > 0]
+        w = np.array([mix[f.name] for f in self.families], dtype=float)
+        self.weights = w / w.sum()
+        self.seed_set = cfg.actor.seed_set
+        self.rng = np.random.default_rng([cfg.run.seed, actor_index])
+
+    def next(self):
+        fam = self.families[int(self.rng.choice(len(self.families), p=self.weights))]
+        seeds = fam.seeds.of(self.seed_set)
+        return fam, int(seeds[int(self.rng.integers(len(seeds)))])
+
+
+def summary_of(res: EpisodeResult, sender: str) -> EpisodeSummary:
+    return EpisodeSummary(episode_id=res.replay_key.episode_id, sender=sender, family=res.family, seed=res.seed,
+                          policy_version=res.replay_key.policy_version, success=res.success,
+                          failure_reason=res.failure_reason, steps=res.steps, digest=res.digest,
+                          metrics=res.metrics, mcap_path=str(res.mcap_path) if res.mcap_path else None,
+                          wall_s=res.wall_s)
+
+
+def run_actor(cfg: CorevlaConfig, actor_id: str, actor_index: int, connect: list[str],
+              episodes: int | None = None) -> int:
+    """Run one actor until ``episodes`` are done (forever when None); returns episodes driven."""
+    suite = ScenarioSuite.default(cfg.scenarios.extra)
+    plan = EpisodePlan(cfg, suite, actor_index)
+    policy = make_policy(cfg.actor.policy)
+    keys = Keys(cfg.zenoh.prefix, cfg.run.name)
+    record_dir = Path(cfg.run.workdir) / "episodes" / actor_id if cfg.actor.record else None
+    session = open_session("client" if connect else "peer", connect=connect, scouting=cfg.zenoh.scouting)
+    beat = Heartbeat(session, keys, "actor", actor_id)
+    done = 0
+    try:
+        beat.beat(episodes=0, state="starting")
+        while episodes is None or done < episodes:
+            fam, seed = plan.next()
+            res = run_episode(fam, seed, policy, cfg.detectors, record_dir=record_dir, sender=actor_id,
+                              max_steps=cfg.actor.max_steps)
+            done += 1
+            if res.failure_report is not None:
+                put_reliable(session, keys.failure(actor_id), encode(res.failure_report))
+            put_reliable(session, keys.episode(actor_id), encode(summary_of(res, actor_id)))
+            beat.beat(episodes=done, state="running")
+            log.info("%s: %s seed %d -> %s", actor_id, fam.name, seed,
+                     "success" if res.success else res.failure_reason)
+        beat.beat(episodes=done, state="finished")
+        time.sleep(0.2)  # let the last puts leave before the session closes
+    finally:
+        beat.close()
+        session.close()
+    return done

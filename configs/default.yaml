@@ -1,0 +1,39 @@
+# The embedded default: what `corevla run` uses without --config. Every key is documented in README.md (Configuration).
+run:
+  name: default
+  workdir: corevla-work
+  seed: 0
+zenoh:
+  prefix: corevla
+  listen:
+  - tcp/127.0.0.1:0
+  connect: []
+  scouting: false
+scenarios:
+  extra: []
+  mix: {}
+detectors:
+  collision:
+    enabled: true
+  offroad:
+    enabled: true
+  deadlock:
+    enabled: true
+    speed: 0.5
+    duration: 8.0
+    open_road_duration: 16.0
+    lookahead: 40.0
+  near_miss:
+    enabled: true
+    ttc: 1.0
+    gap: 2.0
+  uncertainty:
+    enabled: false
+    entropy: 1.2
+actor:
+  count: 2
+  episodes: 3
+  policy: idm
+  seed_set: collection
+  record: true
+  max_steps: null

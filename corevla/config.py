@@ -1,0 +1,212 @@
+"""Typed, frozen run configuration: YAML file + ``--set a.b=value`` overrides.
+
+The defaults of these models *are* the embedded default (``configs/default.yaml`` mirrors
+them, and a test keeps the two equal). :func:`load_config` reports every problem at once —
+unknown keys, bad values, unknown scenario families — each with the bad value and what is
+allowed, in a single :class:`~corevla.errors.ConfigError`.
+
+Example:
+    >>> cfg = load_config(None, ["actor.count=3", "detectors.near_miss.ttc=1.5"])
+    >>> cfg.actor.count
+    3
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any, Literal
+
+import pydantic
+import yaml
+from pydantic import BaseModel, ConfigDict, Field
+
+from corevla.errors import ConfigError, CorevlaError
+
+
+class _Frozen(BaseModel):
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+
+class RunSection(_Frozen):
+    name: str = Field("default", pattern=r"^[a-z0-9][a-z0-9_-]{0,62}$", description="run name: the zenoh key prefix is <zenoh.prefix>/<name>")
+    workdir: Path = Field(Path("corevla-work"), description="where everything the run writes goes")
+    seed: int = Field(0, ge=0, description="master seed (episode seeds come from the families' seed sets)")
+
+
+class ZenohSection(_Frozen):
+    prefix: str = Field("corevla", pattern=r"^[A-Za-z0-9_-]+$", description="first key-expression chunk")
+    listen: list[str] = Field(default_factory=lambda: ["tcp/127.0.0.1:0"],
+                              description="endpoints the embedded router listens on (port 0: a free port)")
+    connect: list[str] = Field(default_factory=list, description="endpoints of a router to join instead")
+    scouting: bool = Field(False, description="multicast scouting (off: loopback runs stay private)")
+
+
+class ScenariosSection(_Frozen):
+    extra: list[str] = Field(default_factory=list, description="user families, as 'package.module:attribute'")
+    mix: dict[str, float] = Field(default_factory=dict, description="family -> sampling weight for actors (empty: all families, equal weight)")
+
+
+class CollisionDetector(_Frozen):
+    enabled: bool = True
+
+
+class OffroadDetector(_Frozen):
+    enabled: bool = True
+
+
+class DeadlockDetector(_Frozen):
+    enabled: bool = True
+    speed: float = Field(0.5, gt=0, description="[m/s] below this the ego counts as stopped")
+    duration: float = Field(8.0, gt=0, description="[s] stopped this long with a stationary blocker ahead")
+    open_road_duration: float = Field(16.0, gt=0, description="[s] stopped this long with nothing blocking")
+    lookahead: float = Field(40.0, gt=0, description="[m] how far ahead a blocker counts")
+
+
+class NearMissDetector(_Frozen):
+    enabled: bool = True
+    ttc: float = Field(1.0, gt=0, description="[s] time to collision below this is a near miss")
+    gap: float = Field(2.0, gt=0, description="[m] bumper gap below this (while moving) is a near miss")
+
+
+class UncertaintyDetector(_Frozen):
+    enabled: bool = False
+    entropy: float = Field(1.2, gt=0, description="[nats] policy entropy above this flags the episode")
+
+
+class DetectorsSection(_Frozen):
+    collision: CollisionDetector = CollisionDetector()
+    offroad: OffroadDetector = OffroadDetector()
+    deadlock: DeadlockDetector = DeadlockDetector()
+    near_miss: NearMissDetector = NearMissDetector()
+    uncertainty: UncertaintyDetector = UncertaintyDetector()
+
+
+class ActorSection(_Frozen):
+    count: int = Field(2, ge=1, le=64, description="actor processes in the embedded run")
+    episodes: int = Field(3, ge=1, description="episodes per actor (the embedded demonstration)")
+    policy: str = Field("idm", description="idm, constant, random, or a checkpoint directory")
+    seed_set: Literal["collection", "gate", "report"] = "collection"
+    record: bool = Field(True, description="write one MCAP file per episode under <workdir>/episodes")
+    max_steps: int | None = Field(None, ge=1, description="cap on decision steps per episode")
+
+
+class CorevlaConfig(_Frozen):
+    """The whole configuration of a run."""
+
+    run: RunSection = RunSection()
+    zenoh: ZenohSection = ZenohSection()
+    scenarios: ScenariosSection = ScenariosSection()
+    detectors: DetectorsSection = DetectorsSection()
+    actor: ActorSection = ActorSection()
+
+    def with_workdir(self, workdir: Path | str | None) -> CorevlaConfig:
+        if workdir is None:
+            return self
+        return self.model_copy(update={"run": self.run.model_copy(update={"workdir": Path(workdir)})})
+
+
+def _parse_set(item: str) -> tuple[list[str], Any]:
+    key, sep, raw = item.partition("=")
+    if not sep or not key.strip():
+        raise ValueError(f"--set {item!r}: expected KEY.PATH=VALUE, for example actor.count=4")
+    try:
+        value = yaml.safe_load(raw) if raw.strip() else ""
+    except yaml.YAMLError as exc:
+        raise ValueError(f"--set {item!r}: value is not valid YAML ({exc})") from exc
+    return key.strip().split("."), value
+
+
+def _apply(data: dict, path: list[str], value: Any) -> None:
+    node = data
+    for part in path[:-1]:
+        child = node.get(part)
+        if not isinstance(child, dict):
+            child = {}
+            node[part] = child
+        node = child
+    node[path[-1]] = value
+
+
+def _describe(err: dict) -> str:
+    loc = ".".join(str(p) for p in err["loc"])
+    if err["type"] == "extra_forbidden":
+        return f"{loc}: unknown key (value {err['input']!r}); allowed keys here: {', '.join(_allowed(err['loc']))}"
+    return f"{loc}: {err['msg']} (got {err['input']!r})"
+
+
+def _allowed(loc: tuple) -> list[str]:
+    model: type[BaseModel] = CorevlaConfig
+    for part in loc[:-1]:
+        field = model.model_fields.get(str(part))
+        ann = field.annotation if field else None
+        if not (isinstance(ann, type) and issubclass(ann, BaseModel)):
+            return []
+        model = ann
+    return list(model.model_fields)
+
+
+def semantic_problems(cfg: CorevlaConfig) -> list[str]:
+    """Problems that need more than types: family names, weights, policies."""
+    from corevla.policy.builtin import BUILTIN_POLICIES
+    from corevla.scenarios.suite import ScenarioSuite
+
+    problems: list[str] = []
+    try:
+        names = ScenarioSuite.default(cfg.scenarios.extra).names()
+    except ConfigError as exc:
+        problems += exc.problems
+        names = None
+    if names is not None:
+        for fam, w in cfg.scenarios.mix.items():
+            if fam not in names:
+                problems.append(f"scenarios.mix.{fam}: unknown scenario family; known: {', '.join(names)}")
+            if w < 0:
+                problems.append(f"scenarios.mix.{fam}: weight {w!r} is negative; expected >= 0")
+        if cfg.scenarios.mix and sum(cfg.scenarios.mix.values()) <= 0:
+            problems.append(f"scenarios.mix: weights sum to {sum(cfg.scenarios.mix.values())}; expected > 0")
+    pol = cfg.actor.policy
+    if pol not in BUILTIN_POLICIES and not Path(pol).exists():
+        problems.append(f"actor.policy: {pol!r} is neither one of {', '.join(BUILTIN_POLICIES)} nor an existing checkpoint path")
+    return problems
+
+
+def load_config(path: str | Path | None = None, sets: list[str] | tuple[str, ...] = (),
+                workdir: str | Path | None = None) -> CorevlaConfig:
+    """Load and validate a config: defaults ← YAML file ← ``--set`` overrides ← ``--workdir``."""
+    problems: list[str] = []
+    data: dict = {}
+    if path is not None:
+        p = Path(path)
+        try:
+            loaded = yaml.safe_load(p.read_text()) or {}
+        except OSError as exc:
+            raise ConfigError([f"--config {str(p)!r}: cannot read ({exc.strerror})"]) from exc
+        except yaml.YAMLError as exc:
+            raise ConfigError([f"--config {str(p)!r}: not valid YAML ({exc})"]) from exc
+        if not isinstance(loaded, dict):
+            raise ConfigError([f"--config {str(p)!r}: expected a mapping at the top, got {type(loaded).__name__}"])
+        data = loaded
+    for item in sets:
+        try:
+            keys, value = _parse_set(item)
+            _apply(data, keys, value)
+        except ValueError as exc:
+            problems.append(str(exc))
+    try:
+        cfg = CorevlaConfig.model_validate(data)
+    except pydantic.ValidationError as exc:
+        problems += [_describe(e) for e in exc.errors()]
+        raise ConfigError(problems) from None
+    cfg = cfg.with_workdir(workdir)
+    problems += semantic_problems(cfg)
+    if problems:
+        raise ConfigError(problems)
+    return cfg
+
+
+def dump_config(cfg: CorevlaConfig) -> str:
+    """The config as YAML (what ``configs/default.yaml`` holds for the defaults)."""
+    return yaml.safe_dump(cfg.model_dump(mode="json"), sort_keys=False)
+
+
+__all__ = ["ConfigError", "CorevlaConfig", "CorevlaError", "dump_config", "load_config"]

@@ -1,0 +1,149 @@
+"""Wire contracts: typed, versioned, size-limited messages shared by every role.
+
+Every message is a frozen pydantic model with a ``schema`` tag (``corevla.<name>/<version>``)
+and is encoded as compact JSON. :func:`encode` refuses a message over
+:data:`MAX_MESSAGE_BYTES`; :func:`decode` turns bytes into a model or raises
+:class:`WireError` naming what was wrong, so a role can reply with an error and keep serving.
+"""
+
+from __future__ import annotations
+
+import enum
+import hashlib
+import json
+from typing import Any, Literal, TypeVar
+
+import pydantic
+from pydantic import BaseModel, ConfigDict, Field
+
+from corevla.errors import CorevlaError
+
+MAX_MESSAGE_BYTES = 512 * 1024
+
+
+class WireError(CorevlaError):
+    """A message that is malformed, of the wrong schema, or too large."""
+
+
+class FailureReason(str, enum.Enum):
+    """Why an episode was flagged."""
+
+    COLLISION = "collision"
+    OFFROAD = "offroad"
+    DEADLOCK = "deadlock"
+    NEAR_MISS = "near_miss"
+    UNCERTAINTY = "uncertainty"
+    TIMEOUT = "timeout"  # an outcome (route not completed in time), never a detector's flag
+
+    @property
+    def terminal(self) -> bool:
+        """Whether this failure ends the episode."""
+        return self in (FailureReason.COLLISION, FailureReason.OFFROAD, FailureReason.DEADLOCK)
+
+
+class _Message(BaseModel):
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+
+class ReplayKey(_Message):
+    """Everything needed to re-simulate an episode bit for bit, and the digest that proves it.
+
+    ``step_digests[k]`` digests the simulator state at decision step k (k = 0 is the reset
+    state); ``actions[k]`` is the meta-action taken at step k; ``digest`` is the head of the
+    hash chain over all steps.
+    """
+
+    schema_: Literal["corevla.replay_key/1"] = Field("corevla.replay_key/1", alias="schema")
+    family: str
+    family_source: str | None = None
+    env_id: str
+    config: dict[str, Any]
+    seed: int
+    actions: list[int]
+    policy_version: str
+    versions: dict[str, str]
+    digest: str
+    step_digests: list[str]
+
+    model_config = ConfigDict(frozen=True, extra="forbid", populate_by_name=True)
+
+    @property
+    def episode_id(self) -> str:
+        """A stable id of the episode: hash of what determines it (the idempotency key)."""
+        core = {"family": self.family, "config": self.config, "seed": self.seed, "actions": self.actions,
+                "policy_version": self.policy_version}
+        return hashlib.sha256(json.dumps(core, sort_keys=True).encode()).hexdigest()[:24]
+
+
+class Detection(_Message):
+    """One detector firing: at which step, how bad (severity in [0, 1]) and its raw score."""
+
+    reason: FailureReason
+    step: int
+    time: float  # [s]
+    severity: float = Field(ge=0.0, le=1.0)
+    score: float
+    detail: dict[str, Any] = {}
+
+
+class FailureReport(_Message):
+    """A flagged episode, routed to the takeover queue: the worst detection and its replay key."""
+
+    schema_: Literal["corevla.failure_report/1"] = Field("corevla.failure_report/1", alias="schema")
+    episode_id: str
+    sender: str  # the actor that flagged it
+    reason: FailureReason
+    severity: float = Field(ge=0.0, le=1.0)
+    step: int
+    time: float
+    policy_version: str
+    trigger_score: float
+    detections: list[Detection]
+    replay_key: ReplayKey
+    metrics: dict[str, Any]
+    created_at: float  # unix time [s]
+
+    model_config = ConfigDict(frozen=True, extra="forbid", populate_by_name=True)
+
+
+class EpisodeSummary(_Message):
+    """What an actor publishes after every episode (flagged or not)."""
+
+    schema_: Literal["corevla.episode_summary/1"] = Field("corevla.episode_summary/1", alias="schema")
+    episode_id: str
+    sender: str
+    family: str
+    seed: int
+    policy_version: str
+    success: bool
+    failure_reason: FailureReason | None
+    steps: int
+    digest: str
+    metrics: dict[str, Any]
+    mcap_path: str | None = None
+    wall_s: float
+
+    model_config = ConfigDict(frozen=True, extra="forbid", populate_by_name=True)
+
+
+M = TypeVar("M", bound=BaseModel)
+
+
+def encode(msg: BaseModel) -> bytes:
+    """Compact JSON bytes of a message; raises :class:`WireError` when over the size limit."""
+    data = msg.model_dump_json(by_alias=True).encode()
+    if len(data) > MAX_MESSAGE_BYTES:
+        raise WireError(f"{type(msg).__name__} is {len(data)} bytes; the limit is {MAX_MESSAGE_BYTES}")
+    return data
+
+
+def decode(data: bytes | str, model: type[M]) -> M:
+    """Parse and validate a message; raises :class:`WireError` naming every problem."""
+    size = len(data)
+    if size > MAX_MESSAGE_BYTES:
+        raise WireError(f"{model.__name__} message of {size} bytes is over the {MAX_MESSAGE_BYTES}-byte limit")
+    try:
+        return model.model_validate_json(data)
+    except pydantic.ValidationError as exc:
+        problems = "; ".join(f"{'.'.join(str(p) for p in e['loc']) or '<root>'}: {e['msg']}" for e in exc.errors()[:10])
+        raise WireError(f"malformed {model.__name__}: {problems}") from exc

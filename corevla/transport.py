@@ -1,0 +1,114 @@
+"""Zenoh wiring shared by every role: session configs, key expressions, helpers.
+
+Every role talks to the others only over zenoh, under one key prefix per run
+(``<prefix>/<run>``). The embedded run opens a router-mode session on loopback with
+multicast scouting off and points every role at it; a multi-machine run points the same
+roles at a router of ``deploy/``.
+
+Key expressions (``P`` = ``<zenoh.prefix>/<run.name>``):
+
+==========================================  =============================================
+``P/actors/<id>/episode``                    :class:`~corevla.schemas.EpisodeSummary` JSON
+``P/actors/<id>/failure``                    :class:`~corevla.schemas.FailureReport` JSON
+``P/heartbeat/<role>/<id>``                  ``{"role", "id", "seq", "time", "progress"}``
+``P/alive/<role>/<id>``                      liveliness token, held while the role runs
+==========================================  =============================================
+"""
+
+from __future__ import annotations
+
+import json
+import socket
+import time
+from dataclasses import dataclass
+
+import zenoh
+
+from corevla.errors import ConfigError
+
+
+@dataclass(frozen=True)
+class Keys:
+    """Key expressions of one run."""
+
+    prefix: str
+    run: str
+
+    @property
+    def root(self) -> str:
+        return f"{self.prefix}/{self.run}"
+
+    def episode(self, actor: str = "*") -> str:
+        return f"{self.root}/actors/{actor}/episode"
+
+    def failure(self, actor: str = "*") -> str:
+        return f"{self.root}/actors/{actor}/failure"
+
+    def heartbeat(self, role: str = "*", ident: str = "*") -> str:
+        return f"{self.root}/heartbeat/{role}/{ident}"
+
+    def alive(self, role: str = "*", ident: str = "*") -> str:
+        return f"{self.root}/alive/{role}/{ident}"
+
+
+def free_port(host: str = "127.0.0.1") -> int:
+    """A TCP port that was free a moment ago (zenoh does not report the port it bound)."""
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind((host, 0))
+        return int(s.getsockname()[1])
+
+
+def concrete_endpoints(endpoints: list[str]) -> list[str]:
+    """Replace a port of 0 in ``tcp/HOST:0`` endpoints with a free port."""
+    out = []
+    for ep in endpoints:
+        proto, _, addr = ep.partition("/")
+        host, _, port = addr.rpartition(":")
+        if not proto or not host or not port.isdigit():
+            raise ConfigError([f"zenoh endpoint {ep!r} is not of the form PROTO/HOST:PORT (e.g. tcp/127.0.0.1:7447)"])
+        out.append(f"{proto}/{host}:{free_port(host.strip('[]'))}" if port == "0" else ep)
+    return out
+
+
+def session_config(mode: str, listen: list[str] = (), connect: list[str] = (), scouting: bool = False) -> zenoh.Config:
+    """A zenoh config: ``mode`` peer / client / router, explicit endpoints, scouting off by default."""
+    if mode not in ("peer", "client", "router"):
+        raise ConfigError([f"zenoh mode {mode!r}; expected peer, client or router"])
+    cfg = zenoh.Config()
+    cfg.insert_json5("mode", json.dumps(mode))
+    cfg.insert_json5("listen/endpoints", json.dumps(list(listen)))
+    cfg.insert_json5("connect/endpoints", json.dumps(list(connect)))
+    cfg.insert_json5("scouting/multicast/enabled", json.dumps(bool(scouting)))
+    cfg.insert_json5("scouting/gossip/enabled", json.dumps(bool(scouting)))
+    return cfg
+
+
+def open_session(mode: str, listen: list[str] = (), connect: list[str] = (), scouting: bool = False) -> zenoh.Session:
+    """Open a session; a connect endpoint that does not answer is a clear error."""
+    try:
+        return zenoh.open(session_config(mode, listen, connect, scouting))
+    except zenoh.ZError as exc:
+        raise ConfigError([f"cannot open a zenoh session (mode {mode}, listen {list(listen)}, "
+                           f"connect {list(connect)}): {exc}"]) from exc
+
+
+def put_reliable(session: zenoh.Session, key: str, payload: bytes) -> None:
+    """Publish with back-pressure (BLOCK) instead of dropping under load."""
+    session.put(key, payload, congestion_control=zenoh.CongestionControl.BLOCK)
+
+
+class Heartbeat:
+    """Progress heartbeats plus a liveliness token for one role instance."""
+
+    def __init__(self, session: zenoh.Session, keys: Keys, role: str, ident: str) -> None:
+        self.session, self.key = session, keys.heartbeat(role, ident)
+        self.role, self.ident, self.seq = role, ident, 0
+        self.token = session.liveliness().declare_token(keys.alive(role, ident))
+
+    def beat(self, **progress) -> None:
+        self.seq += 1
+        msg = {"role": self.role, "id": self.ident, "seq": self.seq, "time": time.time(), "progress": progress}
+        put_reliable(self.session, self.key, json.dumps(msg).encode())
+
+    def close(self) -> None:
+        self.token.undeclare()
