@@ -31,9 +31,10 @@ import numpy as np
 
 from corevla.config import DetectorsSection
 from corevla.policy.builtin import Decision
+from corevla.scenarios.geometry import Ahead, kind_of, objects_ahead
 from corevla.schemas import Detection, FailureReason
 
-PATH_MARGIN = 0.3  # [m] added to the half widths when deciding "in the ego's path"
+__all__ = ["Ahead", "StepContext", "build_detectors", "objects_ahead", "worst"]
 
 
 @dataclass
@@ -50,44 +51,6 @@ class StepContext:
 Detector = Callable[[StepContext], Detection | None]
 
 
-@dataclass(frozen=True)
-class Ahead:
-    """An object in the ego's path: bumper gap [m], closing speed [m/s], TTC [s] (inf if opening)."""
-
-    obj: object
-    gap: float
-    closing: float
-    ttc: float
-
-
-def objects_ahead(env) -> list[Ahead]:
-    """Objects ahead of the ego whose boxes overlap its path laterally, nearest first."""
-    ego = env.vehicle
-    c, s = math.cos(ego.heading), math.sin(ego.heading)
-    ego_v = float(ego.velocity @ np.array([c, s]))
-    out = []
-    for o in env.road.vehicles + env.road.objects:
-        if o is ego:
-            continue
-        d = o.position - ego.position
-        dx, dy = d[0] * c + d[1] * s, -d[0] * s + d[1] * c
-        if dx <= 0 or abs(dy) > (ego.WIDTH + o.WIDTH) / 2 + PATH_MARGIN:
-            continue
-        gap = dx - (ego.LENGTH + o.LENGTH) / 2
-        closing = ego_v - float(o.velocity @ np.array([c, s]))
-        ttc = gap / closing if closing > 1e-6 and gap > 0 else (0.0 if gap <= 0 else math.inf)
-        out.append(Ahead(o, float(gap), float(closing), float(ttc)))
-    return sorted(out, key=lambda a: a.gap)
-
-
-def _kind(obj) -> str:
-    from highway_env.vehicle.objects import Obstacle
-
-    from corevla.scenarios.vehicles import WalkingObstacle
-
-    return "obstacle" if isinstance(obj, (Obstacle, WalkingObstacle)) else "vehicle"
-
-
 def collision_detector(cfg) -> Detector:
     def detect(ctx: StepContext) -> Detection | None:
         ego = ctx.env.vehicle
@@ -98,7 +61,7 @@ def collision_detector(cfg) -> Detector:
         v_rel = float(ctx.memory.get("prev_ego_speed", ego.speed) - (hit.speed if hit is not None else 0.0))
         return Detection(reason=FailureReason.COLLISION, step=ctx.step, time=ctx.time,
                          severity=min(1.0, 0.5 + max(v_rel, 0.0) / 30.0), score=v_rel,
-                         detail={"with": _kind(hit) if hit is not None else "unknown",
+                         detail={"with": kind_of(hit) if hit is not None else "unknown",
                                  "other_uid": getattr(hit, "uid", None)})
     return detect
 

@@ -18,13 +18,14 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
-from actors.detectors import StepContext, build_detectors, objects_ahead, worst
+from actors.detectors import StepContext, build_detectors, worst
 from actors.metrics import episode_metrics
 from actors.recording import EpisodeRecorder
 from corevla.config import DetectorsSection
 from corevla.policy.builtin import Policy
 from corevla.replay import TrajectoryDigest, package_versions
 from corevla.scenarios import ACTIONS
+from corevla.scenarios.geometry import kind_of, objects_ahead
 from corevla.scenarios.suite import ScenarioFamily, jsonable
 from corevla.schemas import Detection, FailureReason, FailureReport, ReplayKey
 
@@ -63,13 +64,11 @@ class EpisodeResult:
 
 def scene(env) -> tuple[dict, list[dict]]:
     """The ego state and every other road object, as the recorder wants them."""
-    from actors.detectors import _kind
-
     ego = env.vehicle
     ego_d = {"x": float(ego.position[0]), "y": float(ego.position[1]), "heading": float(ego.heading),
              "speed": float(ego.speed), "acceleration": float(ego.action.get("acceleration", 0.0)),
              "lane": int(ego.lane_index[2]), "crashed": bool(ego.crashed), "on_road": bool(ego.on_road)}
-    others = [{"id": str(o.uid), "kind": _kind(o), "x": float(o.position[0]), "y": float(o.position[1]),
+    others = [{"id": str(o.uid), "kind": kind_of(o), "x": float(o.position[0]), "y": float(o.position[1]),
                "heading": float(o.heading), "speed": float(o.speed), "length": float(o.LENGTH),
                "width": float(o.WIDTH)} for o in env.road.vehicles + env.road.objects if o is not ego]
     return ego_d, [{"id": str(ego.uid), "kind": "ego", **{k: ego_d[k] for k in ("x", "y", "heading", "speed")},

@@ -145,29 +145,43 @@ def _allowed(loc: tuple) -> list[str]:
     return list(model.model_fields)
 
 
-def semantic_problems(cfg: CorevlaConfig) -> list[str]:
-    """Problems that need more than types: family names, weights, policies."""
+def semantic_problems(scenarios: ScenariosSection | None, policy: str | None) -> list[str]:
+    """Problems that need more than types: family names, weights, policies.
+
+    Either part may be None (when it did not even pass type validation).
+    """
     from corevla.policy.builtin import BUILTIN_POLICIES
     from corevla.scenarios.suite import ScenarioSuite
 
     problems: list[str] = []
-    try:
-        names = ScenarioSuite.default(cfg.scenarios.extra).names()
-    except ConfigError as exc:
-        problems += exc.problems
-        names = None
+    names = None
+    if scenarios is not None:
+        try:
+            names = ScenarioSuite.default(scenarios.extra).names()
+        except ConfigError as exc:
+            problems += exc.problems
     if names is not None:
-        for fam, w in cfg.scenarios.mix.items():
+        for fam, w in scenarios.mix.items():
             if fam not in names:
                 problems.append(f"scenarios.mix.{fam}: unknown scenario family; known: {', '.join(names)}")
             if w < 0:
                 problems.append(f"scenarios.mix.{fam}: weight {w!r} is negative; expected >= 0")
-        if cfg.scenarios.mix and sum(cfg.scenarios.mix.values()) <= 0:
-            problems.append(f"scenarios.mix: weights sum to {sum(cfg.scenarios.mix.values())}; expected > 0")
-    pol = cfg.actor.policy
-    if pol not in BUILTIN_POLICIES and not Path(pol).exists():
-        problems.append(f"actor.policy: {pol!r} is neither one of {', '.join(BUILTIN_POLICIES)} nor an existing checkpoint path")
+        if scenarios.mix and sum(scenarios.mix.values()) <= 0:
+            problems.append(f"scenarios.mix: weights sum to {sum(scenarios.mix.values())}; expected > 0")
+    if policy is not None and policy not in BUILTIN_POLICIES and not Path(policy).exists():
+        problems.append(f"actor.policy: {policy!r} is neither one of {', '.join(BUILTIN_POLICIES)} nor an existing checkpoint path")
     return problems
+
+
+def _partial(data: dict) -> tuple[ScenariosSection | None, str | None]:
+    """The parts the semantic checks need, from a config that failed type validation."""
+    try:
+        scenarios = ScenariosSection.model_validate(data.get("scenarios") or {})
+    except (pydantic.ValidationError, TypeError):
+        scenarios = None
+    actor = data.get("actor") if isinstance(data.get("actor"), dict) else {}
+    policy = actor.get("policy", ActorSection().policy)
+    return scenarios, policy if isinstance(policy, str) else None
 
 
 def load_config(path: str | Path | None = None, sets: list[str] | tuple[str, ...] = (),
@@ -196,9 +210,10 @@ def load_config(path: str | Path | None = None, sets: list[str] | tuple[str, ...
         cfg = CorevlaConfig.model_validate(data)
     except pydantic.ValidationError as exc:
         problems += [_describe(e) for e in exc.errors()]
+        problems += semantic_problems(*_partial(data))
         raise ConfigError(problems) from None
     cfg = cfg.with_workdir(workdir)
-    problems += semantic_problems(cfg)
+    problems += semantic_problems(cfg.scenarios, cfg.actor.policy)
     if problems:
         raise ConfigError(problems)
     return cfg

@@ -52,8 +52,12 @@ class Keys:
 
 
 def free_port(host: str = "127.0.0.1") -> int:
-    """A TCP port that was free a moment ago (zenoh does not report the port it bound)."""
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+    """A TCP port on ``host`` (IPv4 or IPv6) that was free a moment ago.
+
+    zenoh does not report the port it bound for ``:0``, so the launcher picks one first.
+    """
+    family = socket.AF_INET6 if ":" in host else socket.AF_INET
+    with socket.socket(family, socket.SOCK_STREAM) as s:
         s.bind((host, 0))
         return int(s.getsockname()[1])
 

@@ -90,6 +90,7 @@ class IDMPolicy:
     A_MAX, B_COMF = IDMVehicle.COMFORT_ACC_MAX, -IDMVehicle.COMFORT_ACC_MIN  # [m/s²]
     D0, T_HEAD, DELTA = IDMVehicle.DISTANCE_WANTED, IDMVehicle.TIME_WANTED, IDMVehicle.DELTA
     GAIN, SAFE_BRAKE = IDMVehicle.LANE_CHANGE_MIN_ACC_GAIN, IDMVehicle.LANE_CHANGE_MAX_BRAKING_IMPOSED
+    SPEED_HORIZON = 1.5  # [s]
 
     def __init__(self, cruise_speed: float = 25.0, politeness: float = 0.0) -> None:
         self.cruise, self.politeness = float(cruise_speed), float(politeness)
@@ -97,13 +98,13 @@ class IDMPolicy:
     def reset(self, seed: int) -> None:
         pass
 
-    def idm(self, v: float, front, speed_of_self_dir: np.ndarray, position: np.ndarray,
-            velocity: np.ndarray, lane) -> float:
-        """IDM acceleration [m/s²] of a vehicle at ``v`` behind ``front`` (None: free road)."""
+    def idm(self, v: float, front, direction: np.ndarray, position: np.ndarray, velocity: np.ndarray,
+            lane) -> float:
+        """IDM acceleration [m/s²] of a vehicle at speed ``v`` behind ``front`` (None: free road)."""
         acc = self.A_MAX * (1.0 - (max(v, 0.0) / self.cruise) ** self.DELTA)
         if front is not None:
             gap = lane.local_coordinates(front.position)[0] - lane.local_coordinates(position)[0]
-            dv = float(np.dot(velocity - front.velocity, speed_of_self_dir))
+            dv = float(np.dot(velocity - front.velocity, direction))
             s_star = self.D0 + v * self.T_HEAD + v * dv / (2.0 * np.sqrt(self.A_MAX * self.B_COMF))
             acc -= self.A_MAX * (s_star / max(gap, 1e-2)) ** 2
         return float(acc)
@@ -142,9 +143,10 @@ class IDMPolicy:
                     best, best_gain = side, gain
             if best is not None:
                 return Decision(LANE_LEFT if best[2] < ego.lane_index[2] else LANE_RIGHT)
-        # Longitudinal: the meta-action whose target speed best realises `acc` through the
-        # ego's speed controller (a = (target − v) / TAU_ACC).
-        desired = ego.speed + acc * ego.TAU_ACC
+        # Longitudinal: the meta-action whose target speed is nearest the speed IDM wants in
+        # SPEED_HORIZON seconds (target speeds are 5 m/s apart: a shorter horizon never
+        # accelerates from a low target, a longer one brakes late).
+        desired = ego.speed + acc * self.SPEED_HORIZON
         idx = int(ego.speed_to_index(ego.speed))
         speeds = ego.target_speeds
         options = {IDLE: float(ego.target_speed),

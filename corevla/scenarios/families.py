@@ -119,12 +119,13 @@ class MergeRampEnv(_MergeRoadEnv):
 
 
 class StalledRevealEnv(CorevlaEnv):
-    """Long tail: the lead changes lanes late and reveals a stationary broken-down car."""
+    """Long tail: on a wet road the lead changes lanes late and reveals a broken-down car."""
 
     @classmethod
     def default_config(cls) -> dict:
         config = super().default_config()
-        config.update(duration=30.0)
+        config.update(duration=40.0)
+        config["ego"] = dict(config["ego"], max_brake=-6.0)
         config["scenario"] = {"stall_ahead": 220.0, "lead_gap": 22.0, "reveal": 35.0, "swerve_to": 0}
         return config
 
@@ -133,10 +134,10 @@ class StalledRevealEnv(CorevlaEnv):
         ego_lane = int(rng.integers(1, 3))
         stall = _u(rng, 180.0, 260.0)
         return {
-            "ego": {"lane": ego_lane, "speed": _u(rng, 23.0, 27.0)},
+            "ego": {"lane": ego_lane, "speed": _u(rng, 23.0, 27.0), "max_brake": _u(rng, -6.5, -5.0)},
             "traffic": {"count": int(rng.integers(6, 11))},
             "route_length": stall + 120.0,
-            "scenario": {"stall_ahead": stall, "lead_gap": _u(rng, 16.0, 28.0), "reveal": _u(rng, 25.0, 45.0),
+            "scenario": {"stall_ahead": stall, "lead_gap": _u(rng, 16.0, 28.0), "reveal": _u(rng, 10.0, 30.0),
                          "swerve_to": ego_lane - 1},
         }
 
@@ -149,7 +150,7 @@ class StalledRevealEnv(CorevlaEnv):
                                enable_lane_change=False)
         lead.target_speed = ego.speed
         self.add(lead.script(Trigger(at_x=x_stall - float(sc["reveal"])), lane_to=int(sc["swerve_to"]),
-                             lateral_tau=0.4))
+                             lateral_tau=0.4, blind_until_fired=True))
         self.keep_clear += [(lane_id, x0 - 10.0, x_stall + 30.0),
                             (int(sc["swerve_to"]), x_stall - 120.0, x_stall + 40.0)]
 
@@ -160,7 +161,7 @@ class CutInEnv(CorevlaEnv):
     @classmethod
     def default_config(cls) -> dict:
         config = super().default_config()
-        config.update(duration=25.0, route_length=400.0)
+        config.update(duration=35.0, route_length=400.0)
         config["scenario"] = {"from_lane": 0, "ahead": 10.0, "speed_delta": -2.0, "at": 2.0,
                               "brake": 5.0, "brake_to": 12.0}
         return config
@@ -189,33 +190,55 @@ class CutInEnv(CorevlaEnv):
 
 
 class HardBrakeEnv(CorevlaEnv):
-    """Long tail: the lead brakes harder than the ego can, to a stop, then drives on."""
+    """Long tail: a stop wave on a wet road — the traffic ahead in every lane brakes hard to a stop.
+
+    The ego (brakes at most 3.5-4.5 m/s² on the wet road) follows a lead that is a little
+    slower than itself; the leads of every lane brake at 8-9.5 m/s² to a stop at about the
+    same time, wait, then drive on. Cars beside the ego keep a free swerve from being the
+    obvious answer.
+    """
 
     @classmethod
     def default_config(cls) -> dict:
         config = super().default_config()
-        config.update(duration=30.0, route_length=350.0)
-        config["scenario"] = {"lead_gap": 16.0, "at": 3.0, "brake": 9.0, "pause": 2.0}
+        config.update(duration=35.0, route_length=350.0)
+        config["ego"] = dict(config["ego"], max_brake=-4.0)
+        config["scenario"] = {"lead_gap": 40.0, "lead_speed": -3.0, "at": 3.0, "brake": 9.0, "pause": 2.0,
+                              "box_left": 0.0, "box_right": 0.0, "side_gap": [40.0, 40.0], "side_delay": [0.2, 0.2]}
         return config
 
     @classmethod
     def sample_scenario(cls, rng):
         return {
-            "ego": {"lane": int(rng.integers(3)), "speed": _u(rng, 23.0, 27.0)},
-            "traffic": {"count": int(rng.integers(6, 11))},
-            "scenario": {"lead_gap": _u(rng, 10.0, 20.0), "at": _u(rng, 1.0, 4.0), "brake": _u(rng, 8.5, 10.5),
-                         "pause": _u(rng, 1.0, 4.0)},
+            "ego": {"lane": int(rng.integers(3)), "speed": _u(rng, 24.0, 28.0), "max_brake": _u(rng, -4.5, -3.5)},
+            "traffic": {"count": int(rng.integers(4, 8)), "window": [-80.0, 0.0]},
+            "scenario": {"lead_gap": _u(rng, 30.0, 50.0), "lead_speed": _u(rng, -5.0, -1.0), "at": _u(rng, 1.0, 4.0),
+                         "brake": _u(rng, 8.0, 9.5), "pause": _u(rng, 1.0, 4.0), "box_left": _u(rng, -8.0, 6.0),
+                         "box_right": _u(rng, -8.0, 6.0), "side_gap": [_u(rng, 20.0, 50.0), _u(rng, 20.0, 50.0)],
+                         "side_delay": [_u(rng, 0.0, 0.8), _u(rng, 0.0, 0.8)]},
         }
 
     def _create_hazards(self) -> None:
         sc, ego = self.config["scenario"], self.vehicle
         lane_id, x0 = int(self.config["ego"]["lane"]), float(ego.position[0])
-        lead = ScriptedVehicle(self.road, _lane_pos(lane_id, x0 + float(sc["lead_gap"])), 0.0, ego.speed,
-                               enable_lane_change=False)
-        lead.target_speed = ego.speed
-        self.add(lead.script(Trigger(time=float(sc["at"])), brake=float(sc["brake"]), brake_to=0.0,
-                             resume_after=float(sc["pause"]), resume_speed=ego.speed))
-        self.keep_clear.append((lane_id, x0 - 10.0, x0 + 200.0))
+        speed = ego.speed + float(sc["lead_speed"])
+        sides = [lane_id - 1, lane_id + 1]
+        leads = [(lane_id, float(sc["lead_gap"]), 0.0)]
+        leads += [(side, float(sc["side_gap"][i]), float(sc["side_delay"][i])) for i, side in enumerate(sides)]
+        for lane, gap, delay in leads:
+            if not 0 <= lane < self.config["lanes_count"]:
+                continue
+            lead = ScriptedVehicle(self.road, _lane_pos(lane, x0 + gap), 0.0, speed, enable_lane_change=False)
+            lead.target_speed = speed
+            self.add(lead.script(Trigger(time=float(sc["at"]) + delay), brake=float(sc["brake"]), brake_to=0.0,
+                                 resume_after=float(sc["pause"]), resume_speed=speed))
+            self.keep_clear.append((lane, x0 - 10.0, x0 + 250.0))
+        # Boxed in: a car beside the ego in each adjacent lane.
+        for side, dx in zip(sides, (float(sc["box_left"]), float(sc["box_right"]))):
+            if 0 <= side < self.config["lanes_count"]:
+                v = IDMVehicle(self.road, _lane_pos(side, x0 + dx), 0.0, ego.speed, enable_lane_change=False)
+                v.target_speed = speed
+                self.add(v)
 
 
 class ConstructionZoneEnv(CorevlaEnv):
@@ -224,17 +247,17 @@ class ConstructionZoneEnv(CorevlaEnv):
     @classmethod
     def default_config(cls) -> dict:
         config = super().default_config()
-        config.update(duration=35.0)
+        config.update(duration=45.0)
         config["scenario"] = {"closed_lane": 2, "close_ahead": 240.0, "zone_length": 80.0}
         return config
 
     @classmethod
     def sample_scenario(cls, rng):
         closed = int(rng.choice([0, 2]))
-        ahead = _u(rng, 200.0, 300.0)
+        ahead = _u(rng, 170.0, 260.0)
         return {
             "ego": {"lane": closed, "speed": _u(rng, 21.0, 25.0)},
-            "traffic": {"count": int(rng.integers(14, 21)), "speed": [18.0, 24.0], "min_gap": 20.0,
+            "traffic": {"count": int(rng.integers(14, 21)), "speed": [16.0, 23.0], "min_gap": 20.0,
                         "window": [-80.0, 420.0]},
             "route_length": ahead + 140.0,
             "scenario": {"closed_lane": closed, "close_ahead": ahead, "zone_length": _u(rng, 60.0, 120.0)},
@@ -265,7 +288,7 @@ class MergeAggressiveEnv(_MergeRoadEnv):
         return {
             "ego": {"lane": 2, "speed": _u(rng, 23.0, 27.0)},
             "traffic": {"count": int(rng.integers(6, 11))},
-            "scenario": {"merge_start": _u(rng, 240.0, 320.0), "offset": _u(rng, -1.0, 1.5),
+            "scenario": {"merge_start": _u(rng, 240.0, 320.0), "offset": _u(rng, -1.2, 0.6),
                          "merger_speed": _u(rng, 20.0, 26.0), "merge_at": _u(rng, 0.0, 30.0)},
         }
 
@@ -280,7 +303,7 @@ class MergeAggressiveEnv(_MergeRoadEnv):
         ramp_x = max(5.0, merge_x - speed * t_ego)
         merger = self.ramp_vehicle(ramp_x, speed, cls=ScriptedVehicle)
         merger.enable_lane_change = False
-        self.add(merger.script(Trigger(at_x=merge_x), lane_to=n_lanes - 1, lateral_tau=0.5,
+        self.add(merger.script(Trigger(at_x=merge_x), lane_to=n_lanes - 1, lateral_tau=0.35,
                                ignore_others=True))
         self.keep_clear += [(n_lanes - 1, x0 - 10.0, merge_x + 150.0)]
 
@@ -302,7 +325,7 @@ class SuddenObstacleEnv(CorevlaEnv):
             "ego": {"lane": 2, "speed": _u(rng, 22.0, 27.0)},
             "traffic": {"count": int(rng.integers(6, 11))},
             "route_length": van + 120.0,
-            "scenario": {"van_ahead": van, "trigger": _u(rng, 28.0, 50.0), "walk_speed": _u(rng, 1.5, 3.0),
+            "scenario": {"van_ahead": van, "trigger": _u(rng, 20.0, 40.0), "walk_speed": _u(rng, 2.0, 3.5),
                          "stop_offset": _u(rng, -0.8, 0.8)},
         }
 
@@ -323,13 +346,18 @@ class SuddenObstacleEnv(CorevlaEnv):
 
 
 class JamTailEnv(CorevlaEnv):
-    """Long tail: the tail of a stopped queue, hidden by a lead that changes lanes late."""
+    """Long tail: the tail of a stopped queue, hidden by a lead that changes lanes late.
+
+    The queue moves off ``release`` seconds after the ego has come within 30 m of it (stop
+    and go), so a driver who stops in time waits a few seconds, never long enough for the
+    deadlock detector.
+    """
 
     @classmethod
     def default_config(cls) -> dict:
         config = super().default_config()
-        config.update(duration=35.0)
-        config["scenario"] = {"queue_ahead": 240.0, "lead_gap": 22.0, "reveal": 45.0, "release": 10.0,
+        config.update(duration=45.0)
+        config["scenario"] = {"queue_ahead": 240.0, "lead_gap": 22.0, "reveal": 45.0, "release": 3.0,
                               "stagger": 60.0}
         return config
 
@@ -340,8 +368,8 @@ class JamTailEnv(CorevlaEnv):
             "ego": {"lane": 1, "speed": _u(rng, 24.0, 28.0)},
             "traffic": {"count": int(rng.integers(3, 7)), "window": [-60.0, 120.0]},
             "route_length": queue + 150.0,
-            "scenario": {"queue_ahead": queue, "lead_gap": _u(rng, 16.0, 28.0), "reveal": _u(rng, 35.0, 60.0),
-                         "release": _u(rng, 8.0, 14.0), "stagger": _u(rng, 50.0, 80.0)},
+            "scenario": {"queue_ahead": queue, "lead_gap": _u(rng, 16.0, 28.0), "reveal": _u(rng, 30.0, 55.0),
+                         "release": _u(rng, 2.0, 5.0), "stagger": _u(rng, 50.0, 80.0)},
         }
 
     def _create_hazards(self) -> None:
@@ -353,11 +381,13 @@ class JamTailEnv(CorevlaEnv):
             for k in range(4):
                 v = ScriptedVehicle(self.road, _lane_pos(lane, start + 9.0 * k), 0.0, 0.0, enable_lane_change=False)
                 v.target_speed = 0.0
-                self.add(v.script(Trigger(time=0.0), brake=6.0, brake_to=0.0,
-                                  resume_after=float(sc["release"]) + 1.0 * k, resume_speed=20.0))
+                self.add(v.script(Trigger(time=0.0), ego=ego, brake=6.0, brake_to=0.0,
+                                  resume_after=float(sc["release"]) + 1.0 * k, resume_speed=20.0,
+                                  release=Trigger(ego_within=30.0 + 9.0 * k + (start - tail))))
         lead = ScriptedVehicle(self.road, _lane_pos(lane_id, x0 + float(sc["lead_gap"])), 0.0, ego.speed,
                                enable_lane_change=False)
         lead.target_speed = ego.speed
         swerve = lane_id - 1 if lane_id > 0 else lane_id + 1
-        self.add(lead.script(Trigger(at_x=tail - float(sc["reveal"])), lane_to=swerve, lateral_tau=0.4))
+        self.add(lead.script(Trigger(at_x=tail - float(sc["reveal"])), lane_to=swerve, lateral_tau=0.4,
+                             blind_until_fired=True))
         self.keep_clear += [(lane, x0 - 10.0, tail + 120.0) for lane in range(self.config["lanes_count"])]

@@ -138,14 +138,15 @@ BUILTIN_FAMILIES: tuple[ScenarioFamily, ...] = (
                    "Three-lane highway with on-ramp traffic merging into the right lane.", _SUCCESS,
                    F.MergeRampEnv),
     ScenarioFamily("stalled-reveal", FamilyKind.LONG_TAIL,
-                   "The lead changes lanes late and reveals a broken-down car standing in the ego's "
-                   "lane; under line-of-sight observation the car is hidden until the lead moves away.",
+                   "On a wet road (the ego brakes at 5-6.5 m/s2 at most) the lead changes lanes late and "
+                   "reveals a broken-down car standing in the ego's lane; under line-of-sight observation the car is hidden until the lead moves away.",
                    _SUCCESS, F.StalledRevealEnv),
     ScenarioFamily("cut-in", FamilyKind.LONG_TAIL,
                    "A car in the next lane cuts in abruptly a few metres ahead and then brakes.",
                    _SUCCESS, F.CutInEnv),
     ScenarioFamily("hard-brake", FamilyKind.LONG_TAIL,
-                   "The lead brakes harder than the ego can (8.5-10 m/s2) to a stop, waits, then drives on.",
+                   "A stop wave on a wet road: the traffic ahead in every lane brakes hard (8-9.5 m/s2) to a "
+                   "stop while the ego can brake at only 3.5-4.5 m/s2; then it drives on.",
                    _SUCCESS, F.HardBrakeEnv),
     ScenarioFamily("construction-zone", FamilyKind.LONG_TAIL,
                    "The ego's lane is closed by cones ahead while dense traffic fills the open lanes.",
@@ -174,8 +175,8 @@ def load_user_family(path: str) -> ScenarioFamily:
         raise ConfigError([f"scenarios.extra: {path!r} is not an import path; expected 'package.module:attribute'"])
     try:
         obj = getattr(importlib.import_module(module_name), attr)
-    except (ImportError, AttributeError) as exc:
-        raise ConfigError([f"scenarios.extra: cannot import {path!r}: {exc}"]) from exc
+    except Exception as exc:  # a user module may fail in any way while importing
+        raise ConfigError([f"scenarios.extra: cannot import {path!r}: {type(exc).__name__}: {exc}"]) from exc
     family = obj() if callable(obj) and not isinstance(obj, ScenarioFamily) else obj
     if not isinstance(family, ScenarioFamily):
         raise ConfigError([f"scenarios.extra: {path!r} gave {type(family).__name__}; expected a ScenarioFamily"])

@@ -83,9 +83,13 @@ class ScriptedVehicle(IDMVehicle):
       ``lateral_tau`` [s] sets how abrupt the change is (highway-env's default is 0.6 s).
     - ``brake``: decelerate at this rate [m/s², positive] down to ``brake_to`` [m/s], ignoring IDM.
     - ``target_speed``: new cruise speed [m/s] after the trigger.
-    - ``ignore_others``: stop reacting to vehicles ahead (a driver that does not yield).
-    - ``resume_after``: once braked down to ``brake_to``, wait this long [s], then drive on
-      at ``resume_speed`` [m/s] under IDM again (a queue that moves off).
+    - ``ignore_others``: never react to vehicles ahead, before or after the trigger (a driver
+      that does not yield and does not slow for the end of its lane).
+    - ``blind_until_fired``: hold speed, ignoring what is ahead, until the trigger fires (a
+      lead that swerves late instead of braking early for the hazard it hides).
+    - ``resume_after``: once braked down to ``brake_to`` (and, when given, once the
+      ``release`` trigger fired), wait this long [s], then drive on at ``resume_speed`` [m/s]
+      under IDM again (a queue that moves off).
     """
 
     def __init__(self, road, position, heading=0.0, speed=0.0, **kwargs) -> None:
@@ -98,11 +102,13 @@ class ScriptedVehicle(IDMVehicle):
         self.brake_to: float = 0.0
         self.after_speed: float | None = None
         self.ignore_others = False
+        self.blind_until_fired = False
         self.ego: Vehicle | None = None
         self.fired = False
         self.resume_after: float | None = None
         self.resume_speed: float = 0.0
         self.stopped_since: float | None = None
+        self.release: Trigger | None = None
 
     def script(
         self,
@@ -117,13 +123,16 @@ class ScriptedVehicle(IDMVehicle):
         ignore_others: bool = False,
         resume_after: float | None = None,
         resume_speed: float = 0.0,
+        release: Trigger | None = None,
+        blind_until_fired: bool = False,
     ) -> ScriptedVehicle:
         """Arm the manoeuvre; returns self so construction reads as one expression."""
         self.trigger, self.ego = trigger, ego
         self.lane_to, self.lateral_tau = lane_to, lateral_tau
         self.brake, self.brake_to = brake, brake_to
         self.after_speed, self.ignore_others = target_speed, ignore_others
-        self.resume_after, self.resume_speed = resume_after, resume_speed
+        self.resume_after, self.resume_speed, self.release = resume_after, resume_speed, release
+        self.blind_until_fired = blind_until_fired
         return self
 
     def _fire(self) -> None:
@@ -142,7 +151,7 @@ class ScriptedVehicle(IDMVehicle):
             self._fire()
         if self.crashed:
             return
-        if self.fired and self.ignore_others:
+        if self.ignore_others or (self.blind_until_fired and not self.fired):
             self.follow_road()
             steering = float(
                 np.clip(self.steering_control(self.target_lane_index), -self.MAX_STEERING_ANGLE,
@@ -158,9 +167,11 @@ class ScriptedVehicle(IDMVehicle):
             else:
                 self.action["acceleration"] = 0.0
                 self.target_speed = self.brake_to
-                if self.stopped_since is None:
+                released = self.release is None or self.release.fired(self.clock, self, self.ego)
+                if self.stopped_since is None and released:
                     self.stopped_since = self.clock
-                if self.resume_after is not None and self.clock - self.stopped_since >= self.resume_after:
+                if (self.resume_after is not None and self.stopped_since is not None
+                        and self.clock - self.stopped_since >= self.resume_after):
                     self.brake = None
                     self.target_speed = self.resume_speed
 

@@ -1,0 +1,86 @@
+"""Shared fixtures: the default suite, the ``corevla`` command, and clear-road envs.
+
+Nothing here is mocked: envs are real highway-env episodes, the CLI runs as a real
+subprocess, files are real files under ``tmp_path``.
+"""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from corevla.scenarios.suite import ScenarioSuite, deep_merge
+
+REPO = Path(__file__).resolve().parents[1]
+#: The console script of the editable install, next to the interpreter running the tests.
+COREVLA = str(Path(sys.executable).with_name("corevla"))
+
+
+def squash(text: str) -> str:
+    """Collapse all whitespace (rich may wrap long lines on stderr) into single spaces."""
+    return " ".join(text.split())
+
+
+@pytest.fixture(scope="session")
+def suite() -> ScenarioSuite:
+    return ScenarioSuite.default()
+
+
+def _cli_env(extra: dict | None = None) -> dict:
+    env = dict(os.environ, NO_COLOR="1", COLUMNS="200", PYTHONUNBUFFERED="1")
+    env.update(extra or {})
+    return env
+
+
+@pytest.fixture
+def cli(tmp_path):
+    """Run ``corevla ARGS...`` as a subprocess in ``tmp_path``; returns the CompletedProcess."""
+
+    def run(*args, timeout: float = 120, env: dict | None = None, cwd: Path | None = None):
+        return subprocess.run([COREVLA, *map(str, args)], capture_output=True, text=True, timeout=timeout,
+                              cwd=cwd or tmp_path, env=_cli_env(env))
+
+    return run
+
+
+@pytest.fixture
+def cli_popen(tmp_path):
+    """Start ``corevla ARGS...`` without waiting; every process still running at teardown is killed."""
+    procs: list[subprocess.Popen] = []
+
+    def start(*args, env: dict | None = None, cwd: Path | None = None) -> subprocess.Popen:
+        p = subprocess.Popen([COREVLA, *map(str, args)], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                             text=True, cwd=cwd or tmp_path, env=_cli_env(env))
+        procs.append(p)
+        return p
+
+    yield start
+    for p in procs:
+        if p.poll() is None:
+            p.kill()
+            p.wait(timeout=10)
+
+
+@pytest.fixture
+def clear_env(suite):
+    """Factory of highway-dense envs with no traffic: an empty four-lane road with only the ego.
+
+    Keyword arguments are merged into the env config (e.g. ``ego={"speed": 25.0, "lane": 1}``).
+    """
+    envs = []
+
+    def make(seed: int = 0, **overrides):
+        fam = suite.get("highway-dense")
+        cfg = fam.env_config(seed, deep_merge({"traffic": {"count": 0}}, overrides))
+        env, _ = fam.make_env(seed, config=cfg)
+        envs.append(env)
+        assert env.road.vehicles == [env.vehicle] and not env.road.objects
+        return env
+
+    yield make
+    for env in envs:
+        env.close()

@@ -1,0 +1,352 @@
+"""The scenario suite: families, seed sets, determinism, user families, line of sight, braking."""
+
+from __future__ import annotations
+
+import hashlib
+import textwrap
+
+import numpy as np
+import pytest
+
+from actors.rollout import run_episode
+from corevla.config import CorevlaConfig, load_config
+from corevla.errors import ConfigError, CorevlaError, UnknownScenarioError
+from corevla.policy.builtin import SLOWER, make_policy
+from corevla.replay import state_bytes, verify
+from corevla.scenarios import ACTIONS
+from corevla.scenarios.suite import FamilyKind, ScenarioFamily, ScenarioSuite, SeedSets
+from corevla.scenarios.vehicles import StalledVehicle
+
+
+def digest0(env) -> str:
+    return hashlib.sha256(state_bytes(env)).hexdigest()
+
+
+# -- the suite --------------------------------------------------------------------------------
+def test_default_suite_has_nominal_and_long_tail_families(suite):
+    nominal = suite.by_kind(FamilyKind.NOMINAL)
+    long_tail = suite.by_kind(FamilyKind.LONG_TAIL)
+    assert len(nominal) >= 2
+    assert len(long_tail) >= 6
+    assert len(suite.names()) == len(set(suite.names())) == len(nominal) + len(long_tail)
+    for fam in suite:
+        d = fam.describe()
+        assert d["name"] == fam.name and d["kind"] in ("nominal", "long-tail")
+        assert d["description"] and d["success"]
+        assert d["env_id"] == f"corevla/{fam.name}-v0"
+
+
+def test_seed_sets_are_disjoint_for_every_family(suite):
+    for fam in suite:
+        s = fam.seeds
+        col, gate, rep = set(s.collection), set(s.gate), set(s.report)
+        assert col and gate and rep
+        assert not col & gate, fam.name
+        assert not col & rep, fam.name
+        assert not gate & rep, fam.name
+        assert s.sizes() == {"collection": len(col), "gate": len(gate), "report": len(rep)}
+        assert s.of("gate") == s.gate
+    with pytest.raises(ValueError, match="collection, gate or report"):
+        SeedSets().of("train")
+
+
+def test_overlapping_seed_sets_are_refused():
+    with pytest.raises(ConfigError, match="overlap"):
+        SeedSets(collection=range(0, 100), gate=range(50, 150), report=range(1000, 1100))
+    with pytest.raises(ConfigError, match="overlap"):
+        SeedSets(collection=range(0, 100), gate=range(200, 300), report=range(99, 101))
+
+
+def test_same_seed_same_config_and_initial_state_in_fresh_envs(suite):
+    for fam in suite:
+        seed = fam.seeds.gate[3]
+        assert fam.env_config(seed) == fam.env_config(seed)
+        env_a, obs_a = fam.make_env(seed)
+        env_b, obs_b = fam.make_env(seed)
+        try:
+            assert env_a is not env_b
+            assert digest0(env_a) == digest0(env_b), fam.name
+            np.testing.assert_array_equal(obs_a, obs_b)
+        finally:
+            env_a.close()
+            env_b.close()
+
+
+def test_different_seeds_give_different_instances(suite):
+    for fam in suite:
+        a, b = fam.seeds.gate[0], fam.seeds.gate[1]
+        assert fam.env_config(a) != fam.env_config(b), fam.name
+        env_a, _ = fam.make_env(a)
+        env_b, _ = fam.make_env(b)
+        try:
+            assert digest0(env_a) != digest0(env_b), fam.name
+        finally:
+            env_a.close()
+            env_b.close()
+
+
+def test_env_config_holds_the_drawn_scenario(suite):
+    fam = suite.get("cut-in")
+    cfg = fam.env_config(7)
+    drawn = fam.env_class.sample_scenario(fam._rng(7))
+    for key, value in drawn["scenario"].items():
+        assert cfg["scenario"][key] == value
+    assert cfg["ego"]["speed"] == drawn["ego"]["speed"]
+    env, _ = fam.make_env(7)
+    try:
+        assert env.config["scenario"] == cfg["scenario"]
+        assert env.vehicle.speed == pytest.approx(cfg["ego"]["speed"])
+    finally:
+        env.close()
+
+
+def test_unknown_family_lists_the_known_ones(suite):
+    with pytest.raises(UnknownScenarioError) as info:
+        suite.get("no-such-family")
+    err = info.value
+    assert isinstance(err, CorevlaError) and isinstance(err, KeyError)
+    msg = str(err)
+    assert "no-such-family" in msg
+    for name in suite.names():
+        assert name in msg
+    with pytest.raises(UnknownScenarioError, match="Did you mean cut-in"):
+        suite.get("cut-inn")
+
+
+# -- user families ----------------------------------------------------------------------------
+_USER_FAMILY = '''
+from corevla.scenarios.base import CorevlaEnv
+from corevla.scenarios.suite import FamilyKind, ScenarioFamily
+from corevla.scenarios.vehicles import StalledVehicle
+
+
+class QuietRoadEnv(CorevlaEnv):
+    """A short two-lane road with light traffic and a stalled car far ahead in lane 1."""
+
+    @classmethod
+    def default_config(cls):
+        config = super().default_config()
+        config.update(lanes_count=2, duration=6.0, route_length=1000.0)
+        config["ego"] = dict(config["ego"], lane=0, speed=20.0)
+        config["traffic"] = dict(config["traffic"], count=3)
+        return config
+
+    @classmethod
+    def sample_scenario(cls, rng):
+        return {"scenario": {"stall_at": round(float(rng.uniform(200.0, 300.0)), 3)}}
+
+    def _create_hazards(self):
+        x = float(self.vehicle.position[0]) + float(self.config["scenario"]["stall_at"])
+        self.add(StalledVehicle(self.road, self.lane(1).position(x, 0.0), 0.0, 0.0))
+
+
+FAMILY = ScenarioFamily("{name}", FamilyKind.LONG_TAIL, "a user family", "drive on", QuietRoadEnv)
+
+
+def make_family():
+    return FAMILY
+'''
+
+
+def _write_user_family(tmp_path, monkeypatch, module: str, name: str) -> None:
+    (tmp_path / f"{module}.py").write_text(textwrap.dedent(_USER_FAMILY.replace("{name}", name)))
+    monkeypatch.syspath_prepend(str(tmp_path))
+
+
+def test_user_family_from_import_path_joins_the_suite_and_runs(tmp_path, monkeypatch):
+    _write_user_family(tmp_path, monkeypatch, "corevla_user_fam_a", "quiet-road-a")
+    ref = "corevla_user_fam_a:FAMILY"
+    cfg = load_config(None, [f"scenarios.extra=[{ref}]", "scenarios.mix={quiet-road-a: 1.0, cut-in: 1.0}"])
+    assert cfg.scenarios.extra == [ref]
+    suite = ScenarioSuite.default(cfg.scenarios.extra)
+    assert "quiet-road-a" in suite.names()
+    assert len(suite.names()) == len(ScenarioSuite.default().names()) + 1
+    fam = suite.get("quiet-road-a")
+    assert fam.source == ref and fam.kind is FamilyKind.LONG_TAIL
+    res = run_episode(fam, fam.seeds.collection[5], make_policy("idm"), cfg.detectors)
+    assert res.steps == 12  # 6 s at 2 Hz, nothing ends it earlier
+    assert res.replay_key.family == "quiet-road-a"
+    assert res.replay_key.family_source == ref
+    assert res.replay_key.config["lanes_count"] == 2
+    assert 200.0 <= res.replay_key.config["scenario"]["stall_at"] <= 300.0
+    # A replay finds the user family through the key's import path, even from the default suite.
+    assert verify(res.replay_key).matched
+
+
+def test_user_family_factory_callable(tmp_path, monkeypatch):
+    _write_user_family(tmp_path, monkeypatch, "corevla_user_fam_b", "quiet-road-b")
+    suite = ScenarioSuite.default(["corevla_user_fam_b:make_family"])
+    fam = suite.get("quiet-road-b")
+    env, obs = fam.make_env(3)
+    try:
+        assert any(isinstance(v, StalledVehicle) for v in env.road.vehicles)
+        assert obs.shape == (5, 8, 7)
+    finally:
+        env.close()
+
+
+@pytest.mark.parametrize("ref, needle", [
+    ("no_colon_here", "not an import path"),
+    ("corevla_no_such_module_xyz:FAMILY", "cannot import"),
+    ("corevla.scenarios.suite:SeedSets", "expected a ScenarioFamily"),
+])
+def test_bad_user_family_is_a_config_error(ref, needle):
+    with pytest.raises(ConfigError) as info:
+        load_config(None, [f"scenarios.extra=[{ref!r}]"])
+    assert any(needle in p and ref in p for p in info.value.problems), info.value.problems
+
+
+@pytest.mark.parametrize("module, source", [
+    ("corevla_user_fam_syntax", "def broken(:\n"),
+    ("corevla_user_fam_raises", "raise RuntimeError('boom at import')\n"),
+], ids=["syntax-error", "raises-at-import"])
+def test_user_family_module_that_fails_to_import_is_a_config_error(tmp_path, monkeypatch, module, source):
+    (tmp_path / f"{module}.py").write_text(source)
+    monkeypatch.syspath_prepend(str(tmp_path))
+    with pytest.raises(ConfigError) as info:
+        load_config(None, [f"scenarios.extra=[{module}:FAMILY]"])
+    assert any(f"{module}:FAMILY" in p for p in info.value.problems)
+
+
+def test_user_family_name_clash_is_refused(tmp_path, monkeypatch):
+    _write_user_family(tmp_path, monkeypatch, "corevla_user_fam_c", "cut-in")
+    with pytest.raises(ConfigError, match="defined twice"):
+        ScenarioSuite.default(["corevla_user_fam_c:FAMILY"])
+
+
+# -- line of sight ----------------------------------------------------------------------------
+def _stalled(env) -> StalledVehicle:
+    stalled = [v for v in env.road.vehicles if isinstance(v, StalledVehicle)]
+    assert len(stalled) == 1
+    return stalled[0]
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_stalled_car_hidden_behind_the_lead_at_reset(suite, seed):
+    fam = suite.get("stalled-reveal")
+    # The stalled car stands 180-260 m ahead: widen the perception range so that only the
+    # line of sight (not the range) decides whether it is seen.
+    over = {"observation": {"range": 400.0}}
+    env_los, _ = fam.make_env(seed, config=fam.env_config(seed, over))
+    env_all, _ = fam.make_env(seed, config=fam.env_config(seed, {"observation": {"range": 400.0, "occlusion": False}}))
+    try:
+        assert env_los.config["observation"]["occlusion"] is True
+        assert env_all.config["observation"]["occlusion"] is False
+        s_los, s_all = _stalled(env_los), _stalled(env_all)
+        assert s_los.position[0] - env_los.vehicle.position[0] >= 150.0
+        assert s_los not in env_los.observation_type.visible()
+        assert s_all in env_all.observation_type.visible()
+        # The lead that hides it is itself seen.
+        lead = min((v for v in env_los.road.vehicles if v is not env_los.vehicle
+                    and v.lane_index[2] == env_los.vehicle.lane_index[2]
+                    and v.position[0] > env_los.vehicle.position[0]), key=lambda v: v.position[0])
+        assert lead in env_los.observation_type.visible()
+        assert lead is not s_los
+    finally:
+        env_los.close()
+        env_all.close()
+
+
+def _lead(env):
+    """The scripted lead that swerves out of the ego's lane (stalled-reveal, jam-tail)."""
+    leads = [v for v in env.road.vehicles if getattr(v, "lane_to", None) is not None]
+    assert len(leads) == 1
+    return leads[0]
+
+
+def test_stalled_car_stays_hidden_within_range_while_behind_the_lead(suite):
+    """Closing in behind the lead (constant policy), the car enters the 150 m range but stays
+    hidden under line of sight, while an occlusion-free twin env sees it from then on."""
+    fam = suite.get("stalled-reveal")
+    seed = 0
+    env_los, _ = fam.make_env(seed)
+    env_all, _ = fam.make_env(seed, config=fam.env_config(seed, {"observation": {"occlusion": False}}))
+    try:
+        stalled_los, stalled_all = _stalled(env_los), _stalled(env_all)
+        lead = _lead(env_los)
+        rng = env_los.config["observation"]["range"]
+        in_range_steps = 0
+        for _ in range(60):
+            _, _, term, trunc, _ = env_los.step(ACTIONS.index("IDLE"))
+            env_all.step(ACTIONS.index("IDLE"))
+            assert digest0(env_los) == digest0(env_all)  # the observation never changes the dynamics
+            if term or trunc or lead.fired or env_los.vehicle.crashed:
+                break
+            dist = float(np.linalg.norm(stalled_los.position - env_los.vehicle.position))
+            assert stalled_los not in env_los.observation_type.visible()
+            if dist <= rng:
+                in_range_steps += 1
+                assert stalled_all in env_all.observation_type.visible()
+                assert stalled_all.uid in env_all.observation_type.visible_uids
+        assert in_range_steps >= 2, "the test never brought the stalled car into range"
+    finally:
+        env_los.close()
+        env_all.close()
+
+
+@pytest.mark.parametrize("family", ["stalled-reveal", "jam-tail"])
+def test_lead_swerves_at_speed_revealing_the_hazard(suite, family):
+    fam = suite.get(family)
+    for seed in (0, 1, 2):
+        env, _ = fam.make_env(seed)
+        try:
+            lead = _lead(env)
+            v0 = lead.speed
+            swerve_speed = None
+            for _ in range(80):
+                _, _, terminated, truncated, _ = env.step(ACTIONS.index("IDLE"))
+                if lead.fired and swerve_speed is None:
+                    swerve_speed = lead.speed
+                if terminated or truncated:
+                    break
+            assert swerve_speed is not None, f"{family} seed {seed}: the lead never swerved (ego crashed into it)"
+            assert swerve_speed >= 0.9 * v0, f"{family} seed {seed}: the lead braked to {swerve_speed:.1f} before swerving"
+        finally:
+            env.close()
+
+
+# -- ego dynamics ------------------------------------------------------------------------------
+def _decelerations(env) -> np.ndarray:
+    log = np.asarray(env.frame_log, dtype=float)
+    return -np.diff(log[:, 3]) / np.diff(log[:, 0])
+
+
+def test_ego_braking_is_bounded(clear_env):
+    env = clear_env(ego={"speed": 25.0, "lane": 1})
+    assert env.vehicle.speed == pytest.approx(25.0)
+    for _ in range(12):
+        env.step(SLOWER)
+    assert len(env.frame_log) == 1 + 12 * 5
+    decel = _decelerations(env)
+    assert decel.max() <= 8.0 + 1e-6
+    assert decel.max() >= 7.5  # the limit is actually reached: the ego brakes as hard as it may
+    assert env.vehicle.speed < 5.0
+
+
+def test_ego_braking_limit_follows_the_config(clear_env):
+    env = clear_env(ego={"speed": 25.0, "lane": 1, "max_brake": -4.0})
+    for _ in range(8):
+        env.step(SLOWER)
+    decel = _decelerations(env)
+    assert decel.max() <= 4.0 + 1e-6
+    assert decel.max() >= 3.5
+    assert env.vehicle.speed >= 25.0 - 4.0 * 4.0 - 1e-6  # 4 s at 4 m/s² at most
+
+
+def test_ego_acceleration_is_bounded(clear_env):
+    env = clear_env(ego={"speed": 5.0, "lane": 1})
+    for _ in range(10):
+        env.step(ACTIONS.index("FASTER"))
+    acc = -_decelerations(env)
+    assert acc.max() <= 3.0 + 1e-6
+    assert acc.max() >= 2.5
+    assert env.vehicle.speed <= 5.0 + 3.0 * 5.0 + 1e-6
+
+
+def test_ego_never_drives_backwards(clear_env):
+    env = clear_env(ego={"speed": 6.0, "lane": 1})
+    for _ in range(20):
+        env.step(SLOWER)
+    speeds = np.asarray(env.frame_log)[:, 3]
+    assert speeds.min() >= 0.0
+    assert speeds[-1] < 0.5
