@@ -224,7 +224,7 @@ def _stalled(env) -> StalledVehicle:
 @pytest.mark.parametrize("seed", [0, 1, 2])
 def test_stalled_car_hidden_behind_the_lead_at_reset(suite, seed):
     fam = suite.get("stalled-reveal")
-    # The stalled car stands 180-260 m ahead: widen the perception range so that only the
+    # The stalled car stands 100-170 m ahead: widen the perception range so that only the
     # line of sight (not the range) decides whether it is seen.
     over = {"observation": {"range": 400.0}}
     env_los, _ = fam.make_env(seed, config=fam.env_config(seed, over))
@@ -233,7 +233,7 @@ def test_stalled_car_hidden_behind_the_lead_at_reset(suite, seed):
         assert env_los.config["observation"]["occlusion"] is True
         assert env_all.config["observation"]["occlusion"] is False
         s_los, s_all = _stalled(env_los), _stalled(env_all)
-        assert s_los.position[0] - env_los.vehicle.position[0] >= 150.0
+        assert s_los.position[0] - env_los.vehicle.position[0] >= 100.0
         assert s_los not in env_los.observation_type.visible()
         assert s_all in env_all.observation_type.visible()
         # The lead that hides it is itself seen.
@@ -296,7 +296,7 @@ def test_lead_swerves_at_speed_revealing_the_hazard(suite, family):
             for _ in range(80):
                 _, _, terminated, truncated, _ = env.step(ACTIONS.index("IDLE"))
                 if lead.fired and swerve_speed is None:
-                    swerve_speed = lead.speed
+                    swerve_speed = lead.fired_speed
                 if terminated or truncated:
                     break
             assert swerve_speed is not None, f"{family} seed {seed}: the lead never swerved (ego crashed into it)"

@@ -132,7 +132,7 @@ class StalledRevealEnv(CorevlaEnv):
     @classmethod
     def sample_scenario(cls, rng):
         ego_lane = int(rng.integers(1, 3))
-        stall = _u(rng, 180.0, 260.0)
+        stall = _u(rng, 100.0, 170.0)
         return {
             "ego": {"lane": ego_lane, "speed": _u(rng, 23.0, 27.0), "max_brake": _u(rng, -6.5, -5.0)},
             "traffic": {"count": int(rng.integers(6, 11))},
@@ -363,13 +363,13 @@ class JamTailEnv(CorevlaEnv):
 
     @classmethod
     def sample_scenario(cls, rng):
-        queue = _u(rng, 200.0, 280.0)
+        queue = _u(rng, 130.0, 210.0)
         return {
             "ego": {"lane": 1, "speed": _u(rng, 24.0, 28.0)},
             "traffic": {"count": int(rng.integers(3, 7)), "window": [-60.0, 120.0]},
             "route_length": queue + 150.0,
-            "scenario": {"queue_ahead": queue, "lead_gap": _u(rng, 16.0, 28.0), "reveal": _u(rng, 30.0, 55.0),
-                         "release": _u(rng, 2.0, 5.0), "stagger": _u(rng, 50.0, 80.0)},
+            "scenario": {"queue_ahead": queue, "lead_gap": _u(rng, 16.0, 28.0), "reveal": _u(rng, 20.0, 45.0),
+                         "release": _u(rng, 1.5, 3.5), "stagger": _u(rng, 50.0, 80.0)},
         }
 
     def _create_hazards(self) -> None:
@@ -382,7 +382,7 @@ class JamTailEnv(CorevlaEnv):
                 v = ScriptedVehicle(self.road, _lane_pos(lane, start + 9.0 * k), 0.0, 0.0, enable_lane_change=False)
                 v.target_speed = 0.0
                 self.add(v.script(Trigger(time=0.0), ego=ego, brake=6.0, brake_to=0.0,
-                                  resume_after=float(sc["release"]) + 1.0 * k, resume_speed=20.0,
+                                  resume_after=float(sc["release"]) + 0.7 * (3 - k), resume_speed=20.0,
                                   release=Trigger(ego_within=30.0 + 9.0 * k + (start - tail))))
         lead = ScriptedVehicle(self.road, _lane_pos(lane_id, x0 + float(sc["lead_gap"])), 0.0, ego.speed,
                                enable_lane_change=False)

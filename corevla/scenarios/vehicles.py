@@ -137,6 +137,7 @@ class ScriptedVehicle(IDMVehicle):
 
     def _fire(self) -> None:
         self.fired = True
+        self.fired_speed = float(self.speed)  # [m/s] at the moment the script fired
         if self.lane_to is not None:
             _from, _to, _ = self.target_lane_index
             self.target_lane_index = (_from, _to, self.lane_to)
