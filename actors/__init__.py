@@ -1,0 +1,1 @@
+"""The actor role: closed-loop rollouts, failure detectors, episode recording."""

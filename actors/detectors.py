@@ -46,6 +46,14 @@ class StepContext:
     time: float  # [s]
     decision: Decision | None
     memory: dict = field(default_factory=dict)  # per-episode state, shared by the detectors
+    _ahead: list[Ahead] | None = None
+
+    @property
+    def ahead(self) -> list[Ahead]:
+        """Objects in the ego's path, nearest first (computed once per step)."""
+        if self._ahead is None:
+            self._ahead = objects_ahead(self.env)
+        return self._ahead
 
 
 Detector = Callable[[StepContext], Detection | None]
@@ -84,7 +92,7 @@ def deadlock_detector(cfg) -> Detector:
             return None
         since = ctx.memory.setdefault("stopped_since", ctx.time)
         stopped = ctx.time - since
-        ahead = [a for a in objects_ahead(ctx.env) if a.gap <= cfg.lookahead]
+        ahead = [a for a in ctx.ahead if a.gap <= cfg.lookahead]
         blocker = ahead[0] if ahead else None
         blocked = blocker is not None and abs(blocker.obj.speed) < cfg.speed
         if (blocked and stopped >= cfg.duration) or stopped >= cfg.open_road_duration:
@@ -100,7 +108,7 @@ def near_miss_detector(cfg) -> Detector:
         if ctx.memory.get("near_miss_fired") or ctx.env.vehicle.crashed:
             return None
         moving = ctx.env.vehicle.speed > 1.0
-        for a in objects_ahead(ctx.env):
+        for a in ctx.ahead:
             if a.ttc < cfg.ttc or (moving and a.gap < cfg.gap):
                 ctx.memory["near_miss_fired"] = True
                 sev = 1.0 - a.ttc / cfg.ttc if a.ttc < cfg.ttc else 1.0 - a.gap / cfg.gap

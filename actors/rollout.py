@@ -25,7 +25,7 @@ from corevla.config import DetectorsSection
 from corevla.policy.builtin import Policy
 from corevla.replay import TrajectoryDigest, package_versions
 from corevla.scenarios import ACTIONS
-from corevla.scenarios.geometry import kind_of, objects_ahead
+from corevla.scenarios.geometry import kind_of
 from corevla.scenarios.suite import ScenarioFamily, jsonable
 from corevla.schemas import Detection, FailureReason, FailureReport, ReplayKey
 
@@ -132,9 +132,8 @@ def run_episode(family: ScenarioFamily, seed: int, policy: Policy, detectors: De
                     if recorder is not None:
                         recorder.log_failure(d.step, d.time, d.reason.value, d.severity, d.score, d.detail)
                     stopped |= d.reason.terminal
-            ahead = objects_ahead(env)
-            if ahead:
-                min_ttc = min(min_ttc, ahead[0].ttc)
+            if ctx.ahead:
+                min_ttc = min(min_ttc, min(a.ttc for a in ctx.ahead))
             done = terminated or truncated or stopped or (max_steps is not None and step >= max_steps)
         completed = bool(env.route_completed)
         success = completed and not any(d.reason.terminal for d in found) and not env.vehicle.crashed

@@ -1,0 +1,1 @@
+"""The learner role: pre-stage behaviour cloning, preference pairs and DPO rounds (next issues)."""

@@ -71,9 +71,7 @@ def run(config: ConfigOpt = None, set_: SetOpt = None, workdir: WorkdirOpt = Non
         as_json: JsonOpt = False) -> None:
     """Run the main job on the embedded default: every role on this machine, over loopback zenoh.
 
-    Today this starts the actor role: N actor processes drive the policy in closed loop on the
-    scenario mix, flag failures and publish them; the takeover queue, learner and gate join
-    the loop in later releases.
+    Today this starts the actor role: N actor processes drive the policy in closed loop on the scenario mix, flag failures and publish them; the takeover queue, learner and gate join the loop in later releases.
     """
     from orchestrator.launch import run_embedded
 

@@ -1,0 +1,1 @@
+"""The registry role: versioned, content-addressed checkpoints with aliases (next issue)."""

@@ -1,0 +1,1 @@
+"""The policy: built-in policies, the ego-attention network and its checkpoints."""

@@ -179,6 +179,11 @@ class NetworkPolicy:
 
     def act(self, obs: np.ndarray, env) -> Decision:
         torch = self._torch
+        if tuple(obs.shape) != tuple(self.spec.obs_shape):
+            raise CorevlaError(
+                f"checkpoint {self.path} expects observations of shape {tuple(self.spec.obs_shape)} "
+                f"(frames, vehicles, features) but the scenario gives {tuple(obs.shape)}; set the env's "
+                f"observation config to the checkpoint's: {self.spec.observation or 'frames/vehicles of its spec'}")
         with torch.inference_mode():
             x = torch.as_tensor(obs, dtype=torch.float32, device=self.device)
             logits, att = self.net.forward_with_attention(x)
