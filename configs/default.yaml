@@ -37,3 +37,9 @@ actor:
   seed_set: collection
   record: true
   max_steps: null
+registry:
+  root: null
+  model: policy
+  keep_days: 30.0
+  timeout: 10.0
+  chunk_kib: 1024

@@ -84,10 +84,21 @@ class DetectorsSection(_Frozen):
 class ActorSection(_Frozen):
     count: int = Field(2, ge=1, le=64, description="actor processes in the embedded run")
     episodes: int = Field(3, ge=1, description="episodes per actor (the embedded demonstration)")
-    policy: str = Field("idm", description="idm, constant, random, or a checkpoint directory")
+    policy: str = Field("idm", description="idm, constant, random, a checkpoint directory, or registry:REF (e.g. registry:@champion: loaded from the registry service and swapped between episodes when the alias moves)")
     seed_set: Literal["collection", "gate", "report"] = "collection"
     record: bool = Field(True, description="write one MCAP file per episode under <workdir>/episodes")
     max_steps: int | None = Field(None, ge=1, description="cap on decision steps per episode")
+
+
+class RegistrySection(_Frozen):
+    root: Path | None = Field(None, description="the local store's folder (default <workdir>/registry)")
+    model: str = Field("policy", pattern=r"^[a-z0-9][a-z0-9_.-]{0,62}$", description="model name of published versions")
+    keep_days: float = Field(30.0, ge=0, description="[days] gc keeps every version newer than this")
+    timeout: float = Field(10.0, gt=0, description="[s] per-request timeout of the zenoh client")
+    chunk_kib: int = Field(1024, ge=16, le=16384, description="[KiB] blob transfer chunk size over zenoh")
+
+    def store_root(self, workdir: Path) -> Path:
+        return self.root if self.root is not None else Path(workdir) / "registry"
 
 
 class CorevlaConfig(_Frozen):
@@ -98,6 +109,7 @@ class CorevlaConfig(_Frozen):
     scenarios: ScenariosSection = ScenariosSection()
     detectors: DetectorsSection = DetectorsSection()
     actor: ActorSection = ActorSection()
+    registry: RegistrySection = RegistrySection()
 
     def with_workdir(self, workdir: Path | str | None) -> CorevlaConfig:
         if workdir is None:
@@ -150,7 +162,7 @@ def semantic_problems(scenarios: ScenariosSection | None, policy: str | None) ->
 
     Either part may be None (when it did not even pass type validation).
     """
-    from corevla.policy.builtin import BUILTIN_POLICIES
+    from corevla.policy.builtin import BUILTIN_POLICIES, REGISTRY_PREFIX
     from corevla.scenarios.suite import ScenarioSuite
 
     problems: list[str] = []
@@ -168,8 +180,16 @@ def semantic_problems(scenarios: ScenariosSection | None, policy: str | None) ->
                 problems.append(f"scenarios.mix.{fam}: weight {w!r} is negative; expected >= 0")
         if scenarios.mix and sum(scenarios.mix.values()) <= 0:
             problems.append(f"scenarios.mix: weights sum to {sum(scenarios.mix.values())}; expected > 0")
-    if policy is not None and policy not in BUILTIN_POLICIES and not Path(policy).exists():
-        problems.append(f"actor.policy: {policy!r} is neither one of {', '.join(BUILTIN_POLICIES)} nor an existing checkpoint path")
+    if policy is not None and policy.startswith(REGISTRY_PREFIX):
+        from corevla.registry_api import RegistryError, parse_ref
+
+        try:
+            parse_ref(policy[len(REGISTRY_PREFIX):])
+        except RegistryError as exc:
+            problems.append(f"actor.policy: {exc}")
+    elif policy is not None and policy not in BUILTIN_POLICIES and not Path(policy).exists():
+        problems.append(f"actor.policy: {policy!r} is neither one of {', '.join(BUILTIN_POLICIES)}, an existing "
+                        "checkpoint path, nor registry:REF (e.g. registry:@champion)")
     return problems
 
 

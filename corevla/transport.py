@@ -12,6 +12,10 @@ Key expressions (``P`` = ``<zenoh.prefix>/<run.name>``):
 ``P/actors/<id>/failure``                    :class:`~corevla.schemas.FailureReport` JSON
 ``P/heartbeat/<role>/<id>``                  ``{"role", "id", "seq", "time", "progress"}``
 ``P/alive/<role>/<id>``                      liveliness token, held while the role runs
+``P/registry/rpc/<op>``                      registry queries (see :mod:`registry.service`)
+``P/registry/blob/<sha256>``                 registry blob download, in chunks
+``P/registry/upload/<sha256>``               registry blob upload, in chunks
+``P/registry/events/<model>/<alias>``        :class:`~corevla.registry_api.AliasMove` on every alias move
 ==========================================  =============================================
 """
 
@@ -49,6 +53,18 @@ class Keys:
 
     def alive(self, role: str = "*", ident: str = "*") -> str:
         return f"{self.root}/alive/{role}/{ident}"
+
+    def registry_rpc(self, op: str = "*") -> str:
+        return f"{self.root}/registry/rpc/{op}"
+
+    def registry_blob(self, sha: str = "*") -> str:
+        return f"{self.root}/registry/blob/{sha}"
+
+    def registry_upload(self, sha: str = "*") -> str:
+        return f"{self.root}/registry/upload/{sha}"
+
+    def registry_event(self, model: str = "*", alias: str = "*") -> str:
+        return f"{self.root}/registry/events/{model}/{alias}"
 
 
 def free_port(host: str = "127.0.0.1") -> int:

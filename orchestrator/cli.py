@@ -21,6 +21,7 @@ from rich.table import Table
 
 from corevla.config import CorevlaConfig, dump_config, load_config
 from corevla.errors import CorevlaError
+from orchestrator.registry_cli import app as registry_app
 
 app = typer.Typer(no_args_is_help=True, add_completion=False, pretty_exceptions_enable=False,
                   help="corevla: Collect-and-Refine continual learning for driving policies.")
@@ -28,6 +29,7 @@ scenarios_app = typer.Typer(no_args_is_help=True, help="The scenario suite.")
 config_app = typer.Typer(no_args_is_help=True, help="The run configuration.")
 app.add_typer(scenarios_app, name="scenarios")
 app.add_typer(config_app, name="config")
+app.add_typer(registry_app, name="registry")
 
 out = Console()
 err = Console(stderr=True)
@@ -144,18 +146,26 @@ def actor(config: ConfigOpt = None, set_: SetOpt = None, workdir: WorkdirOpt = N
 @handle_errors
 def rollout(scenario: Annotated[str, typer.Option("--scenario", "-s", help="Scenario family (see `corevla scenarios list`).")],
             seed: Annotated[int, typer.Option(help="Episode seed.")] = 0,
-            policy: Annotated[str, typer.Option(help="idm, constant, random, or a checkpoint directory.")] = "idm",
+            policy: Annotated[str, typer.Option(help="idm, constant, random, a checkpoint directory, or registry:REF (e.g. registry:@champion; the local store, or the service with --connect).")] = "idm",
+            connect: Annotated[Optional[list[str]], typer.Option(help="Registry service endpoint, for a registry:REF policy.")] = None,
             record: Annotated[Optional[Path], typer.Option(help="Write the episode as MCAP into this folder.")] = None,
             max_steps: Annotated[Optional[int], typer.Option(help="Cap on decision steps.")] = None,
             config: ConfigOpt = None, set_: SetOpt = None, workdir: WorkdirOpt = None, as_json: JsonOpt = False) -> None:
     """Drive one episode and print its outcome (with the failure report when flagged)."""
     from actors.rollout import run_episode
-    from corevla.policy.builtin import make_policy
+    from corevla.policy.builtin import REGISTRY_PREFIX, make_policy
     from corevla.scenarios.suite import ScenarioSuite
 
     cfg = _config(config, set_, workdir)
     fam = ScenarioSuite.default(cfg.scenarios.extra).get(scenario)
-    res = run_episode(fam, seed, make_policy(policy), cfg.detectors, record_dir=record, max_steps=max_steps)
+    if policy.startswith(REGISTRY_PREFIX):
+        from orchestrator.registry_cli import open_registry
+
+        with open_registry(cfg, list(connect or [])) as reg:
+            pol = make_policy(policy, registry=reg)
+    else:
+        pol = make_policy(policy)
+    res = run_episode(fam, seed, pol, cfg.detectors, record_dir=record, max_steps=max_steps)
     if as_json:
         sys.stdout.write(json.dumps(res.to_json()) + "\n")
         return

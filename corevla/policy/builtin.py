@@ -161,18 +161,30 @@ class NetworkPolicy:
 
     name = "checkpoint"
 
-    def __init__(self, path: str | Path, device: str = "cpu") -> None:
+    def __init__(self, net, version: str, source: str, device: str = "cpu") -> None:
         import torch
 
+        self._torch = torch
+        self.net = net.to(device).eval()
+        self.device, self.version, self.source = device, str(version), source
+        self.spec = net.spec
+
+    @classmethod
+    def from_checkpoint(cls, path: str | Path, device: str = "cpu") -> "NetworkPolicy":
+        """The network of a checkpoint directory (hash-checked)."""
         from corevla.policy.checkpoint import load_checkpoint
 
-        self._torch = torch
-        self.net, self.metadata = load_checkpoint(path, device=device)
-        self.device = device
-        self.path = Path(path)
-        digest = self.metadata.get("version") or _weights_digest(self.path)
-        self.version = str(digest)
-        self.spec = self.net.spec
+        net, metadata = load_checkpoint(path, device=device)
+        return cls(net, metadata.get("version") or _weights_digest(Path(path)), str(path), device)
+
+    @classmethod
+    def from_registry(cls, registry, ref: str, device: str = "cpu") -> "NetworkPolicy":
+        """The network of a registry version (``ref`` as :func:`corevla.registry_api.parse_ref` reads it);
+        its policy version is the version's label, e.g. ``policy@v3``."""
+        from corevla.registry_api import load_policy
+
+        net, record = load_policy(registry, ref)
+        return cls(net, record.label, f"registry:{ref}", device)
 
     def reset(self, seed: int) -> None:
         pass
@@ -181,7 +193,7 @@ class NetworkPolicy:
         torch = self._torch
         if tuple(obs.shape) != tuple(self.spec.obs_shape):
             raise CorevlaError(
-                f"checkpoint {self.path} expects observations of shape {tuple(self.spec.obs_shape)} "
+                f"checkpoint {self.source} expects observations of shape {tuple(self.spec.obs_shape)} "
                 f"(frames, vehicles, features) but the scenario gives {tuple(obs.shape)}; set the env's "
                 f"observation config to the checkpoint's: {self.spec.observation or 'frames/vehicles of its spec'}")
         with torch.inference_mode():
@@ -198,8 +210,16 @@ def _weights_digest(path: Path) -> str:
     return "sha256:" + json.loads(sidecar.read_text())["sha256"]["weights.safetensors"][:12]
 
 
-def make_policy(ref: str, device: str = "cpu") -> Policy:
-    """A policy from ``idm``, ``constant``, ``random`` or a checkpoint path."""
+REGISTRY_PREFIX = "registry:"
+
+
+def make_policy(ref: str, device: str = "cpu", registry=None) -> Policy:
+    """A policy from ``idm``, ``constant``, ``random``, a checkpoint path, or
+    ``registry:REF`` (a version of ``registry``, e.g. ``registry:@champion``)."""
+    if ref.startswith(REGISTRY_PREFIX):
+        if registry is None:
+            raise CorevlaError(f"policy {ref!r} names a registry version, but no registry is at hand")
+        return NetworkPolicy.from_registry(registry, ref[len(REGISTRY_PREFIX):], device=device)
     if ref == "idm":
         return IDMPolicy()
     if ref == "constant":
@@ -207,6 +227,7 @@ def make_policy(ref: str, device: str = "cpu") -> Policy:
     if ref == "random":
         return RandomPolicy()
     if Path(ref).exists():
-        return NetworkPolicy(ref, device=device)
-    raise CorevlaError(f"unknown policy {ref!r}; expected one of {', '.join(BUILTIN_POLICIES)} or the path "
-                       "of a checkpoint directory (policy.json + weights.safetensors)")
+        return NetworkPolicy.from_checkpoint(ref, device=device)
+    raise CorevlaError(f"unknown policy {ref!r}; expected one of {', '.join(BUILTIN_POLICIES)}, the path "
+                       "of a checkpoint directory (policy.json + weights.safetensors), or registry:REF "
+                       "(e.g. registry:@champion)")

@@ -29,6 +29,7 @@ from safetensors import SafetensorError
 from safetensors.torch import load as st_load
 from safetensors.torch import save as st_save
 
+from corevla.errors import CorevlaError
 from corevla.policy.network import EgoAttentionPolicy, PolicySpec, build_policy
 
 log = logging.getLogger(__name__)
@@ -41,6 +42,10 @@ __all__ = [
     "file_sha256",
     "save_checkpoint",
     "load_checkpoint",
+    "net_from_bytes",
+    "read_sidecar",
+    "sidecar_document",
+    "weights_bytes",
 ]
 
 FORMAT = "corevla.policy/1"
@@ -48,8 +53,10 @@ WEIGHTS_FILE = "weights.safetensors"
 SIDECAR_FILE = "policy.json"
 
 
-class CheckpointError(Exception):
+class CheckpointError(CorevlaError):
     """A checkpoint could not be written or is missing, malformed or corrupted."""
+
+    exit_code = 2
 
 
 def file_sha256(path: str | os.PathLike[str]) -> str:
@@ -107,14 +114,8 @@ def save_checkpoint(
     if target.is_dir() and any(target.iterdir()) and not overwrite:
         raise CheckpointError(f"{target}: directory exists and is not empty (pass overwrite=True)")
     metadata = dict(metadata or {})
-    state = {k: v.detach().to("cpu").contiguous().clone() for k, v in net.state_dict().items()}
-    weights = st_save(state)
-    sidecar = {
-        "format": FORMAT,
-        "spec": net.spec.model_dump(mode="json"),
-        "sha256": {WEIGHTS_FILE: hashlib.sha256(weights).hexdigest()},
-        "metadata": metadata,
-    }
+    weights = weights_bytes(net)
+    sidecar = sidecar_document(net.spec, hashlib.sha256(weights).hexdigest(), metadata)
     try:
         sidecar_bytes = json.dumps(sidecar, indent=2, sort_keys=True, allow_nan=False).encode()
     except (TypeError, ValueError) as exc:
@@ -145,7 +146,7 @@ def save_checkpoint(
     return target
 
 
-def _read_sidecar(sidecar: Path) -> dict[str, Any]:
+def read_sidecar(sidecar: Path) -> dict[str, Any]:
     try:
         raw = sidecar.read_text(encoding="utf-8")
     except FileNotFoundError as exc:
@@ -173,6 +174,56 @@ def _read_sidecar(sidecar: Path) -> dict[str, Any]:
     return doc
 
 
+def sidecar_document(spec: PolicySpec, weights_sha256: str, metadata: dict[str, Any] | None = None) -> dict[str, Any]:
+    """The ``policy.json`` document of a checkpoint whose weights hash to ``weights_sha256``."""
+    return {"format": FORMAT, "spec": spec.model_dump(mode="json"), "sha256": {WEIGHTS_FILE: weights_sha256},
+            "metadata": dict(metadata or {})}
+
+
+def weights_bytes(net: EgoAttentionPolicy) -> bytes:
+    """The network's weights as safetensors bytes (CPU, contiguous)."""
+    return st_save({k: v.detach().to("cpu").contiguous().clone() for k, v in net.state_dict().items()})
+
+
+def net_from_bytes(spec: PolicySpec, data: bytes, expected_sha256: str, *, where: str = "weights") -> EgoAttentionPolicy:
+    """Verify ``data`` against ``expected_sha256``, then build the spec's network from it (eval mode, CPU).
+
+    The hash is checked before anything is deserialised; safetensors never runs code.
+
+    Raises:
+        CheckpointError: a hash mismatch, unparsable safetensors, or tensors that do not fit the spec.
+    """
+    expected = expected_sha256.lower()
+    found = hashlib.sha256(data).hexdigest()
+    if found != expected:
+        raise CheckpointError(f"{where}: SHA-256 mismatch: expected {expected}, found {found}")
+    try:
+        tensors = st_load(data)  # hashed bytes are exactly the ones deserialised
+    except (SafetensorError, ValueError, RuntimeError) as exc:
+        raise CheckpointError(f"{where}: cannot parse safetensors: {exc}") from exc
+    net = build_policy(spec)
+    reference = net.state_dict()
+    missing = sorted(set(reference) - set(tensors))
+    unexpected = sorted(set(tensors) - set(reference))
+    bad_shapes = [
+        f"{k}: expected {tuple(reference[k].shape)}, found {tuple(tensors[k].shape)}"
+        for k in sorted(set(reference) & set(tensors))
+        if tuple(reference[k].shape) != tuple(tensors[k].shape)
+    ]
+    if missing or unexpected or bad_shapes:
+        parts = []
+        if missing:
+            parts.append(f"missing tensors {missing}")
+        if unexpected:
+            parts.append(f"unexpected tensors {unexpected}")
+        if bad_shapes:
+            parts.append("shape mismatches [" + "; ".join(bad_shapes) + "]")
+        raise CheckpointError(f"{where}: weights do not match the spec's network: " + ", ".join(parts))
+    net.load_state_dict(tensors, strict=True)
+    net.eval()
+    return net
+
+
 def load_checkpoint(
     path: str | os.PathLike[str], *, device: str | torch.device = "cpu"
 ) -> tuple[EgoAttentionPolicy, dict[str, Any]]:
@@ -196,7 +247,7 @@ def load_checkpoint(
         raise CheckpointError(f"{p}: not a checkpoint directory or {SIDECAR_FILE} file")
     if not directory.is_dir():
         raise CheckpointError(f"{directory}: checkpoint directory does not exist")
-    doc = _read_sidecar(sidecar)
+    doc = read_sidecar(sidecar)
 
     try:
         spec = PolicySpec.model_validate(doc["spec"])
@@ -210,37 +261,8 @@ def load_checkpoint(
         raise CheckpointError(f"{wpath}: missing weights file {WEIGHTS_FILE}") from exc
     except OSError as exc:
         raise CheckpointError(f"{wpath}: cannot read weights: {exc}") from exc
-    expected = doc["sha256"][WEIGHTS_FILE].lower()
-    found = hashlib.sha256(data).hexdigest()
-    if found != expected:
-        raise CheckpointError(
-            f"{wpath}: SHA-256 mismatch: expected {expected}, found {found}"
-        )
-    try:
-        tensors = st_load(data)  # hashed bytes are exactly the ones deserialised
-    except (SafetensorError, ValueError, RuntimeError) as exc:
-        raise CheckpointError(f"{wpath}: cannot parse safetensors: {exc}") from exc
-
-    net = build_policy(spec)
-    reference = net.state_dict()
-    missing = sorted(set(reference) - set(tensors))
-    unexpected = sorted(set(tensors) - set(reference))
-    bad_shapes = [
-        f"{k}: expected {tuple(reference[k].shape)}, found {tuple(tensors[k].shape)}"
-        for k in sorted(set(reference) & set(tensors))
-        if tuple(reference[k].shape) != tuple(tensors[k].shape)
-    ]
-    if missing or unexpected or bad_shapes:
-        parts = []
-        if missing:
-            parts.append(f"missing tensors {missing}")
-        if unexpected:
-            parts.append(f"unexpected tensors {unexpected}")
-        if bad_shapes:
-            parts.append("shape mismatches [" + "; ".join(bad_shapes) + "]")
-        raise CheckpointError(f"{wpath}: weights do not match the spec's network: " + ", ".join(parts))
-    net.load_state_dict(tensors, strict=True)
+    net = net_from_bytes(spec, data, doc["sha256"][WEIGHTS_FILE], where=str(wpath))
     net.to(device)
-    net.eval()
+    found = hashlib.sha256(data).hexdigest()
     log.info("loaded checkpoint %s (sha256 %s)", directory, found[:12])
     return net, dict(doc.get("metadata", {}))

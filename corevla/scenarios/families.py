@@ -126,7 +126,8 @@ class StalledRevealEnv(CorevlaEnv):
         config = super().default_config()
         config.update(duration=40.0)
         config["ego"] = dict(config["ego"], max_brake=-6.0)
-        config["scenario"] = {"stall_ahead": 220.0, "lead_gap": 22.0, "reveal": 35.0, "swerve_to": 0}
+        config["scenario"] = {"stall_ahead": 220.0, "lead_gap": 22.0, "reveal": 35.0, "swerve_to": 0,
+                              "box_left": None, "box_right": None}
         return config
 
     @classmethod
@@ -134,11 +135,14 @@ class StalledRevealEnv(CorevlaEnv):
         ego_lane = int(rng.integers(1, 3))
         stall = _u(rng, 100.0, 170.0)
         return {
-            "ego": {"lane": ego_lane, "speed": _u(rng, 23.0, 27.0), "max_brake": _u(rng, -6.5, -5.0)},
+            "ego": {"lane": ego_lane, "speed": _u(rng, 23.0, 27.0), "max_brake": _u(rng, -5.0, -4.0)},
             "traffic": {"count": int(rng.integers(6, 11))},
             "route_length": stall + 120.0,
-            "scenario": {"stall_ahead": stall, "lead_gap": _u(rng, 16.0, 28.0), "reveal": _u(rng, 10.0, 30.0),
-                         "swerve_to": ego_lane - 1},
+            "scenario": {"stall_ahead": stall, "lead_gap": _u(rng, 16.0, 28.0), "reveal": _u(rng, 6.0, 20.0),
+                         "swerve_to": ego_lane - 1,
+                         # Cars beside the ego (offset [m], or none) keep the escape lanes busy.
+                         "box_left": _u(rng, -6.0, 4.0) if rng.random() < 0.85 else None,
+                         "box_right": _u(rng, -6.0, 4.0) if rng.random() < 0.9 else None},
         }
 
     def _create_hazards(self) -> None:
@@ -153,6 +157,11 @@ class StalledRevealEnv(CorevlaEnv):
                              lateral_tau=0.4, blind_until_fired=True))
         self.keep_clear += [(lane_id, x0 - 10.0, x_stall + 30.0),
                             (int(sc["swerve_to"]), x_stall - 120.0, x_stall + 40.0)]
+        for side, dx in ((lane_id - 1, sc.get("box_left")), (lane_id + 1, sc.get("box_right"))):
+            if dx is not None and 0 <= side < self.config["lanes_count"]:
+                v = IDMVehicle(self.road, _lane_pos(side, x0 + float(dx)), 0.0, ego.speed, enable_lane_change=False)
+                v.target_speed = ego.speed
+                self.add(v)
 
 
 class CutInEnv(CorevlaEnv):

@@ -1,0 +1,203 @@
+"""The registry's zenoh client: the :class:`~corevla.registry_api.Registry` API over the service.
+
+Example:
+    >>> session = open_session("client", connect=["tcp/127.0.0.1:7447"])    # doctest: +SKIP
+    >>> reg = RemoteRegistry(session, Keys("corevla", "default"))
+    >>> reg.resolve("@champion").label
+    'policy@v3'
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import logging
+from typing import Any, Callable
+
+import zenoh
+
+from corevla.registry_api import (
+    DEFAULT_MODEL,
+    AliasMove,
+    GateAnnotation,
+    GcReport,
+    IntegrityError,
+    Lineage,
+    SearchQuery,
+    ServiceError,
+    VerifyReport,
+    VersionDraft,
+    VersionRecord,
+    error_from_wire,
+    whoami,
+)
+from corevla.transport import Keys
+
+log = logging.getLogger(__name__)
+
+DEFAULT_CHUNK = 1 << 20
+
+
+class RemoteRegistry:
+    """A client of ``corevla registry serve``.
+
+    Args:
+        session: an open zenoh session that reaches the service.
+        keys: the run's key expressions (the service's prefix and run name).
+        timeout: per-request timeout [s].
+        chunk_bytes: blob transfer chunk size [bytes].
+        window: chunk requests in flight at once.
+    """
+
+    def __init__(self, session: zenoh.Session, keys: Keys, *, timeout: float = 10.0,
+                 chunk_bytes: int = DEFAULT_CHUNK, window: int = 8) -> None:
+        self.session, self.keys, self.timeout = session, keys, timeout
+        self.chunk_bytes, self.window = chunk_bytes, window
+        self._subs: list = []
+
+    # -- plumbing --------------------------------------------------------------------------
+    def _one(self, replies, what: str):
+        got = None
+        for reply in replies:
+            if got is None:
+                got = reply
+        if got is None:
+            raise ServiceError(f"the registry service did not answer {what} within {self.timeout:g} s "
+                               f"(key {self.keys.root}/registry/…); is `corevla registry serve` running and "
+                               "reachable on this zenoh endpoint?")
+        if got.ok is None:
+            raw = got.err.payload.to_bytes()
+            try:
+                doc = json.loads(raw)
+            except ValueError:
+                raise ServiceError(f"the registry service answered {what} with an unreadable error: {raw[:200]!r}") from None
+            raise error_from_wire(doc if isinstance(doc, dict) else {"message": str(doc)})
+        return got.ok
+
+    def call(self, op: str, **args: Any) -> Any:
+        """One RPC: the ``result`` of ``P/registry/rpc/<op>`` with ``args`` as the JSON payload."""
+        payload = json.dumps({k: v for k, v in args.items() if v is not None}).encode()
+        sample = self._one(self.session.get(self.keys.registry_rpc(op), payload=payload, timeout=self.timeout),
+                           f"op {op}")
+        try:
+            return json.loads(sample.payload.to_bytes())["result"]
+        except (ValueError, KeyError, TypeError) as exc:
+            raise ServiceError(f"the registry service's reply to {op} is not a result object ({exc})") from exc
+
+    # -- the Registry API ------------------------------------------------------------------
+    def ping(self) -> dict[str, Any]:
+        return self.call("ping")
+
+    def resolve(self, ref: str) -> VersionRecord:
+        return VersionRecord.model_validate(self.call("resolve", ref=ref))
+
+    def versions(self, name: str | None = None) -> list[VersionRecord]:
+        return [VersionRecord.model_validate(d) for d in self.call("versions", name=name)]
+
+    def lineage(self, ref: str) -> Lineage:
+        return Lineage.model_validate(self.call("lineage", ref=ref))
+
+    def search(self, query: SearchQuery) -> list[VersionRecord]:
+        return [VersionRecord.model_validate(d) for d in self.call("search", **query.model_dump(mode="json"))]
+
+    def diff(self, a: str, b: str) -> dict[str, Any]:
+        return self.call("diff", a=a, b=b)
+
+    def aliases(self, name: str | None = None) -> dict[str, str]:
+        return self.call("aliases", name=name)
+
+    def set_alias(self, alias: str, ref: str, *, expect: str | None = None, force: bool = False,
+                  via_promotion: bool = False, by: str = "", why: str = "") -> AliasMove:
+        return AliasMove.model_validate(self.call("set_alias", alias=alias, ref=ref, expect=expect, force=force,
+                                                  via_promotion=via_promotion, by=by or whoami(), why=why))
+
+    def alias_history(self, alias: str, name: str = DEFAULT_MODEL) -> list[AliasMove]:
+        return [AliasMove.model_validate(d) for d in self.call("alias_history", alias=alias, name=name)]
+
+    def alias_at(self, alias: str, at: float, name: str = DEFAULT_MODEL) -> VersionRecord | None:
+        doc = self.call("alias_at", alias=alias, at=at, name=name)
+        return VersionRecord.model_validate(doc) if doc else None
+
+    def annotate_gate(self, ref: str, gate: GateAnnotation) -> VersionRecord:
+        return VersionRecord.model_validate(self.call("annotate_gate", ref=ref, gate=gate.model_dump(mode="json")))
+
+    def verify(self) -> VerifyReport:
+        return VerifyReport.model_validate(self.call("verify"))
+
+    def gc(self, *, dry_run: bool = True, keep_days: float | None = None) -> GcReport:
+        return GcReport.model_validate(self.call("gc", dry_run=dry_run, keep_days=keep_days))
+
+    def has_blob(self, sha256: str) -> bool:
+        return bool(self.call("has_blob", sha256=sha256))
+
+    def blob(self, sha256: str) -> bytes:
+        """Download a blob in chunks (``window`` requests in flight) and check its SHA-256."""
+        first = self._one(self.session.get(f"{self.keys.registry_blob(sha256)}?offset=0;length={self.chunk_bytes}",
+                                           timeout=self.timeout), f"blob {sha256[:12]}")
+        size = int(json.loads(first.attachment.to_bytes())["size"])
+        parts = [first.payload.to_bytes()]
+        offsets = list(range(len(parts[0]), size, self.chunk_bytes))
+        for i in range(0, len(offsets), self.window):
+            pending = [(o, self.session.get(f"{self.keys.registry_blob(sha256)}?offset={o};length={self.chunk_bytes}",
+                                            timeout=self.timeout)) for o in offsets[i:i + self.window]]
+            for o, replies in pending:
+                parts.append(self._one(replies, f"blob {sha256[:12]} at {o}").payload.to_bytes())
+        data = b"".join(parts)
+        found = hashlib.sha256(data).hexdigest()
+        if found != sha256:
+            raise IntegrityError(f"blob sha256:{sha256} arrived corrupt: expected {sha256}, found {found}",
+                                 expected=sha256, found=found)
+        return data
+
+    def upload(self, data: bytes) -> str:
+        """Upload ``data`` as a staged blob (skipped when the service has it); returns its SHA-256."""
+        sha = hashlib.sha256(data).hexdigest()
+        if self.has_blob(sha):
+            return sha
+        offsets = list(range(0, max(len(data), 1), self.chunk_bytes))
+        for i in range(0, len(offsets), self.window):
+            pending = [(o, self.session.get(f"{self.keys.registry_upload(sha)}?offset={o};size={len(data)}",
+                                            payload=data[o:o + self.chunk_bytes], timeout=self.timeout))
+                       for o in offsets[i:i + self.window]]
+            for o, replies in pending:
+                self._one(replies, f"upload {sha[:12]} at {o}")
+        return sha
+
+    def publish(self, weights: bytes, spec: dict[str, Any], draft: VersionDraft) -> VersionRecord:
+        """Upload the weights, then publish them as the model's next version."""
+        from corevla.registry_api import code_version
+
+        if draft.code_version is None:
+            draft = draft.model_copy(update={"code_version": code_version()})
+        sha = self.upload(weights)
+        return VersionRecord.model_validate(self.call("publish", sha256=sha, size=len(weights), spec=spec,
+                                                      draft=draft.model_dump(mode="json")))
+
+    def load(self, ref: str):
+        """(network, record) of a version, hash-verified before deserialising."""
+        from corevla.registry_api import load_policy
+
+        return load_policy(self, ref)
+
+    # -- events ----------------------------------------------------------------------------
+    def on_alias_move(self, callback: Callable[[AliasMove], None], *, model: str = "*", alias: str = "*"):
+        """Call ``callback`` (on a zenoh thread: keep it short) for every alias move the service commits."""
+
+        def handler(sample: zenoh.Sample) -> None:
+            try:
+                move = AliasMove.model_validate_json(sample.payload.to_bytes())
+            except ValueError as exc:
+                log.warning("ignoring a malformed alias event on %s: %s", sample.key_expr, exc)
+                return
+            callback(move)
+
+        sub = self.session.declare_subscriber(self.keys.registry_event(model, alias), handler)
+        self._subs.append(sub)
+        return sub
+
+    def close(self) -> None:
+        for s in self._subs:
+            s.undeclare()
+        self._subs.clear()
+
+

@@ -1,0 +1,709 @@
+"""The registry's store: content-addressed blobs on disk, metadata in SQLite (WAL).
+
+Layout under the store's root::
+
+    registry.db                   metadata (versions, parents, tags, aliases, alias history)
+    blobs/sha256/ab/abcdef…       every blob once, named by its SHA-256
+    tmp/                          blobs being written (temp file → fsync → rename)
+
+Guarantees:
+
+- A blob is written to a temp file, fsynced and renamed into place before any row refers to
+  it; a version row is committed in one transaction (``BEGIN IMMEDIATE``), so concurrent
+  publishers in several processes get distinct, gap-free numbers.
+- Versions and the alias history are immutable (SQLite triggers refuse updates and deletes).
+- Every blob read is hash-checked before it is returned; nothing is ever unpickled.
+- A missing, truncated or foreign database file is an error, never a silently empty registry.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import logging
+import os
+import sqlite3
+import threading
+import time
+from pathlib import Path
+from typing import Any, Iterator
+
+import pydantic
+
+from corevla.registry_api import (
+    DEFAULT_MODEL,
+    PROTECTED_ALIASES,
+    AliasConflictError,
+    AliasMove,
+    GateAnnotation,
+    GcReport,
+    IntegrityError,
+    Lineage,
+    ProtectedAliasError,
+    RegistryError,
+    SearchQuery,
+    StoreError,
+    UnknownReferenceError,
+    VerifyReport,
+    VersionDraft,
+    VersionRecord,
+    check_alias_name,
+    code_version,
+    diff_records,
+    parse_metric_condition,
+    parse_ref,
+    version_label,
+    whoami,
+)
+
+log = logging.getLogger(__name__)
+
+FORMAT = "corevla.registry/1"
+DB_FILE = "registry.db"
+ORPHAN_GRACE_S = 3600.0  # gc leaves younger unreferenced blobs alone: a publish may be in flight
+
+_SCHEMA = """
+CREATE TABLE meta (key TEXT PRIMARY KEY, value TEXT NOT NULL);
+CREATE TABLE versions (
+    name TEXT NOT NULL,
+    number INTEGER NOT NULL,
+    weights_sha256 TEXT NOT NULL,
+    sidecar_sha256 TEXT NOT NULL,
+    producer TEXT NOT NULL,
+    created_at REAL NOT NULL,
+    record TEXT NOT NULL,
+    PRIMARY KEY (name, number)
+);
+CREATE INDEX versions_weights ON versions (weights_sha256);
+CREATE TABLE parents (
+    name TEXT NOT NULL, number INTEGER NOT NULL, parent_name TEXT NOT NULL, parent_number INTEGER NOT NULL,
+    PRIMARY KEY (name, number, parent_name, parent_number)
+);
+CREATE INDEX parents_up ON parents (parent_name, parent_number);
+CREATE TABLE tags (name TEXT NOT NULL, number INTEGER NOT NULL, key TEXT NOT NULL, value TEXT NOT NULL,
+                   PRIMARY KEY (name, number, key));
+CREATE TABLE gate (name TEXT NOT NULL, number INTEGER NOT NULL, annotation TEXT NOT NULL,
+                   PRIMARY KEY (name, number));
+CREATE TABLE pruned (name TEXT NOT NULL, number INTEGER NOT NULL, at REAL NOT NULL, PRIMARY KEY (name, number));
+CREATE TABLE aliases (name TEXT NOT NULL, alias TEXT NOT NULL, number INTEGER NOT NULL, seq INTEGER NOT NULL,
+                      PRIMARY KEY (name, alias));
+CREATE TABLE alias_history (
+    seq INTEGER PRIMARY KEY AUTOINCREMENT,
+    name TEXT NOT NULL, alias TEXT NOT NULL, from_number INTEGER, to_number INTEGER NOT NULL,
+    at REAL NOT NULL, by TEXT NOT NULL, why TEXT NOT NULL, forced INTEGER NOT NULL, via_promotion INTEGER NOT NULL
+);
+CREATE INDEX alias_history_at ON alias_history (name, alias, at);
+CREATE TRIGGER versions_no_update BEFORE UPDATE ON versions BEGIN SELECT RAISE(ABORT, 'versions are immutable'); END;
+CREATE TRIGGER versions_no_delete BEFORE DELETE ON versions BEGIN SELECT RAISE(ABORT, 'versions are immutable'); END;
+CREATE TRIGGER history_no_update BEFORE UPDATE ON alias_history BEGIN SELECT RAISE(ABORT, 'alias history is append-only'); END;
+CREATE TRIGGER history_no_delete BEFORE DELETE ON alias_history BEGIN SELECT RAISE(ABORT, 'alias history is append-only'); END;
+"""
+
+
+def sha256_hex(data: bytes) -> str:
+    return hashlib.sha256(data).hexdigest()
+
+
+def _fsync_dir(path: Path) -> None:
+    try:
+        fd = os.open(path, os.O_RDONLY)
+    except OSError:  # pragma: no cover - platforms without directory fds
+        return
+    try:
+        os.fsync(fd)
+    except OSError:  # pragma: no cover
+        pass
+    finally:
+        os.close(fd)
+
+
+class BlobStore:
+    """Content-addressed files: ``blobs/sha256/<2 hex>/<64 hex>``."""
+
+    def __init__(self, root: Path) -> None:
+        self.root = root
+        self.dir = root / "blobs" / "sha256"
+        self.tmp = root / "tmp"
+
+    def path(self, sha: str) -> Path:
+        return self.dir / sha[:2] / sha
+
+    def has(self, sha: str) -> bool:
+        return self.path(sha).is_file()
+
+    def put(self, data: bytes, sha: str | None = None) -> str:
+        """Store ``data`` once (temp file, fsync, rename); returns its SHA-256."""
+        sha = sha or sha256_hex(data)
+        target = self.path(sha)
+        if target.is_file() and target.stat().st_size == len(data):
+            return sha
+        self.tmp.mkdir(parents=True, exist_ok=True)
+        target.parent.mkdir(parents=True, exist_ok=True)
+        tmp = self.tmp / f"{sha}.{os.getpid()}.{threading.get_ident()}.part"
+        with open(tmp, "wb") as fh:
+            fh.write(data)
+            fh.flush()
+            os.fsync(fh.fileno())
+        os.replace(tmp, target)
+        _fsync_dir(target.parent)
+        return sha
+
+    def adopt(self, staged: Path, sha: str) -> None:
+        """Move an already written and fsynced file (an upload) into place as blob ``sha``."""
+        target = self.path(sha)
+        target.parent.mkdir(parents=True, exist_ok=True)
+        os.replace(staged, target)
+        _fsync_dir(target.parent)
+
+    def read(self, sha: str) -> bytes:
+        """The blob's bytes, hash-checked; :class:`IntegrityError` when missing or corrupt."""
+        p = self.path(sha)
+        try:
+            data = p.read_bytes()
+        except FileNotFoundError:
+            raise IntegrityError(f"blob sha256:{sha} is missing (expected at {p})", expected=sha, found="missing") from None
+        found = sha256_hex(data)
+        if found != sha:
+            raise IntegrityError(f"blob sha256:{sha} is corrupt: expected SHA-256 {sha}, found {found}",
+                                 expected=sha, found=found)
+        return data
+
+    def all(self) -> Iterator[Path]:
+        if self.dir.is_dir():
+            yield from (p for p in self.dir.glob("*/*") if p.is_file())
+
+
+class RegistryStore:
+    """The registry's single owner of its files. Implements :class:`corevla.registry_api.Registry`.
+
+    Args:
+        root: the store's directory.
+        create: create an empty registry when ``root`` holds none (default). Without it, a
+            missing database is a :class:`StoreError`.
+        keep_days: default retention window of :meth:`gc` [days].
+
+    Example:
+        >>> store = RegistryStore(tmp_path / "registry")           # doctest: +SKIP
+        >>> rec = store.publish(weights, spec, VersionDraft(producer="pretrain"))
+        >>> store.set_alias("champion", rec.label, by="me", why="first")
+    """
+
+    def __init__(self, root: str | os.PathLike[str], *, create: bool = True, keep_days: float = 30.0) -> None:
+        self.root = Path(root)
+        self.db_path = self.root / DB_FILE
+        self.blobs = BlobStore(self.root)
+        self.keep_days = keep_days
+        self._lock = threading.RLock()
+        self._conn = self._open(create)
+
+    # -- opening ---------------------------------------------------------------------------
+    def _open(self, create: bool) -> sqlite3.Connection:
+        exists = self.db_path.exists()
+        if not exists:
+            n_blobs = sum(1 for _ in self.blobs.all())
+            if n_blobs:
+                raise StoreError(f"{self.db_path}: the registry database is missing but {n_blobs} blob(s) exist "
+                                 f"under {self.blobs.dir}; refusing to start an empty registry over them")
+            if not create:
+                raise StoreError(f"{self.root}: no registry here (no {DB_FILE}); expected a store created by "
+                                 "`corevla registry` or the registry service")
+            self.root.mkdir(parents=True, exist_ok=True)
+        elif self.db_path.is_dir():
+            raise StoreError(f"{self.db_path}: is a directory, expected the registry's SQLite database file")
+        try:
+            conn = sqlite3.connect(self.db_path, timeout=30.0, isolation_level=None, check_same_thread=False)
+            conn.execute("PRAGMA busy_timeout = 30000")
+            if exists:
+                self._check_database(conn)
+            conn.execute("PRAGMA journal_mode = WAL")
+            conn.execute("PRAGMA synchronous = FULL")
+            conn.execute("PRAGMA foreign_keys = ON")
+            if not exists:
+                self._create_schema(conn)
+        except sqlite3.DatabaseError as exc:
+            raise StoreError(f"{self.db_path}: not a usable corevla registry database ({exc}); "
+                             "expected a SQLite file created by corevla") from exc
+        return conn
+
+    @staticmethod
+    def _check_database(conn: sqlite3.Connection) -> None:
+        ok = conn.execute("PRAGMA quick_check").fetchone()
+        if not ok or ok[0] != "ok":
+            raise sqlite3.DatabaseError(f"integrity check failed: {ok[0] if ok else 'no answer'}")
+        has_meta = conn.execute("SELECT 1 FROM sqlite_master WHERE type='table' AND name='meta'").fetchone()
+        if not has_meta:
+            tables = [r[0] for r in conn.execute("SELECT name FROM sqlite_master WHERE type='table'")]
+            raise sqlite3.DatabaseError(f"a SQLite database, but not a registry (tables: {tables or 'none'})")
+        row = conn.execute("SELECT value FROM meta WHERE key='format'").fetchone()
+        if not row or row[0] != FORMAT:
+            raise sqlite3.DatabaseError(f"format {row[0] if row else None!r}, expected {FORMAT!r}")
+
+    @staticmethod
+    def _create_schema(conn: sqlite3.Connection) -> None:
+        conn.execute("BEGIN IMMEDIATE")
+        try:
+            if conn.execute("SELECT 1 FROM sqlite_master WHERE name='meta'").fetchone():
+                conn.execute("ROLLBACK")  # another process created it first
+                return
+            for stmt in _SCHEMA.split(";\n"):
+                if stmt.strip():
+                    conn.execute(stmt)
+            conn.execute("INSERT INTO meta VALUES ('format', ?), ('created_at', ?)", (FORMAT, repr(time.time())))
+            conn.execute("COMMIT")
+        except BaseException:
+            conn.execute("ROLLBACK")
+            raise
+
+    def close(self) -> None:
+        with self._lock:
+            self._conn.close()
+
+    def __enter__(self) -> RegistryStore:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    # -- transactions ----------------------------------------------------------------------
+    def _write(self):
+        store = self
+
+        class _Tx:
+            def __enter__(self_inner):
+                store._lock.acquire()
+                store._conn.execute("BEGIN IMMEDIATE")
+                return store._conn
+
+            def __exit__(self_inner, typ, exc, tb):
+                try:
+                    store._conn.execute("COMMIT" if typ is None else "ROLLBACK")
+                finally:
+                    store._lock.release()
+
+        return _Tx()
+
+    def _q(self, sql: str, args: tuple = ()) -> list[tuple]:
+        with self._lock:
+            return self._conn.execute(sql, args).fetchall()
+
+    # -- records ---------------------------------------------------------------------------
+    def _record(self, name: str, number: int) -> VersionRecord:
+        rows = self._q("SELECT record FROM versions WHERE name=? AND number=?", (name, number))
+        if not rows:
+            raise UnknownReferenceError(version_label(name, number), self._known(name))
+        doc = json.loads(rows[0][0])
+        gate = self._q("SELECT annotation FROM gate WHERE name=? AND number=?", (name, number))
+        pruned = self._q("SELECT at FROM pruned WHERE name=? AND number=?", (name, number))
+        if gate:
+            doc["gate"] = json.loads(gate[0][0])
+        if pruned:
+            doc["pruned_at"] = pruned[0][0]
+        return VersionRecord.model_validate(doc)
+
+    def _known(self, name: str | None = None) -> list[str]:
+        refs = [version_label(n, k) for n, k in self._q(
+            "SELECT name, number FROM versions" + (" WHERE name=?" if name else "") + " ORDER BY name, number",
+            (name,) if name else ())]
+        refs += [f"{n}@{a}" for n, a in self._q("SELECT name, alias FROM aliases ORDER BY name, alias")]
+        return refs
+
+    def resolve(self, ref: str) -> VersionRecord:
+        """The version a reference names (see :func:`corevla.registry_api.parse_ref`)."""
+        r = parse_ref(ref)
+        if r.number is not None:
+            return self._record(r.name, r.number)
+        if r.alias is not None:
+            row = self._q("SELECT number FROM aliases WHERE name=? AND alias=?", (r.name, r.alias))
+            if not row:
+                raise UnknownReferenceError(ref, self._known(), f"no alias {r.alias!r} on model {r.name!r}")
+            return self._record(r.name, row[0][0])
+        rows = self._q("SELECT name, number FROM versions WHERE weights_sha256 LIKE ? ORDER BY name, number",
+                       (r.sha_prefix + "%",))
+        if not rows:
+            raise UnknownReferenceError(ref, self._known(), "no version's weights have that SHA-256 prefix")
+        if len(rows) > 1:
+            raise RegistryError(f"reference {ref!r} is ambiguous: it matches "
+                                f"{', '.join(version_label(n, k) for n, k in rows)}; use a longer prefix or a version")
+        return self._record(*rows[0])
+
+    def versions(self, name: str | None = None) -> list[VersionRecord]:
+        rows = self._q("SELECT name, number FROM versions" + (" WHERE name=?" if name else "") +
+                       " ORDER BY name, number", (name,) if name else ())
+        return [self._record(n, k) for n, k in rows]
+
+    # -- publishing ------------------------------------------------------------------------
+    def has_blob(self, sha: str) -> bool:
+        return self.blobs.has(sha)
+
+    def publish(self, weights: bytes, spec: dict[str, Any], draft: VersionDraft) -> VersionRecord:
+        """Store ``weights`` (safetensors bytes of ``spec``'s network) as the next version of ``draft.name``.
+
+        The weights must load into the spec's network; parents must exist. Blobs are
+        durable before the version row commits.
+        """
+        sha = self.blobs.put(weights) if not self.blobs.has(sha256_hex(weights)) else sha256_hex(weights)
+        return self.publish_blob(sha, len(weights), spec, draft, weights=weights)
+
+    def publish_blob(self, sha: str, size: int, spec: dict[str, Any], draft: VersionDraft,
+                     weights: bytes | None = None) -> VersionRecord:
+        """Publish weights already stored as blob ``sha`` (how the service publishes uploads)."""
+        from corevla.policy.checkpoint import CheckpointError, net_from_bytes, sidecar_document
+        from corevla.policy.network import PolicySpec
+
+        try:
+            pspec = PolicySpec.model_validate(spec)
+        except pydantic.ValidationError as exc:
+            raise RegistryError(f"publish {draft.name}: invalid policy spec: {exc}") from exc
+        data = weights if weights is not None else self.blobs.read(sha)
+        try:
+            net_from_bytes(pspec, data, sha, where=f"publish {draft.name}")
+        except CheckpointError as exc:
+            raise RegistryError(str(exc)) from exc
+        if len(data) != size:
+            raise RegistryError(f"publish {draft.name}: weights are {len(data)} bytes, the request said {size}")
+        code = draft.code_version or code_version()
+        metadata = {"name": draft.name, "producer": draft.producer, "round": draft.round,
+                    "config": draft.config, "hyperparams": draft.hyperparams, "metrics": draft.metrics,
+                    "data_manifest": draft.data_manifest, "code_version": code}
+        try:
+            sidecar = json.dumps(sidecar_document(pspec, sha, metadata), indent=2, sort_keys=True,
+                                 allow_nan=False).encode()
+        except (TypeError, ValueError) as exc:
+            raise RegistryError(f"publish {draft.name}: metadata is not JSON-serialisable ({exc})") from exc
+        sidecar_sha = self.blobs.put(sidecar)
+        now = time.time()
+        with self._write() as db:
+            if not self.blobs.has(sha) or not self.blobs.has(sidecar_sha):  # a gc ran in between
+                self.blobs.put(data, sha)
+                self.blobs.put(sidecar, sidecar_sha)
+            parents = []
+            for p in draft.parents:
+                rec = self.resolve(p)
+                parents.append((rec.name, rec.number))
+            number = db.execute("SELECT COALESCE(MAX(number), 0) + 1 FROM versions WHERE name=?",
+                                (draft.name,)).fetchone()[0]
+            record = VersionRecord(
+                name=draft.name, number=number, weights_sha256=sha, weights_size=size, sidecar_sha256=sidecar_sha,
+                spec=pspec.model_dump(mode="json"), parents=[version_label(*p) for p in parents],
+                producer=draft.producer, round=draft.round, data_manifest=draft.data_manifest,
+                hyperparams=draft.hyperparams, metrics=draft.metrics, config=draft.config, code_version=code,
+                created_at=now, tags=draft.tags)
+            db.execute("INSERT INTO versions VALUES (?, ?, ?, ?, ?, ?, ?)",
+                       (draft.name, number, sha, sidecar_sha, draft.producer, now,
+                        record.model_dump_json(by_alias=True, exclude={"gate", "pruned_at"})))
+            db.executemany("INSERT OR IGNORE INTO parents VALUES (?, ?, ?, ?)",
+                           [(draft.name, number, pn, pk) for pn, pk in parents])
+            db.executemany("INSERT INTO tags VALUES (?, ?, ?, ?)",
+                           [(draft.name, number, k, v) for k, v in draft.tags.items()])
+        log.info("published %s (sha256 %s, producer %s)", record.label, sha[:12], draft.producer)
+        return record
+
+    # -- aliases ---------------------------------------------------------------------------
+    def aliases(self, name: str | None = None) -> dict[str, str]:
+        rows = self._q("SELECT name, alias, number FROM aliases" + (" WHERE name=?" if name else "") +
+                       " ORDER BY name, alias", (name,) if name else ())
+        return {f"{n}@{a}": version_label(n, k) for n, a, k in rows}
+
+    def set_alias(self, alias: str, ref: str, *, expect: str | None = None, force: bool = False,
+                  via_promotion: bool = False, by: str = "", why: str = "") -> AliasMove:
+        """Point ``alias`` at ``ref`` by compare-and-set.
+
+        Moving an alias that exists needs ``expect`` = its current target (``"none"``: the
+        alias must not exist yet), unless ``force``. ``champion`` is protected: once set, it
+        moves only ``via_promotion`` (the target must carry a gate verdict ``promote``) or with
+        ``force`` (recorded in the history). Setting an alias to its current target again is
+        a no-op that returns the last move (so a retried request is harmless).
+        """
+        check_alias_name(alias)
+        with self._write() as db:
+            target = self.resolve(ref)
+            name = target.name
+            row = db.execute("SELECT number FROM aliases WHERE name=? AND alias=?", (name, alias)).fetchone()
+            current = row[0] if row else None
+            cur_label = version_label(name, current) if current is not None else None
+            # Already there: a retried request (or a racing one that wanted the same) succeeds.
+            if current is not None and current == target.number:
+                last = db.execute("SELECT seq FROM alias_history WHERE name=? AND alias=? ORDER BY seq DESC LIMIT 1",
+                                  (name, alias)).fetchone()
+                return self._history_row(db, last[0])
+            if expect is not None:
+                if expect.strip().lower() == "none":
+                    if current is not None:
+                        raise AliasConflictError(f"alias {name}@{alias} exists (it points to {cur_label}); "
+                                                 "expected it not to", f"{name}@{alias}", cur_label)
+                else:
+                    exp = self.resolve(expect)
+                    if exp.name != name or exp.number != current:
+                        raise AliasConflictError(
+                            f"alias {name}@{alias} points to {cur_label or 'nothing'}, not {exp.label} as expected; "
+                            "re-read it and retry with --expect " + (cur_label or "none"), f"{name}@{alias}", cur_label)
+            if current is not None and expect is None and not force:
+                raise AliasConflictError(f"alias {name}@{alias} points to {cur_label}; moving it is a compare-and-set: "
+                                         f"pass expect={cur_label} (--expect {cur_label})", f"{name}@{alias}", cur_label)
+            if alias in PROTECTED_ALIASES and current is not None and not force:
+                if not via_promotion:
+                    raise ProtectedAliasError(
+                        f"alias {name}@{alias} is protected: it moves only by promotion through the regression gate, "
+                        "or by a person with --force (which is recorded)")
+                if target.gate is None or target.gate.verdict != "promote":
+                    raise ProtectedAliasError(
+                        f"cannot promote {target.label} to {alias}: it has no gate verdict 'promote' "
+                        f"(found {target.gate.verdict if target.gate else 'none'})")
+            now = time.time()
+            cur = db.execute("INSERT INTO alias_history (name, alias, from_number, to_number, at, by, why, forced, "
+                             "via_promotion) VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?)",
+                             (name, alias, current, target.number, now, by or whoami(), why, int(force),
+                              int(via_promotion)))
+            seq = cur.lastrowid
+            db.execute("INSERT INTO aliases VALUES (?, ?, ?, ?) ON CONFLICT (name, alias) DO UPDATE SET "
+                       "number=excluded.number, seq=excluded.seq", (name, alias, target.number, seq))
+            move = self._history_row(db, seq)
+        log.info("alias %s@%s: %s -> %s (%s)", name, alias, cur_label, target.label, why)
+        return move
+
+    def _history_row(self, db: sqlite3.Connection, seq: int) -> AliasMove:
+        name, alias, frm, to, at, by, why, forced, promo = db.execute(
+            "SELECT name, alias, from_number, to_number, at, by, why, forced, via_promotion FROM alias_history "
+            "WHERE seq=?", (seq,)).fetchone()
+        return AliasMove(name=name, alias=alias, from_version=version_label(name, frm) if frm is not None else None,
+                         to_version=version_label(name, to), at=at, by=by, why=why, forced=bool(forced),
+                         via_promotion=bool(promo), seq=seq)
+
+    def alias_history(self, alias: str, name: str = DEFAULT_MODEL) -> list[AliasMove]:
+        with self._lock:
+            seqs = self._conn.execute("SELECT seq FROM alias_history WHERE name=? AND alias=? ORDER BY seq",
+                                      (name, alias)).fetchall()
+            return [self._history_row(self._conn, s) for (s,) in seqs]
+
+    def alias_at(self, alias: str, at: float, name: str = DEFAULT_MODEL) -> VersionRecord | None:
+        """The version ``alias`` pointed to at unix time ``at`` (None: it did not exist yet)."""
+        row = self._q("SELECT to_number FROM alias_history WHERE name=? AND alias=? AND at<=? "
+                      "ORDER BY seq DESC LIMIT 1", (name, alias, at))
+        return self._record(name, row[0][0]) if row else None
+
+    # -- queries ---------------------------------------------------------------------------
+    def lineage(self, ref: str) -> Lineage:
+        rec = self.resolve(ref)
+        up = self._q("""WITH RECURSIVE up(n, k, d) AS (
+                            SELECT parent_name, parent_number, 1 FROM parents WHERE name=? AND number=?
+                            UNION SELECT p.parent_name, p.parent_number, up.d + 1 FROM parents p
+                                  JOIN up ON p.name=up.n AND p.number=up.k WHERE up.d < 10000)
+                        SELECT n, k, MIN(d) FROM up GROUP BY n, k ORDER BY MIN(d), n, k""", (rec.name, rec.number))
+        down = self._q("""WITH RECURSIVE down(n, k, d) AS (
+                            SELECT name, number, 1 FROM parents WHERE parent_name=? AND parent_number=?
+                            UNION SELECT p.name, p.number, down.d + 1 FROM parents p
+                                  JOIN down ON p.parent_name=down.n AND p.parent_number=down.k WHERE down.d < 10000)
+                          SELECT n, k, MIN(d) FROM down GROUP BY n, k ORDER BY MIN(d), n, k""", (rec.name, rec.number))
+        nodes = {(rec.name, rec.number)} | {(n, k) for n, k, _ in up} | {(n, k) for n, k, _ in down}
+        edges = [(version_label(pn, pk), version_label(n, k))
+                 for n, k, pn, pk in self._q("SELECT name, number, parent_name, parent_number FROM parents")
+                 if (n, k) in nodes and (pn, pk) in nodes]
+        return Lineage(version=rec.label, ancestors=[version_label(n, k) for n, k, _ in up],
+                       descendants=[version_label(n, k) for n, k, _ in down], edges=sorted(edges))
+
+    def search(self, query: SearchQuery) -> list[VersionRecord]:
+        sql, args = ["SELECT v.name, v.number FROM versions v WHERE 1=1"], []
+        if query.name:
+            sql.append("AND v.name=?"), args.append(query.name)
+        if query.producer:
+            sql.append("AND v.producer=?"), args.append(query.producer)
+        if query.since is not None:
+            sql.append("AND v.created_at>=?"), args.append(query.since)
+        if query.until is not None:
+            sql.append("AND v.created_at<=?"), args.append(query.until)
+        for k, v in query.tags.items():
+            sql.append("AND EXISTS (SELECT 1 FROM tags t WHERE t.name=v.name AND t.number=v.number "
+                       "AND t.key=? AND t.value=?)")
+            args += [k, v]
+        for cond in query.metrics:
+            metric, op, value = parse_metric_condition(cond)
+            sql.append(f"AND CAST(json_extract(v.record, ?) AS REAL) {op} ?")
+            args += [f'$.metrics."{metric}"', value]
+        sql.append("ORDER BY v.created_at, v.name, v.number LIMIT ?")
+        args.append(query.limit)
+        return [self._record(n, k) for n, k in self._q(" ".join(sql), tuple(args))]
+
+    def diff(self, a: str, b: str) -> dict[str, Any]:
+        return diff_records(self.resolve(a), self.resolve(b))
+
+    def annotate_gate(self, ref: str, gate: GateAnnotation) -> VersionRecord:
+        """Attach (or replace) the regression gate's verdict on a version."""
+        rec = self.resolve(ref)
+        with self._write() as db:
+            db.execute("INSERT INTO gate VALUES (?, ?, ?) ON CONFLICT (name, number) DO UPDATE SET "
+                       "annotation=excluded.annotation", (rec.name, rec.number, gate.model_dump_json()))
+        return self._record(rec.name, rec.number)
+
+    # -- blobs -----------------------------------------------------------------------------
+    def blob(self, sha256: str) -> bytes:
+        """A blob's bytes, hash-checked; an :class:`IntegrityError` names the versions that use it."""
+        try:
+            return self.blobs.read(sha256)
+        except IntegrityError as exc:
+            users = [version_label(n, k) for n, k in self._q(
+                "SELECT name, number FROM versions WHERE weights_sha256=? OR sidecar_sha256=? ORDER BY number",
+                (sha256, sha256))]
+            if not users and not self._known_blob(sha256):
+                raise UnknownReferenceError(f"sha256:{sha256}", [], "no such blob in this registry") from None
+            raise IntegrityError(f"{', '.join(users) or 'blob'}: {exc}", ", ".join(users), exc.expected,
+                                 exc.found) from None
+
+    def _known_blob(self, sha: str) -> bool:
+        return bool(self._q("SELECT 1 FROM versions WHERE weights_sha256=? OR sidecar_sha256=? LIMIT 1", (sha, sha)))
+
+    def load(self, ref: str):
+        """(network, record) of a version, hash-verified before deserialising."""
+        from corevla.registry_api import load_policy
+
+        return load_policy(self, ref)
+
+    # -- integrity and retention -----------------------------------------------------------
+    def verify(self) -> VerifyReport:
+        """Recheck the database and every blob of every live version; name each problem."""
+        problems: list[str] = []
+        with self._lock:
+            ok = self._conn.execute("PRAGMA integrity_check").fetchall()
+        if [r[0] for r in ok] != ["ok"]:
+            problems.append(f"{self.db_path}: SQLite integrity check: {'; '.join(r[0] for r in ok)}")
+        referenced: dict[str, list[str]] = {}
+        records = self.versions()
+        for rec in records:
+            if rec.pruned_at is not None:
+                continue
+            referenced.setdefault(rec.weights_sha256, []).append(f"{rec.label} weights")
+            referenced.setdefault(rec.sidecar_sha256, []).append(f"{rec.label} sidecar")
+        for sha, users in sorted(referenced.items()):
+            try:
+                data = self.blobs.read(sha)
+            except IntegrityError as exc:
+                problems.append(f"{', '.join(users)}: {exc}")
+                continue
+            if any(u.endswith("sidecar") for u in users):
+                try:
+                    doc = json.loads(data)
+                    weights_sha = doc["sha256"]["weights.safetensors"]
+                except (ValueError, KeyError, TypeError) as exc:
+                    problems.append(f"{', '.join(users)}: sidecar sha256:{sha} is not a policy.json ({exc})")
+                    continue
+                for rec in records:
+                    if rec.sidecar_sha256 == sha and rec.pruned_at is None and weights_sha != rec.weights_sha256:
+                        problems.append(f"{rec.label}: sidecar names weights {weights_sha}, the version "
+                                        f"{rec.weights_sha256}")
+        orphans = sorted(p.name for p in self.blobs.all() if p.name not in referenced)
+        return VerifyReport(ok=not problems, versions_checked=len(records), blobs_checked=len(referenced),
+                            problems=problems, orphan_blobs=orphans)
+
+    def gc(self, *, dry_run: bool = True, keep_days: float | None = None) -> GcReport:
+        """Remove the blobs of versions outside the retention rule.
+
+        Kept: every current alias target and all its ancestors, and every version newer than
+        ``keep_days`` (default the store's ``keep_days``). Other versions are marked pruned
+        (their records and history stay; loading them is refused) and blobs no kept version
+        uses are deleted. Unreferenced blobs younger than an hour are left alone (a publish
+        may be in flight).
+        """
+        keep_days = self.keep_days if keep_days is None else keep_days
+        now = time.time()
+        rule = (f"keep alias targets and their ancestors, and versions newer than {keep_days:g} days")
+        with self._write() as db:
+            keep: set[tuple[str, int]] = set()
+            for n, k in db.execute("SELECT name, number FROM aliases").fetchall():
+                keep.add((n, k))
+                keep |= {(pn, pk) for pn, pk, _ in db.execute(
+                    """WITH RECURSIVE up(n, k, d) AS (
+                           SELECT parent_name, parent_number, 1 FROM parents WHERE name=? AND number=?
+                           UNION SELECT p.parent_name, p.parent_number, up.d + 1 FROM parents p
+                                 JOIN up ON p.name=up.n AND p.number=up.k WHERE up.d < 10000)
+                       SELECT n, k, d FROM up""", (n, k)).fetchall()}
+            rows = db.execute("SELECT v.name, v.number, v.created_at, v.weights_sha256, v.sidecar_sha256, "
+                              "p.at FROM versions v LEFT JOIN pruned p ON p.name=v.name AND p.number=v.number").fetchall()
+            kept, prune, live_blobs = [], [], set()
+            for n, k, created, wsha, ssha, pruned_at in rows:
+                if (n, k) in keep or now - created < keep_days * 86400.0:
+                    if pruned_at is None:
+                        kept.append((n, k))
+                        live_blobs |= {wsha, ssha}
+                elif pruned_at is None:
+                    prune.append((n, k))
+            if not dry_run:
+                db.executemany("INSERT OR IGNORE INTO pruned VALUES (?, ?, ?)", [(n, k, now) for n, k in prune])
+            # Delete inside the write transaction: a concurrent publish re-checks its blob
+            # after this commits, so it never refers to a file deleted here.
+            referenced = {r[3] for r in rows} | {r[4] for r in rows}
+            victims, freed = [], 0
+            for p in self.blobs.all():
+                if p.name in live_blobs:
+                    continue
+                st = p.stat()
+                if p.name not in referenced and now - st.st_mtime < ORPHAN_GRACE_S:
+                    continue  # an unreferenced young blob: a publish may be in flight
+                victims.append(p.name)
+                freed += st.st_size
+                if not dry_run:
+                    p.unlink(missing_ok=True)
+        return GcReport(dry_run=dry_run, kept=[version_label(n, k) for n, k in sorted(kept)],
+                        pruned=[version_label(n, k) for n, k in sorted(prune)], blobs_removed=sorted(victims),
+                        bytes_freed=freed, rule=rule)
+
+    # -- export / import -------------------------------------------------------------------
+    def export(self, ref: str, directory: str | os.PathLike[str]) -> Path:
+        return export_version(self, ref, directory)
+
+
+
+
+def export_version(registry, ref: str, directory: str | os.PathLike[str]) -> Path:
+    """Write a version as a checkpoint directory (``weights.safetensors``, ``policy.json``)
+    plus ``version.json`` (its registry record); ``corevla registry import`` reads it back."""
+    from corevla.policy.checkpoint import SIDECAR_FILE, WEIGHTS_FILE
+
+    rec = registry.resolve(ref)
+    if rec.pruned_at is not None:
+        raise RegistryError(f"{rec.label} was garbage-collected; its weights are gone")
+    target = Path(directory)
+    if target.exists() and any(target.iterdir()):
+        raise RegistryError(f"export {rec.label}: {target} exists and is not empty")
+    weights, sidecar = registry.blob(rec.weights_sha256), registry.blob(rec.sidecar_sha256)
+    tmp = target.with_name(f".{target.name}.tmp-{os.getpid()}")
+    tmp.mkdir(parents=True, exist_ok=False)
+    for fname, data in ((WEIGHTS_FILE, weights), (SIDECAR_FILE, sidecar),
+                        ("version.json", rec.model_dump_json(by_alias=True, indent=2).encode())):
+        with open(tmp / fname, "wb") as fh:
+            fh.write(data)
+            fh.flush()
+            os.fsync(fh.fileno())
+    if target.exists():
+        target.rmdir()
+    os.replace(tmp, target)
+    return target
+
+
+def read_checkpoint_dir(directory: str | os.PathLike[str]) -> tuple[bytes, dict[str, Any], dict[str, Any], dict | None]:
+    """(weights bytes, spec, sidecar metadata, version.json or None) of a checkpoint directory,
+    with the weights hash-checked against ``policy.json``."""
+    from corevla.policy.checkpoint import SIDECAR_FILE, WEIGHTS_FILE, CheckpointError, read_sidecar
+
+    d = Path(directory)
+    if not d.is_dir():
+        raise RegistryError(f"{d}: not a directory; expected a checkpoint directory ({WEIGHTS_FILE} + {SIDECAR_FILE})")
+    try:
+        doc = read_sidecar(d / SIDECAR_FILE)
+        weights = (d / WEIGHTS_FILE).read_bytes()
+    except CheckpointError as exc:
+        raise RegistryError(str(exc)) from exc
+    except OSError as exc:
+        raise RegistryError(f"{d / WEIGHTS_FILE}: cannot read ({exc})") from exc
+    expected, found = doc["sha256"][WEIGHTS_FILE], sha256_hex(weights)
+    if expected != found:
+        raise IntegrityError(f"{d / WEIGHTS_FILE}: SHA-256 mismatch: expected {expected}, found {found}",
+                             str(d), expected, found)
+    version = None
+    if (d / "version.json").is_file():
+        try:
+            version = json.loads((d / "version.json").read_text())
+        except (OSError, ValueError) as exc:
+            raise RegistryError(f"{d / 'version.json'}: unreadable ({exc})") from exc
+    return weights, doc["spec"], doc.get("metadata", {}), version
+
+
+__all__ = ["BlobStore", "RegistryStore", "export_version", "read_checkpoint_dir"]
