@@ -3,12 +3,12 @@
 Every command takes ``--config FILE``, ``--set KEY.PATH=VALUE`` (repeatable) and
 ``--workdir DIR``; commands whose output is data take ``--json``. Errors are printed as one
 clear message (no traceback) with a non-zero exit code: 2 for bad input or config, 3 for a
-replay that cannot run, 1 otherwise.
+replay that cannot run, 4 an alias compare-and-set conflict, 5 a corrupt blob, 6 a protected
+alias moved without promotion or --force, 1 otherwise.
 """
 
 from __future__ import annotations
 
-import functools
 import json
 import logging
 import sys
@@ -16,11 +16,10 @@ from pathlib import Path
 from typing import Annotated, Optional
 
 import typer
-from rich.console import Console
 from rich.table import Table
 
 from corevla.config import CorevlaConfig, dump_config, load_config
-from corevla.errors import CorevlaError
+from orchestrator.cli_common import ConfigOpt, JsonOpt, SetOpt, WorkdirOpt, err, handle_errors, out
 from orchestrator.registry_cli import app as registry_app
 
 app = typer.Typer(no_args_is_help=True, add_completion=False, pretty_exceptions_enable=False,
@@ -31,31 +30,9 @@ app.add_typer(scenarios_app, name="scenarios")
 app.add_typer(config_app, name="config")
 app.add_typer(registry_app, name="registry")
 
-out = Console()
-err = Console(stderr=True)
-
-ConfigOpt = Annotated[Optional[Path], typer.Option("--config", "-c", help="YAML config file (default: the embedded default, configs/default.yaml).")]
-SetOpt = Annotated[Optional[list[str]], typer.Option("--set", help="Override one config value, KEY.PATH=VALUE (YAML value); repeatable.")]
-WorkdirOpt = Annotated[Optional[Path], typer.Option("--workdir", help="Folder for everything the command writes (default ./corevla-work).")]
-JsonOpt = Annotated[bool, typer.Option("--json", help="Print machine-readable JSON instead of a table.")]
-
 
 def _config(config: Path | None, sets: list[str] | None, workdir: Path | None) -> CorevlaConfig:
     return load_config(config, sets or [], workdir)
-
-
-def handle_errors(fn):
-    """Print a :class:`CorevlaError` as one message and exit with its code."""
-
-    @functools.wraps(fn)
-    def wrapper(*args, **kwargs):
-        try:
-            return fn(*args, **kwargs)
-        except CorevlaError as exc:
-            err.print(f"[bold red]error:[/] {exc}", highlight=False, markup=True, soft_wrap=True)
-            raise typer.Exit(exc.exit_code) from None
-
-    return wrapper
 
 
 @app.callback()

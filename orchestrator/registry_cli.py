@@ -16,11 +16,10 @@ from pathlib import Path
 from typing import Annotated, Any, Iterator, Optional
 
 import typer
-from rich.console import Console
 from rich.table import Table
 
 from corevla.config import CorevlaConfig, load_config
-from corevla.errors import CorevlaError
+from orchestrator.cli_common import ConfigOpt, JsonOpt, SetOpt, WorkdirOpt, err, handle_errors, out
 from corevla.registry_api import (
     GateAnnotation,
     IntegrityError,
@@ -35,28 +34,7 @@ app = typer.Typer(no_args_is_help=True, help="The checkpoint registry: versions,
 alias_app = typer.Typer(no_args_is_help=True, help="Named pointers to versions (compare-and-set).")
 app.add_typer(alias_app, name="alias")
 
-out = Console()
-err = Console(stderr=True)
-
-ConfigOpt = Annotated[Optional[Path], typer.Option("--config", "-c", help="YAML config file.")]
-SetOpt = Annotated[Optional[list[str]], typer.Option("--set", help="Override one config value, KEY.PATH=VALUE; repeatable.")]
-WorkdirOpt = Annotated[Optional[Path], typer.Option("--workdir", help="Work folder; the local store is <workdir>/registry.")]
 ConnectOpt = Annotated[Optional[list[str]], typer.Option("--connect", help="Use the registry service reachable at this zenoh endpoint instead of a local store (repeatable).")]
-JsonOpt = Annotated[bool, typer.Option("--json", help="Print JSON.")]
-
-
-def _handle(fn):
-    import functools
-
-    @functools.wraps(fn)
-    def wrapper(*args, **kwargs):
-        try:
-            return fn(*args, **kwargs)
-        except CorevlaError as exc:
-            err.print(f"[bold red]error:[/] {exc}", highlight=False, soft_wrap=True)
-            raise typer.Exit(exc.exit_code) from None
-
-    return wrapper
 
 
 @contextlib.contextmanager
@@ -141,7 +119,7 @@ def _version_table(records: list[VersionRecord], aliases: dict[str, str], title:
 
 # -- queries --------------------------------------------------------------------------------
 @app.command("ls")
-@_handle
+@handle_errors
 def ls(name: Annotated[Optional[str], typer.Option(help="Only this model.")] = None,
        config: ConfigOpt = None, set_: SetOpt = None, workdir: WorkdirOpt = None, connect: ConnectOpt = None,
        as_json: JsonOpt = False) -> None:
@@ -156,7 +134,7 @@ def ls(name: Annotated[Optional[str], typer.Option(help="Only this model.")] = N
 
 
 @app.command("show")
-@_handle
+@handle_errors
 def show(ref: Annotated[str, typer.Argument(help="7, v7, @champion, name@alias, name@v7 or sha256:<prefix>.")],
          config: ConfigOpt = None, set_: SetOpt = None, workdir: WorkdirOpt = None, connect: ConnectOpt = None,
          as_json: JsonOpt = False) -> None:
@@ -179,7 +157,7 @@ def show(ref: Annotated[str, typer.Argument(help="7, v7, @champion, name@alias, 
 
 
 @app.command("lineage")
-@_handle
+@handle_errors
 def lineage(ref: Annotated[str, typer.Argument(help="A version reference.")],
             config: ConfigOpt = None, set_: SetOpt = None, workdir: WorkdirOpt = None, connect: ConnectOpt = None,
             as_json: JsonOpt = False) -> None:
@@ -198,7 +176,7 @@ def lineage(ref: Annotated[str, typer.Argument(help="A version reference.")],
 
 
 @app.command("search")
-@_handle
+@handle_errors
 def search(tag: Annotated[Optional[list[str]], typer.Option(help="KEY=VALUE; repeatable, all must hold.")] = None,
            producer: Annotated[Optional[str], typer.Option(help="pretrain, dpo, bc, import, …")] = None,
            since: Annotated[Optional[str], typer.Option(help="Created at or after (unix s or ISO 8601).")] = None,
@@ -222,7 +200,7 @@ def search(tag: Annotated[Optional[list[str]], typer.Option(help="KEY=VALUE; rep
 
 
 @app.command("diff")
-@_handle
+@handle_errors
 def diff(a: Annotated[str, typer.Argument(help="First version.")], b: Annotated[str, typer.Argument(help="Second version.")],
          config: ConfigOpt = None, set_: SetOpt = None, workdir: WorkdirOpt = None, connect: ConnectOpt = None,
          as_json: JsonOpt = False) -> None:
@@ -241,7 +219,7 @@ def diff(a: Annotated[str, typer.Argument(help="First version.")], b: Annotated[
 
 
 @app.command("at")
-@_handle
+@handle_errors
 def at(alias: Annotated[str, typer.Argument(help="Alias name, e.g. champion.")],
        time_: Annotated[str, typer.Argument(metavar="TIME", help="Unix seconds or ISO 8601.")],
        name: Annotated[str, typer.Option(help="Model name.")] = "policy",
@@ -260,7 +238,7 @@ def at(alias: Annotated[str, typer.Argument(help="Alias name, e.g. champion.")],
 
 # -- aliases --------------------------------------------------------------------------------
 @alias_app.command("set")
-@_handle
+@handle_errors
 def alias_set(alias: Annotated[str, typer.Argument(help="Alias name.")],
               ref: Annotated[str, typer.Argument(help="The version it should point to.")],
               expect: Annotated[Optional[str], typer.Option(help="The alias's current target (compare-and-set); 'none' when it must not exist yet.")] = None,
@@ -280,7 +258,7 @@ def alias_set(alias: Annotated[str, typer.Argument(help="Alias name.")],
 
 
 @alias_app.command("ls")
-@_handle
+@handle_errors
 def alias_ls(name: Annotated[Optional[str], typer.Option(help="Only this model.")] = None,
              config: ConfigOpt = None, set_: SetOpt = None, workdir: WorkdirOpt = None, connect: ConnectOpt = None,
              as_json: JsonOpt = False) -> None:
@@ -296,7 +274,7 @@ def alias_ls(name: Annotated[Optional[str], typer.Option(help="Only this model."
 
 
 @alias_app.command("history")
-@_handle
+@handle_errors
 def alias_history(alias: Annotated[str, typer.Argument(help="Alias name.")],
                   name: Annotated[str, typer.Option(help="Model name.")] = "policy",
                   config: ConfigOpt = None, set_: SetOpt = None, workdir: WorkdirOpt = None, connect: ConnectOpt = None,
@@ -319,7 +297,7 @@ def alias_history(alias: Annotated[str, typer.Argument(help="Alias name.")],
 
 # -- integrity and retention ----------------------------------------------------------------
 @app.command("verify")
-@_handle
+@handle_errors
 def verify(config: ConfigOpt = None, set_: SetOpt = None, workdir: WorkdirOpt = None, connect: ConnectOpt = None,
            as_json: JsonOpt = False) -> None:
     """Recheck the database and the hash of every blob; names every corrupt or missing one (exit 5)."""
@@ -339,7 +317,7 @@ def verify(config: ConfigOpt = None, set_: SetOpt = None, workdir: WorkdirOpt = 
 
 
 @app.command("gc")
-@_handle
+@handle_errors
 def gc(dry_run: Annotated[bool, typer.Option("--dry-run", help="Only say what would be removed.")] = False,
        keep_days: Annotated[Optional[float], typer.Option(help="Keep versions newer than this many days (default registry.keep_days).")] = None,
        config: ConfigOpt = None, set_: SetOpt = None, workdir: WorkdirOpt = None, connect: ConnectOpt = None,
@@ -358,7 +336,7 @@ def gc(dry_run: Annotated[bool, typer.Option("--dry-run", help="Only say what wo
 
 # -- publish / export / import --------------------------------------------------------------
 @app.command("publish")
-@_handle
+@handle_errors
 def publish(weights: Annotated[Path, typer.Argument(help="A .safetensors file; its policy.json (spec) beside it, or --spec.")],
             name: Annotated[Optional[str], typer.Option(help="Model name (default registry.model).")] = None,
             parent: Annotated[Optional[list[str]], typer.Option(help="Parent version reference; repeatable.")] = None,
@@ -415,7 +393,7 @@ def publish(weights: Annotated[Path, typer.Argument(help="A .safetensors file; i
 
 
 @app.command("export")
-@_handle
+@handle_errors
 def export(ref: Annotated[str, typer.Argument(help="Version reference.")],
            directory: Annotated[Path, typer.Argument(help="New folder: weights.safetensors, policy.json, version.json.")],
            config: ConfigOpt = None, set_: SetOpt = None, workdir: WorkdirOpt = None, connect: ConnectOpt = None) -> None:
@@ -429,7 +407,7 @@ def export(ref: Annotated[str, typer.Argument(help="Version reference.")],
 
 
 @app.command("import")
-@_handle
+@handle_errors
 def import_(directory: Annotated[Path, typer.Argument(help="A checkpoint folder (weights.safetensors + policy.json, optional version.json).")],
             name: Annotated[Optional[str], typer.Option(help="Model name (default: the exported one, else registry.model).")] = None,
             tag: Annotated[Optional[list[str]], typer.Option(help="KEY=VALUE; repeatable.")] = None,
@@ -462,7 +440,7 @@ def import_(directory: Annotated[Path, typer.Argument(help="A checkpoint folder 
 
 
 @app.command("annotate")
-@_handle
+@handle_errors
 def annotate(ref: Annotated[str, typer.Argument(help="Version reference.")],
              verdict: Annotated[str, typer.Option(help="The gate's verdict: promote, reject or inconclusive.")],
              report: Annotated[str, typer.Option(help="Where the gate report lives.")] = "",
@@ -480,7 +458,7 @@ def annotate(ref: Annotated[str, typer.Argument(help="Version reference.")],
 
 # -- the service ----------------------------------------------------------------------------
 @app.command("serve")
-@_handle
+@handle_errors
 def serve(listen: Annotated[Optional[list[str]], typer.Option(help="Listen on this zenoh endpoint (router mode), e.g. tcp/127.0.0.1:7450; repeatable. Port 0 picks a free one.")] = None,
           connect: ConnectOpt = None,
           config: ConfigOpt = None, set_: SetOpt = None, workdir: WorkdirOpt = None) -> None:

@@ -9,12 +9,12 @@ import numpy as np
 import pytest
 
 from actors.rollout import run_episode
-from corevla.config import CorevlaConfig, load_config
+from corevla.config import load_config
 from corevla.errors import ConfigError, CorevlaError, UnknownScenarioError
 from corevla.policy.builtin import SLOWER, make_policy
 from corevla.replay import state_bytes, verify
 from corevla.scenarios import ACTIONS
-from corevla.scenarios.suite import FamilyKind, ScenarioFamily, ScenarioSuite, SeedSets
+from corevla.scenarios.suite import FamilyKind, ScenarioSuite, SeedSets
 from corevla.scenarios.vehicles import StalledVehicle
 
 
