@@ -1,6 +1,6 @@
 """The actor role: a process that drives episodes and publishes what it found over zenoh.
 
-The algorithm lives in :mod:`actors.rollout`; this is the thin shell around it: choose the
+The algorithm lives in :mod:`corevla.episode.rollout`; this is the thin shell around it: choose the
 next (family, seed) from the configured mix, run it, publish the episode summary and any
 failure report, beat a heartbeat, hold a liveliness token.
 """
@@ -14,7 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
-from actors.rollout import EpisodeResult, run_episode
+from corevla.episode.rollout import EpisodeResult, run_episode
 from corevla.config import CorevlaConfig
 from corevla.policy.builtin import REGISTRY_PREFIX, make_policy
 from corevla.scenarios.suite import ScenarioSuite

@@ -25,7 +25,7 @@ from pathlib import Path
 
 import torch
 
-from actors.rollout import run_episode
+from corevla.episode.rollout import run_episode
 from corevla.config import CorevlaConfig
 from corevla.policy.builtin import IDLE, Decision, make_policy
 from corevla.policy.network import PolicySpec, build_policy

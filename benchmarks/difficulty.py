@@ -23,7 +23,7 @@ RESULTS = Path(__file__).parent / "results"
 
 
 def _episode(job: tuple[str, int, str]) -> dict:
-    from actors.rollout import run_episode
+    from corevla.episode.rollout import run_episode
     from corevla.config import CorevlaConfig
     from corevla.policy.builtin import make_policy
     from corevla.scenarios import ScenarioSuite

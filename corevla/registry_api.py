@@ -29,6 +29,7 @@ from typing import Any, Literal, Protocol
 from pydantic import BaseModel, ConfigDict, Field
 
 from corevla.errors import CorevlaError
+from corevla.rpc import ServiceUnavailable
 
 DEFAULT_MODEL = "policy"
 CHAMPION = "champion"
@@ -127,7 +128,7 @@ class BadRequestError(RegistryError):
     kind = "bad_request"
 
 
-class ServiceError(RegistryError):
+class ServiceError(RegistryError, ServiceUnavailable):
     """The registry service did not answer, or answered with something that is not a reply."""
 
     exit_code = 1

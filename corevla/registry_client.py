@@ -31,6 +31,7 @@ from corevla.registry_api import (
     error_from_wire,
     whoami,
 )
+from corevla.rpc import RpcClient
 from corevla.transport import Keys
 
 log = logging.getLogger(__name__)
@@ -53,36 +54,13 @@ class RemoteRegistry:
                  chunk_bytes: int = DEFAULT_CHUNK, window: int = 8) -> None:
         self.session, self.keys, self.timeout = session, keys, timeout
         self.chunk_bytes, self.window = chunk_bytes, window
+        self.rpc = RpcClient(session, f"{keys.root}/registry", timeout=timeout, service="registry service",
+                             error_from_wire=error_from_wire, unavailable=ServiceError)
         self._subs: list = []
-
-    # -- plumbing --------------------------------------------------------------------------
-    def _one(self, replies, what: str):
-        got = None
-        for reply in replies:
-            if got is None:
-                got = reply
-        if got is None:
-            raise ServiceError(f"the registry service did not answer {what} within {self.timeout:g} s "
-                               f"(key {self.keys.root}/registry/…); is `corevla registry serve` running and "
-                               "reachable on this zenoh endpoint?")
-        if got.ok is None:
-            raw = got.err.payload.to_bytes()
-            try:
-                doc = json.loads(raw)
-            except ValueError:
-                raise ServiceError(f"the registry service answered {what} with an unreadable error: {raw[:200]!r}") from None
-            raise error_from_wire(doc if isinstance(doc, dict) else {"message": str(doc)})
-        return got.ok
 
     def call(self, op: str, **args: Any) -> Any:
         """One RPC: the ``result`` of ``P/registry/rpc/<op>`` with ``args`` as the JSON payload."""
-        payload = json.dumps({k: v for k, v in args.items() if v is not None}).encode()
-        sample = self._one(self.session.get(self.keys.registry_rpc(op), payload=payload, timeout=self.timeout),
-                           f"op {op}")
-        try:
-            return json.loads(sample.payload.to_bytes())["result"]
-        except (ValueError, KeyError, TypeError) as exc:
-            raise ServiceError(f"the registry service's reply to {op} is not a result object ({exc})") from exc
+        return self.rpc.call(op, **args)
 
     # -- the Registry API ------------------------------------------------------------------
     def ping(self) -> dict[str, Any]:
@@ -132,16 +110,15 @@ class RemoteRegistry:
 
     def blob(self, sha256: str) -> bytes:
         """Download a blob in chunks (``window`` requests in flight) and check its SHA-256."""
-        first = self._one(self.session.get(f"{self.keys.registry_blob(sha256)}?offset=0;length={self.chunk_bytes}",
-                                           timeout=self.timeout), f"blob {sha256[:12]}")
+        first = self.rpc.one(self.rpc.get("blob", sha256, f"offset=0;length={self.chunk_bytes}"), f"blob {sha256[:12]}")
         size = int(json.loads(first.attachment.to_bytes())["size"])
         parts = [first.payload.to_bytes()]
         offsets = list(range(len(parts[0]), size, self.chunk_bytes))
         for i in range(0, len(offsets), self.window):
-            pending = [(o, self.session.get(f"{self.keys.registry_blob(sha256)}?offset={o};length={self.chunk_bytes}",
-                                            timeout=self.timeout)) for o in offsets[i:i + self.window]]
+            pending = [(o, self.rpc.get("blob", sha256, f"offset={o};length={self.chunk_bytes}"))
+                       for o in offsets[i:i + self.window]]
             for o, replies in pending:
-                parts.append(self._one(replies, f"blob {sha256[:12]} at {o}").payload.to_bytes())
+                parts.append(self.rpc.one(replies, f"blob {sha256[:12]} at {o}").payload.to_bytes())
         data = b"".join(parts)
         found = hashlib.sha256(data).hexdigest()
         if found != sha256:
@@ -156,11 +133,10 @@ class RemoteRegistry:
             return sha
         offsets = list(range(0, max(len(data), 1), self.chunk_bytes))
         for i in range(0, len(offsets), self.window):
-            pending = [(o, self.session.get(f"{self.keys.registry_upload(sha)}?offset={o};size={len(data)}",
-                                            payload=data[o:o + self.chunk_bytes], timeout=self.timeout))
-                       for o in offsets[i:i + self.window]]
+            pending = [(o, self.rpc.get("upload", sha, f"offset={o};size={len(data)}",
+                                        payload=data[o:o + self.chunk_bytes])) for o in offsets[i:i + self.window]]
             for o, replies in pending:
-                self._one(replies, f"upload {sha[:12]} at {o}")
+                self.rpc.one(replies, f"upload {sha[:12]} at {o}")
         return sha
 
     def publish(self, weights: bytes, spec: dict[str, Any], draft: VersionDraft) -> VersionRecord:

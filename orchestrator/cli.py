@@ -129,7 +129,7 @@ def rollout(scenario: Annotated[str, typer.Option("--scenario", "-s", help="Scen
             max_steps: Annotated[Optional[int], typer.Option(help="Cap on decision steps.")] = None,
             config: ConfigOpt = None, set_: SetOpt = None, workdir: WorkdirOpt = None, as_json: JsonOpt = False) -> None:
     """Drive one episode and print its outcome (with the failure report when flagged)."""
-    from actors.rollout import run_episode
+    from corevla.episode.rollout import run_episode
     from corevla.policy.builtin import REGISTRY_PREFIX, make_policy
     from corevla.scenarios.suite import ScenarioSuite
 

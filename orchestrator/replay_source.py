@@ -24,7 +24,7 @@ class ReplaySource:
 
 
 def _from_mcap(path: Path) -> ReplaySource:
-    from actors.recording import RecordingError, read_episode
+    from corevla.episode.recording import RecordingError, read_episode
 
     try:
         ep = read_episode(path)

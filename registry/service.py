@@ -20,8 +20,7 @@ Key expressions (``P`` = ``<zenoh.prefix>/<run.name>``):
 ``P/registry/events/<model>/<alias>`` (publication)
     An :class:`~corevla.registry_api.AliasMove` JSON after every committed alias move.
 
-A malformed request gets an error reply; the service keeps serving. Queries are handed from
-zenoh's callback to a pool of worker threads (never blocking inside a callback).
+A malformed request gets an error reply; the service keeps serving (see :mod:`corevla.rpc`).
 """
 
 from __future__ import annotations
@@ -29,7 +28,6 @@ from __future__ import annotations
 import json
 import logging
 import os
-import queue
 import re
 import threading
 import time
@@ -37,16 +35,15 @@ from collections import OrderedDict
 from pathlib import Path
 from typing import Any, Callable
 
-import pydantic
 import zenoh
 
 from corevla.registry_api import (
     BadRequestError,
     GateAnnotation,
-    RegistryError,
     SearchQuery,
     VersionDraft,
 )
+from corevla.rpc import RpcServer, int_params, str_arg
 from corevla.transport import Heartbeat, Keys, put_reliable
 from registry.store import RegistryStore, sha256_hex
 
@@ -55,16 +52,6 @@ log = logging.getLogger(__name__)
 DEFAULT_CHUNK = 1 << 20
 MAX_UPLOAD_BYTES = 2 << 30
 _SHA_RE = re.compile(r"^[0-9a-f]{64}$")
-
-
-def _to_json(obj: Any) -> Any:
-    if isinstance(obj, pydantic.BaseModel):
-        return obj.model_dump(mode="json", by_alias=True)
-    if isinstance(obj, list):
-        return [_to_json(x) for x in obj]
-    if isinstance(obj, dict):
-        return {k: _to_json(v) for k, v in obj.items()}
-    return obj
 
 
 class _BlobCache:
@@ -115,41 +102,31 @@ class RegistryService:
                  ident: str = "registry-0") -> None:
         self.store, self.session, self.keys = store, session, keys
         self.cache = _BlobCache()
-        self.inbox: queue.Queue = queue.Queue()
-        self.served = 0
-        self._ops: dict[str, Callable[[dict], Any]] = {
+        ops: dict[str, Callable[[dict], Any]] = {
             "ping": lambda a: {"pong": time.time(), "root": str(store.root)},
-            "resolve": lambda a: store.resolve(self._str(a, "ref")),
+            "resolve": lambda a: store.resolve(str_arg(a, "ref")),
             "versions": lambda a: store.versions(a.get("name")),
-            "lineage": lambda a: store.lineage(self._str(a, "ref")),
+            "lineage": lambda a: store.lineage(str_arg(a, "ref")),
             "search": lambda a: store.search(SearchQuery.model_validate(a)),
-            "diff": lambda a: store.diff(self._str(a, "a"), self._str(a, "b")),
+            "diff": lambda a: store.diff(str_arg(a, "a"), str_arg(a, "b")),
             "aliases": lambda a: store.aliases(a.get("name")),
             "set_alias": self._set_alias,
-            "alias_history": lambda a: store.alias_history(self._str(a, "alias"), a.get("name") or "policy"),
-            "alias_at": lambda a: store.alias_at(self._str(a, "alias"), float(a["at"]), a.get("name") or "policy"),
-            "annotate_gate": lambda a: store.annotate_gate(self._str(a, "ref"), GateAnnotation.model_validate(a["gate"])),
+            "alias_history": lambda a: store.alias_history(str_arg(a, "alias"), a.get("name") or "policy"),
+            "alias_at": lambda a: store.alias_at(str_arg(a, "alias"), float(a["at"]), a.get("name") or "policy"),
+            "annotate_gate": lambda a: store.annotate_gate(str_arg(a, "ref"), GateAnnotation.model_validate(a["gate"])),
             "has_blob": lambda a: store.has_blob(self._sha(a.get("sha256"))),
             "publish": self._publish,
             "verify": lambda a: store.verify(),
             "gc": lambda a: store.gc(dry_run=bool(a.get("dry_run", True)), keep_days=a.get("keep_days")),
         }
-        self._threads = [threading.Thread(target=self._work, name=f"registry-worker-{i}", daemon=True)
-                         for i in range(workers)]
-        for t in self._threads:
-            t.start()
-        self._queryables = [session.declare_queryable(k, self.inbox.put) for k in
-                            (keys.registry_rpc("*"), keys.registry_blob("*"), keys.registry_upload("*"))]
+        self.rpc = RpcServer(session, f"{keys.root}/registry", ops, raw={"blob": self._blob, "upload": self._upload},
+                             workers=workers, name="registry")
         self.heartbeat = Heartbeat(session, keys, "registry", ident)
         log.info("registry service on %s serving %s", keys.root, store.root)
 
-    # -- plumbing --------------------------------------------------------------------------
-    @staticmethod
-    def _str(args: dict, key: str) -> str:
-        v = args.get(key)
-        if not isinstance(v, str):
-            raise BadRequestError(f"argument {key!r} must be a string, got {v!r}")
-        return v
+    @property
+    def served(self) -> int:
+        return self.rpc.served
 
     @staticmethod
     def _sha(v: Any) -> str:
@@ -157,56 +134,9 @@ class RegistryService:
             raise BadRequestError(f"{v!r} is not a SHA-256 (64 lower-case hex digits)")
         return v
 
-    def _work(self) -> None:
-        while True:
-            q = self.inbox.get()
-            if q is None:
-                return
-            try:
-                self._answer(q)
-            except Exception:  # never let one request kill a worker
-                log.exception("registry: unexpected error answering %s", q.key_expr)
-            finally:
-                q.drop()
-
-    def _answer(self, q: zenoh.Query) -> None:
-        key = str(q.key_expr)
-        kind, _, last = key[len(self.keys.root) + len("/registry/"):].partition("/")
-        self.served += 1
-        try:
-            if kind == "rpc":
-                result = self._rpc(last, q)
-                q.reply(q.key_expr, json.dumps({"result": _to_json(result)}, allow_nan=False).encode())
-            elif kind == "blob":
-                data, attachment = self._blob(last, q)
-                q.reply(q.key_expr, data, attachment=json.dumps(attachment).encode())
-            elif kind == "upload":
-                q.reply(q.key_expr, json.dumps(self._upload(last, q)).encode())
-            else:
-                raise BadRequestError(f"unknown registry endpoint {key!r}")
-        except RegistryError as exc:
-            q.reply_err(json.dumps(exc.to_wire()).encode())
-        except (pydantic.ValidationError, ValueError, TypeError, KeyError) as exc:
-            q.reply_err(json.dumps(BadRequestError(f"malformed request to {key}: {exc}").to_wire()).encode())
-        except OSError as exc:
-            q.reply_err(json.dumps(RegistryError(f"{key}: storage error: {exc}").to_wire()).encode())
-
-    def _rpc(self, op: str, q: zenoh.Query) -> Any:
-        fn = self._ops.get(op)
-        if fn is None:
-            raise BadRequestError(f"unknown registry op {op!r}; known: {', '.join(sorted(self._ops))}")
-        raw = q.payload.to_bytes() if q.payload is not None else b"{}"
-        try:
-            args = json.loads(raw or b"{}")
-        except (ValueError, UnicodeDecodeError) as exc:
-            raise BadRequestError(f"op {op}: payload is not JSON ({exc})") from exc
-        if not isinstance(args, dict):
-            raise BadRequestError(f"op {op}: payload must be a JSON object of arguments, got {type(args).__name__}")
-        return fn(args)
-
     # -- ops -------------------------------------------------------------------------------
     def _set_alias(self, a: dict) -> Any:
-        move = self.store.set_alias(self._str(a, "alias"), self._str(a, "ref"), expect=a.get("expect"),
+        move = self.store.set_alias(str_arg(a, "alias"), str_arg(a, "ref"), expect=a.get("expect"),
                                     force=bool(a.get("force", False)), via_promotion=bool(a.get("via_promotion", False)),
                                     by=str(a.get("by", "")), why=str(a.get("why", "")))
         put_reliable(self.session, self.keys.registry_event(move.name, move.alias),
@@ -235,27 +165,18 @@ class RegistryService:
             self.store.blobs.adopt(staged, sha)
         return self.store.publish_blob(sha, size, a["spec"], draft)
 
-    def _params(self, q: zenoh.Query) -> dict[str, int]:
-        out = {}
-        for k, v in q.parameters:
-            try:
-                out[k] = int(v)
-            except ValueError:
-                raise BadRequestError(f"parameter {k}={v!r} is not an integer") from None
-        return out
-
-    def _blob(self, sha: str, q: zenoh.Query) -> tuple[bytes, dict]:
+    def _blob(self, sha: str, q: zenoh.Query) -> tuple[bytes, bytes]:
         self._sha(sha)
-        p = self._params(q)
+        p = int_params(q)
         data = self.cache.get(self.store, sha)
         offset, length = p.get("offset", 0), p.get("length", DEFAULT_CHUNK)
         if offset < 0 or length <= 0 or offset > len(data):
             raise BadRequestError(f"blob {sha[:12]}: range offset={offset} length={length} outside 0..{len(data)}")
-        return data[offset:offset + length], {"size": len(data), "offset": offset}
+        return data[offset:offset + length], json.dumps({"size": len(data), "offset": offset}).encode()
 
-    def _upload(self, sha: str, q: zenoh.Query) -> dict:
+    def _upload(self, sha: str, q: zenoh.Query) -> tuple[bytes, None]:
         self._sha(sha)
-        p = self._params(q)
+        p = int_params(q)
         offset, size = p.get("offset"), p.get("size")
         if offset is None or size is None or not (0 <= offset <= size <= MAX_UPLOAD_BYTES):
             raise BadRequestError(f"upload {sha[:12]}: needs offset and size with 0 <= offset <= size <= {MAX_UPLOAD_BYTES}")
@@ -263,7 +184,7 @@ class RegistryService:
         if offset + len(chunk) > size:
             raise BadRequestError(f"upload {sha[:12]}: chunk at {offset} of {len(chunk)} bytes runs past size {size}")
         if self.store.has_blob(sha):
-            return {"received": len(chunk), "stored": True}
+            return json.dumps({"received": len(chunk), "stored": True}).encode(), None
         staged = self._staged(sha)
         staged.parent.mkdir(parents=True, exist_ok=True)
         fd = os.open(staged, os.O_RDWR | os.O_CREAT, 0o644)
@@ -271,16 +192,11 @@ class RegistryService:
             os.pwrite(fd, chunk, offset)
         finally:
             os.close(fd)
-        return {"received": len(chunk), "stored": False}
+        return json.dumps({"received": len(chunk), "stored": False}).encode(), None
 
     def close(self) -> None:
-        for qa in self._queryables:
-            qa.undeclare()
+        self.rpc.close()
         self.heartbeat.close()
-        for _ in self._threads:
-            self.inbox.put(None)
-        for t in self._threads:
-            t.join(timeout=5)
 
 
 def serve(store: RegistryStore, session: zenoh.Session, keys: Keys, *, stop: threading.Event | None = None,

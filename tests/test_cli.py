@@ -10,7 +10,7 @@ from pathlib import Path
 import pytest
 import yaml
 
-from actors.recording import read_episode
+from corevla.episode.recording import read_episode
 from conftest import squash
 from corevla.scenarios.suite import ScenarioSuite
 

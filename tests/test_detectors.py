@@ -14,7 +14,7 @@ import pytest
 from highway_env.vehicle.behavior import IDMVehicle
 from highway_env.vehicle.objects import Obstacle
 
-from actors.detectors import (
+from corevla.episode.detectors import (
     StepContext,
     build_detectors,
     collision_detector,
@@ -25,7 +25,7 @@ from actors.detectors import (
     uncertainty_detector,
     worst,
 )
-from actors.rollout import run_episode
+from corevla.episode.rollout import run_episode
 from corevla.config import DeadlockDetector, DetectorsSection, load_config
 from corevla.policy.builtin import IDLE, LANE_LEFT, Decision, make_policy
 from corevla.schemas import Detection, FailureReason

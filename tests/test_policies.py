@@ -7,7 +7,7 @@ import json
 import numpy as np
 import pytest
 
-from actors.rollout import run_episode
+from corevla.episode.rollout import run_episode
 from corevla.config import DetectorsSection, load_config
 from corevla.errors import CorevlaError
 from corevla.policy.builtin import (

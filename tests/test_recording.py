@@ -1,4 +1,4 @@
-"""Tests for actors.recording: MCAP episode round trip, truncation recovery, kill safety."""
+"""Tests for corevla.episode.recording: MCAP episode round trip, truncation recovery, kill safety."""
 
 from __future__ import annotations
 
@@ -14,7 +14,7 @@ from pathlib import Path
 import pytest
 from mcap.reader import make_reader
 
-from actors.recording import EpisodeRecorder, RecordingError, read_episode
+from corevla.episode.recording import EpisodeRecorder, RecordingError, read_episode
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -192,7 +192,7 @@ def test_aborted_file_has_index_but_no_summary(tmp_path):
 
 _CHILD = _GEN + '''
 import sys, time
-from actors.recording import EpisodeRecorder
+from corevla.episode.recording import EpisodeRecorder
 rec = EpisodeRecorder(sys.argv[1], {"seed": 1})
 for i in range(20):
     rec.log_step(**make_step(i))

@@ -7,7 +7,7 @@ from importlib import metadata
 
 import pytest
 
-from actors.rollout import run_episode
+from corevla.episode.rollout import run_episode
 from conftest import squash
 from corevla.config import DetectorsSection
 from corevla.errors import ReplayError, UnknownScenarioError

@@ -8,7 +8,7 @@ import textwrap
 import numpy as np
 import pytest
 
-from actors.rollout import run_episode
+from corevla.episode.rollout import run_episode
 from corevla.config import load_config
 from corevla.errors import ConfigError, CorevlaError, UnknownScenarioError
 from corevla.policy.builtin import SLOWER, make_policy

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from actors.rollout import run_episode
+from corevla.episode.rollout import run_episode
 from corevla.config import CorevlaConfig
 from corevla.policy.builtin import make_policy
 from corevla.search import LookaheadPlanner, lookahead

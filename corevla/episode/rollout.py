@@ -18,9 +18,9 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
-from actors.detectors import StepContext, build_detectors, worst
-from actors.metrics import episode_metrics
-from actors.recording import EpisodeRecorder
+from corevla.episode.detectors import StepContext, build_detectors, worst
+from corevla.episode.metrics import episode_metrics
+from corevla.episode.recording import EpisodeRecorder
 from corevla.config import DetectorsSection
 from corevla.policy.builtin import Policy
 from corevla.replay import TrajectoryDigest, package_versions
