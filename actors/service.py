@@ -110,10 +110,15 @@ def run_actor(cfg: CorevlaConfig, actor_id: str, actor_index: int, connect: list
     record_dir = Path(cfg.run.workdir) / "episodes" / actor_id if cfg.actor.record else None
     session = open_session("client" if connect else "peer", connect=connect, scouting=cfg.zenoh.scouting)
     beat = Heartbeat(session, keys, "actor", actor_id)
-    source = None
+    source = submitter = None
     done = 0
     try:
         beat.beat(episodes=0, state="starting")
+        if cfg.queue.submit:
+            from corevla.queue_client import QueueClient, Spool, SpoolingSubmitter
+
+            submitter = SpoolingSubmitter(QueueClient(session, keys, timeout=cfg.queue.timeout),
+                                          Spool(Path(cfg.run.workdir) / "spool" / actor_id))
         source = PolicySource(cfg, session, keys)
         while episodes is None or done < episodes:
             policy = source.current()
@@ -122,14 +127,23 @@ def run_actor(cfg: CorevlaConfig, actor_id: str, actor_index: int, connect: list
                               max_steps=cfg.actor.max_steps)
             done += 1
             if res.failure_report is not None:
+                if submitter is not None:
+                    submitter.submit(res.failure_report)  # spooled first, acknowledged in the background
                 put_reliable(session, keys.failure(actor_id), encode(res.failure_report))
             put_reliable(session, keys.episode(actor_id), encode(summary_of(res, actor_id)))
             beat.beat(episodes=done, state="running", policy=policy.version)
             log.info("%s: %s seed %d -> %s", actor_id, fam.name, seed,
                      "success" if res.success else res.failure_reason)
+        if submitter is not None:
+            left = submitter.flush(cfg.queue.flush_s)
+            if left:
+                log.warning("%s: %d failure report(s) not acknowledged by the queue yet; they stay in the spool "
+                            "and are resubmitted at the next start", actor_id, left)
         beat.beat(episodes=done, state="finished")
         time.sleep(0.2)  # let the last puts leave before the session closes
     finally:
+        if submitter is not None:
+            submitter.close()
         if source is not None:
             source.close()
         beat.close()

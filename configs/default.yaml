@@ -43,3 +43,20 @@ registry:
   keep_days: 30.0
   timeout: 10.0
   chunk_kib: 1024
+queue:
+  path: null
+  lease_s: 60.0
+  max_attempts: 3
+  takeover_before_s: 3.0
+  budget_human: null
+  budget_oracle: null
+  submit: true
+  flush_s: 10.0
+  timeout: 10.0
+takeover:
+  workers: 1
+  horizon: 16
+  earlier_s: 2.0
+  max_tries: 4
+  idle_poll_s: 1.0
+  wait_s: 120.0

@@ -101,6 +101,30 @@ class RegistrySection(_Frozen):
         return self.root if self.root is not None else Path(workdir) / "registry"
 
 
+class QueueSection(_Frozen):
+    path: Path | None = Field(None, description="the queue's SQLite file (default <workdir>/queue/queue.db)")
+    lease_s: float = Field(60.0, gt=0, description="[s] visibility timeout of a claim (workers extend it while working)")
+    max_attempts: int = Field(3, ge=1, description="claims before an item goes to the dead letters")
+    takeover_before_s: float = Field(3.0, ge=0, description="[s] workers take over this long before the failure step")
+    budget_human: int | None = Field(None, ge=0, description="human answers per learner round (null: unlimited)")
+    budget_oracle: int | None = Field(None, ge=0, description="oracle answers per learner round (null: unlimited)")
+    submit: bool = Field(True, description="actors submit flagged reports to the queue (spooled until acknowledged)")
+    flush_s: float = Field(10.0, ge=0, description="[s] an actor waits this long at exit for outstanding acknowledgements")
+    timeout: float = Field(10.0, gt=0, description="[s] per-request timeout of the zenoh client")
+
+    def db_path(self, workdir: Path) -> Path:
+        return self.path if self.path is not None else Path(workdir) / "queue" / "queue.db"
+
+
+class TakeoverSection(_Frozen):
+    workers: int = Field(1, ge=0, le=64, description="oracle worker processes in the embedded run")
+    horizon: int = Field(16, ge=1, description="[decision steps] the oracle's lookahead")
+    earlier_s: float = Field(2.0, gt=0, description="[s] each further oracle try starts this much earlier")
+    max_tries: int = Field(4, ge=1, description="takeover points the oracle tries before 'unrecoverable'")
+    idle_poll_s: float = Field(1.0, gt=0, description="[s] a worker with nothing to claim waits this long")
+    wait_s: float = Field(120.0, ge=0, description="[s] the embedded run waits this long after its actors for open takeovers")
+
+
 class CorevlaConfig(_Frozen):
     """The whole configuration of a run."""
 
@@ -110,6 +134,8 @@ class CorevlaConfig(_Frozen):
     detectors: DetectorsSection = DetectorsSection()
     actor: ActorSection = ActorSection()
     registry: RegistrySection = RegistrySection()
+    queue: QueueSection = QueueSection()
+    takeover: TakeoverSection = TakeoverSection()
 
     def with_workdir(self, workdir: Path | str | None) -> CorevlaConfig:
         if workdir is None:

@@ -169,7 +169,7 @@ class RpcClient:
                 got = reply
         if got is None:
             raise self.unavailable(
-                f"the {self.service} did not answer {what} within {self.timeout:g} s (key {self.base}/…); "
+                f"the {self.service} did not answer {what} (timeout {self.timeout:g} s, key {self.base}/…); "
                 "is it running and reachable on this zenoh endpoint?")
         if got.ok is None:
             raw = got.err.payload.to_bytes()

@@ -24,6 +24,8 @@ MAX_MESSAGE_BYTES = 512 * 1024
 class WireError(CorevlaError):
     """A message that is malformed, of the wrong schema, or too large."""
 
+    exit_code = 2
+
 
 class FailureReason(str, enum.Enum):
     """Why an episode was flagged."""
@@ -102,6 +104,7 @@ class FailureReport(_Message):
     replay_key: ReplayKey
     metrics: dict[str, Any]
     created_at: float  # unix time [s]
+    situation: dict[str, Any] = {}  # the state at the worst detection (see corevla.episode.rollout.situation)
 
     model_config = ConfigDict(frozen=True, extra="forbid", populate_by_name=True)
 

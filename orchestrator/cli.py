@@ -20,6 +20,8 @@ from rich.table import Table
 
 from corevla.config import CorevlaConfig, dump_config, load_config
 from orchestrator.cli_common import ConfigOpt, JsonOpt, SetOpt, WorkdirOpt, err, handle_errors, out
+from orchestrator.queue_cli import app as queue_app
+from orchestrator.queue_cli import takeover as queue_takeover
 from orchestrator.registry_cli import app as registry_app
 
 app = typer.Typer(no_args_is_help=True, add_completion=False, pretty_exceptions_enable=False,
@@ -29,6 +31,8 @@ config_app = typer.Typer(no_args_is_help=True, help="The run configuration.")
 app.add_typer(scenarios_app, name="scenarios")
 app.add_typer(config_app, name="config")
 app.add_typer(registry_app, name="registry")
+app.add_typer(queue_app, name="queue")
+app.command("takeover")(handle_errors(queue_takeover))
 
 
 def _config(config: Path | None, sets: list[str] | None, workdir: Path | None) -> CorevlaConfig:
@@ -50,7 +54,7 @@ def run(config: ConfigOpt = None, set_: SetOpt = None, workdir: WorkdirOpt = Non
         as_json: JsonOpt = False) -> None:
     """Run the main job on the embedded default: every role on this machine, over loopback zenoh.
 
-    Today this starts the actor role: N actor processes drive the policy in closed loop on the scenario mix, flag failures and publish them; the takeover queue, learner and gate join the loop in later releases.
+    Today this starts the Collect half: the takeover queue, its oracle workers and N actor processes that drive the policy in closed loop on the scenario mix and flag failures into the queue; the learner and the gate join the loop in later releases.
     """
     from orchestrator.launch import run_embedded
 
@@ -65,12 +69,15 @@ def run(config: ConfigOpt = None, set_: SetOpt = None, workdir: WorkdirOpt = Non
     mix = cfg.scenarios.mix or {n: 1.0 for n in ScenarioSuite.default(cfg.scenarios.extra).names()}
     if not as_json:
         out.print(f"[bold]corevla run[/] — run [cyan]{cfg.run.name}[/], workdir [cyan]{cfg.run.workdir}[/]")
-        out.print("Plan: the Collect-and-Refine loop. Available now: stage 1's actors. Coming: the takeover "
-                  "queue and its workers, the learner (pre-stage SFT, DPO rounds), the registry, the gate.")
+        out.print("Plan: the Collect-and-Refine loop. Available now: Collect — actors, the takeover queue and "
+                  "its oracle workers — and the registry. Coming: Refine (the learner: pre-stage SFT, DPO rounds) "
+                  "and the regression gate.")
         out.print(f"This run: a zenoh router on loopback; {cfg.actor.count} actor process(es) × "
                   f"{cfg.actor.episodes} episode(s), policy [cyan]{cfg.actor.policy}[/], "
                   f"{cfg.actor.seed_set} seeds, families {', '.join(mix)}; each failure is flagged, "
-                  "published and written under the run folder" + (", each episode recorded to MCAP." if cfg.actor.record else "."))
+                  "published and written under the run folder" + (", each episode recorded to MCAP" if cfg.actor.record else "")
+                  + (f"; flagged reports go to the takeover queue and {cfg.takeover.workers} oracle worker(s) "
+                     "answer them." if cfg.queue.submit else "."))
     state = {"n": -1}
 
     def progress(report, total):
@@ -82,7 +89,7 @@ def run(config: ConfigOpt = None, set_: SetOpt = None, workdir: WorkdirOpt = Non
                 out.print(f"  [{len(report.episodes)}/{total}] {last.sender}: {last.family} seed {last.seed} → {verdict} "
                           f"({last.steps} steps, {last.wall_s:.1f} s)")
 
-    report = run_embedded(cfg, progress=progress)
+    report = run_embedded(cfg, progress=progress, say=None if as_json else (lambda m: out.print(m, highlight=False)))
     if as_json:
         out.print_json(json.dumps(report.to_json()))
     else:
@@ -95,6 +102,10 @@ def run(config: ConfigOpt = None, set_: SetOpt = None, workdir: WorkdirOpt = Non
         out.print(table)
         out.print(f"{len(report.failures)} failure report(s) in {report.run_dir / 'failures'}; summary in "
                   f"{report.run_dir / 'summary.json'}")
+        if report.queue_stats:
+            out.print(f"takeovers are kept in {cfg.queue.db_path(cfg.run.workdir)}; to browse them: "
+                      f"`corevla queue serve --workdir {cfg.run.workdir}` and `corevla queue ls --connect ENDPOINT`",
+                      highlight=False)
     if report.actor_errors:
         for actor_id, msg in report.actor_errors.items():
             err.print(f"[bold red]{actor_id} failed:[/] {msg}", highlight=False)

@@ -36,6 +36,7 @@ class RunReport:
     failures: list[FailureReport] = field(default_factory=list)
     rejected: int = 0  # malformed messages seen (logged, not fatal)
     actor_errors: dict[str, str] = field(default_factory=dict)
+    queue_stats: dict | None = None  # the takeover queue's stats at the end (None: no queue in this run)
 
     def by_family(self) -> dict[str, dict]:
         table: dict[str, dict] = defaultdict(lambda: {"episodes": 0, "success": 0, "reasons": Counter()})
@@ -51,6 +52,7 @@ class RunReport:
         return {"run_dir": str(self.run_dir), "endpoint": self.endpoint, "episodes": len(self.episodes),
                 "successes": sum(e.success for e in self.episodes), "flagged": len(self.failures),
                 "rejected_messages": self.rejected, "actor_errors": self.actor_errors,
+                "queue": self.queue_stats,
                 "by_family": {k: {**v, "reasons": dict(v["reasons"])} for k, v in self.by_family().items()}}
 
 
@@ -60,12 +62,21 @@ def actor_command(config_path: Path, endpoint: str, actor_id: str, index: int, e
             "--id", actor_id, "--index", str(index), "--episodes", str(episodes)]
 
 
-def run_embedded(cfg: CorevlaConfig, progress=None) -> RunReport:
-    """Start the router and ``cfg.actor.count`` actor processes; collect until they finish.
+def role_command(config_path: Path, endpoint: str, *role: str) -> list[str]:
+    """The command line of a service or worker role (``corevla queue serve``, ``corevla takeover``)."""
+    return [sys.executable, "-m", "orchestrator.cli", *role, "--config", str(config_path), "--connect", endpoint]
+
+
+def run_embedded(cfg: CorevlaConfig, progress=None, say=None) -> RunReport:
+    """Start the router, the takeover queue, its oracle workers and ``cfg.actor.count`` actors;
+    collect until the actors finish and the workers have answered what they flagged (at most
+    ``takeover.wait_s``).
 
     Args:
         progress: called with ``(report, total_episodes)`` after every message, for display.
+        say: called with a line of text about the run's phases.
     """
+    say = say or (lambda msg: log.info(msg))
     workdir = Path(cfg.run.workdir).resolve()
     run_dir = workdir / "runs" / time.strftime("%Y%m%d-%H%M%S")
     run_dir.mkdir(parents=True, exist_ok=True)
@@ -91,7 +102,27 @@ def run_embedded(cfg: CorevlaConfig, progress=None) -> RunReport:
     logs = run_dir / "logs"
     logs.mkdir(exist_ok=True)
     env = dict(os.environ, PYTHONUNBUFFERED="1")
+    roles: dict[str, subprocess.Popen] = {}
+    client = None
     try:
+        if cfg.queue.submit:
+            from corevla.queue_client import QueueClient
+
+            with open(logs / "queue.log", "wb") as out:
+                roles["queue"] = subprocess.Popen(role_command(config_path, endpoint, "queue", "serve"), stdout=out,
+                                                  stderr=subprocess.STDOUT, env=env)
+            for i in range(cfg.takeover.workers):
+                with open(logs / f"oracle-{i}.log", "wb") as out:
+                    roles[f"oracle-{i}"] = subprocess.Popen(
+                        role_command(config_path, endpoint, "takeover", "--worker", "oracle", "--id", f"oracle-{i}"),
+                        stdout=out, stderr=subprocess.STDOUT, env=env)
+            client = QueueClient(session, keys, timeout=cfg.queue.timeout)
+            try:
+                client.wait_ready(timeout=60.0)
+            except CorevlaError as exc:
+                tail = (logs / "queue.log").read_text(errors="replace").strip().splitlines()[-5:]
+                raise CorevlaError(f"the takeover queue did not start: {exc} | " + " | ".join(tail)) from exc
+            say(f"takeover queue up ({cfg.queue.db_path(workdir)}), {cfg.takeover.workers} oracle worker(s)")
         for i in range(cfg.actor.count):
             actor_id = f"actor-{i}"
             with open(logs / f"{actor_id}.log", "wb") as out:
@@ -106,16 +137,37 @@ def run_embedded(cfg: CorevlaConfig, progress=None) -> RunReport:
             if p.returncode != 0:
                 tail = (logs / f"{actor_id}.log").read_text(errors="replace").strip().splitlines()[-5:]
                 report.actor_errors[actor_id] = f"exit code {p.returncode}: " + " | ".join(tail)
+        if client is not None:
+            report.queue_stats = _await_takeovers(client, cfg, say)
     finally:
-        for p in procs.values():
+        for p in [*procs.values(), *reversed(list(roles.values()))]:
             if p.poll() is None:
                 p.terminate()
-                p.wait(timeout=10)
+                try:
+                    p.wait(timeout=15)
+                except subprocess.TimeoutExpired:
+                    p.kill()
         for s in subs:
             s.undeclare()
         session.close()
     (run_dir / "summary.json").write_text(json.dumps(report.to_json(), indent=2))
     return report
+
+
+def _await_takeovers(client, cfg: CorevlaConfig, say) -> dict:
+    """Wait (up to ``takeover.wait_s``) until nothing is pending or claimed; the queue's stats."""
+    deadline, last = time.monotonic() + cfg.takeover.wait_s, None
+    while True:
+        stats = client.stats()
+        open_items = stats["depth"]["pending"] + stats["depth"]["claimed"]
+        if open_items == 0 or cfg.takeover.workers == 0 or time.monotonic() > deadline:
+            break
+        if open_items != last:
+            say(f"waiting for the oracle: {open_items} takeover(s) open, {stats['depth']['answered']} answered")
+            last = open_items
+        time.sleep(0.5)
+    say("takeover queue: " + ", ".join(f"{k} {v}" for k, v in stats["depth"].items()))
+    return stats
 
 
 def _drain(inbox: queue.Queue, report: RunReport, run_dir: Path, progress, total: int, timeout: float,

@@ -75,6 +75,25 @@ def scene(env) -> tuple[dict, list[dict]]:
                     "length": float(ego.LENGTH), "width": float(ego.WIDTH)}, *others]
 
 
+def situation(ctx: StepContext, detection: Detection) -> dict:
+    """The state at a detection, as the takeover queue clusters failures: ego speed and lane,
+    and the object involved (the one hit or nearly hit, else the nearest one ahead in the
+    ego's path): its gap, closing speed, kind and uid."""
+    ego = ctx.env.vehicle
+    out = {"ego_speed": float(ego.speed), "ego_lane": int(ego.lane_index[2]), "step": int(ctx.step)}
+    uid = detection.detail.get("other_uid")
+    other = next((o for o in ctx.env.road.vehicles + ctx.env.road.objects if uid is not None
+                  and getattr(o, "uid", None) == uid), None)
+    if other is not None:
+        gap = float(max(0.0, abs(other.position[0] - ego.position[0]) - (ego.LENGTH + other.LENGTH) / 2))
+        out.update(gap=gap, closing_speed=float(ego.speed - other.speed), other_kind=kind_of(other), other_uid=uid)
+    elif ctx.ahead:
+        a = ctx.ahead[0]
+        out.update(gap=float(a.gap), closing_speed=float(ego.speed - a.obj.speed), other_kind=kind_of(a.obj),
+                   other_uid=getattr(a.obj, "uid", None))
+    return out
+
+
 def key_header(family: ScenarioFamily, seed: int, config: dict, policy_version: str) -> dict:
     """The part of a replay key known before the episode runs (written first to the MCAP)."""
     return {"family": family.name, "family_source": family.source, "env_id": family.env_id, "config": config,
@@ -102,6 +121,7 @@ def run_episode(family: ScenarioFamily, seed: int, policy: Policy, detectors: De
     digest.update(env)
     actions: list[int] = []
     found: list[Detection] = []
+    situations: dict[int, dict] = {}
     min_ttc = math.inf
     header = key_header(family, seed, config, policy.version)
     recorder = None
@@ -129,6 +149,7 @@ def run_episode(family: ScenarioFamily, seed: int, policy: Policy, detectors: De
                 d = detect(ctx)
                 if d is not None:
                     found.append(d)
+                    situations.setdefault(d.step, situation(ctx, d))
                     if recorder is not None:
                         recorder.log_failure(d.step, d.time, d.reason.value, d.severity, d.score, d.detail)
                     stopped |= d.reason.terminal
@@ -150,7 +171,8 @@ def run_episode(family: ScenarioFamily, seed: int, policy: Policy, detectors: De
             report = FailureReport(episode_id=key.episode_id, sender=sender, reason=top.reason,
                                    severity=top.severity, step=top.step, time=top.time,
                                    policy_version=policy.version, trigger_score=top.score, detections=found,
-                                   replay_key=key, metrics=metrics, created_at=time.time())
+                                   replay_key=key, metrics=metrics, created_at=time.time(),
+                                   situation=situations.get(top.step, {}))
         if recorder is not None:
             ego_d, vehicles = scene(env)
             ego_d["digest"] = digest.steps[-1]

@@ -1,0 +1,186 @@
+"""Clients of the takeover queue service: the RPC client, and the actor's spooling submitter.
+
+A report an actor flags is first written to its local spool (temp file, fsync, rename),
+then submitted with retries and backoff until the queue acknowledges it (the queue commits
+before it acknowledges); only then is the spool file removed. After a crash, the reports
+still in the spool are resubmitted at start. Submits are idempotent by episode id, so a
+report acknowledged just before a crash and resubmitted is not queued twice.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import queue
+import threading
+import time
+from pathlib import Path
+from typing import Any
+
+import zenoh
+
+from corevla.rpc import RpcClient, ServiceUnavailable
+from corevla.schemas import FailureReport, WireError, decode
+from corevla.takeover import (
+    Claim,
+    ItemState,
+    QueueItem,
+    QueueUnavailable,
+    SubmitAck,
+    TakeoverRecord,
+    WorkerKind,
+    queue_error_from_wire,
+)
+from corevla.transport import Keys
+
+log = logging.getLogger(__name__)
+
+
+class QueueClient:
+    """The queue service's API over zenoh (see :mod:`takeover.service` for the ops)."""
+
+    def __init__(self, session: zenoh.Session, keys: Keys, *, timeout: float = 10.0) -> None:
+        self.rpc = RpcClient(session, f"{keys.root}/queue", timeout=timeout, service="takeover queue service",
+                             error_from_wire=queue_error_from_wire, unavailable=QueueUnavailable)
+
+    def ping(self) -> dict:
+        return self.rpc.call("ping")
+
+    def wait_ready(self, timeout: float = 30.0) -> None:
+        deadline = time.monotonic() + timeout
+        while True:
+            try:
+                self.ping()
+                return
+            except ServiceUnavailable:
+                if time.monotonic() > deadline:
+                    raise
+                time.sleep(0.1)
+
+    def submit(self, report: FailureReport) -> SubmitAck:
+        return SubmitAck.model_validate(self.rpc.call("submit", report=report.model_dump(mode="json", by_alias=True)))
+
+    def submit_until_acked(self, report: FailureReport, *, max_wait: float | None = None,
+                           stop: threading.Event | None = None) -> SubmitAck | None:
+        """Retry with exponential backoff (0.1 s … 5 s) until acknowledged; None if ``max_wait`` passed."""
+        delay, deadline = 0.1, None if max_wait is None else time.monotonic() + max_wait
+        while True:
+            try:
+                return self.submit(report)
+            except ServiceUnavailable as exc:
+                if (deadline is not None and time.monotonic() > deadline) or (stop is not None and stop.is_set()):
+                    log.warning("report %s not acknowledged yet: %s", report.episode_id, exc)
+                    return None
+                time.sleep(delay)
+                delay = min(delay * 2, 5.0)
+
+    def claim(self, worker_id: str, kind: WorkerKind, takeover_before_s: float | None = None) -> Claim | None:
+        doc = self.rpc.call("claim", worker_id=worker_id, kind=kind.value, takeover_before_s=takeover_before_s)
+        return Claim.model_validate(doc) if doc else None
+
+    def extend(self, lease_id: str) -> float:
+        return float(self.rpc.call("extend", lease_id=lease_id))
+
+    def release(self, lease_id: str, reason: str = "released") -> QueueItem:
+        return QueueItem.model_validate(self.rpc.call("release", lease_id=lease_id, reason=reason))
+
+    def reject(self, lease_id: str, reason: str) -> QueueItem:
+        return QueueItem.model_validate(self.rpc.call("reject", lease_id=lease_id, reason=reason))
+
+    def answer(self, record: TakeoverRecord) -> QueueItem:
+        return QueueItem.model_validate(self.rpc.call("answer", record=record.model_dump(mode="json", by_alias=True)))
+
+    def consume(self, ids: list[str], round_: int) -> list[str]:
+        return list(self.rpc.call("consume", ids=ids, round=round_))
+
+    def stats(self) -> dict[str, Any]:
+        return self.rpc.call("stats")
+
+    def ls(self, state: ItemState | None = None, limit: int = 100) -> list[QueueItem]:
+        return [QueueItem.model_validate(d) for d in self.rpc.call("ls", state=state.value if state else None,
+                                                                      limit=limit)]
+
+    def show(self, item_id: str) -> QueueItem:
+        return QueueItem.model_validate(self.rpc.call("show", id=item_id))
+
+
+class Spool:
+    """A folder of failure reports not yet acknowledged by the queue (one JSON file each)."""
+
+    def __init__(self, directory: str | Path) -> None:
+        self.dir = Path(directory)
+        self.dir.mkdir(parents=True, exist_ok=True)
+
+    def put(self, report: FailureReport) -> Path:
+        target = self.dir / f"{report.episode_id}.json"
+        tmp = self.dir / f".{report.episode_id}.{os.getpid()}.tmp"
+        with open(tmp, "wb") as fh:
+            fh.write(report.model_dump_json(by_alias=True).encode())
+            fh.flush()
+            os.fsync(fh.fileno())
+        os.replace(tmp, target)
+        fd = os.open(self.dir, os.O_RDONLY)
+        try:
+            os.fsync(fd)
+        finally:
+            os.close(fd)
+        return target
+
+    def remove(self, episode_id: str) -> None:
+        (self.dir / f"{episode_id}.json").unlink(missing_ok=True)
+
+    def pending(self) -> list[FailureReport]:
+        """Every spooled report, oldest first; unreadable files are moved aside with a warning."""
+        out = []
+        for p in sorted(self.dir.glob("*.json"), key=lambda p: p.stat().st_mtime):
+            try:
+                out.append(decode(p.read_bytes(), FailureReport))
+            except (OSError, WireError) as exc:
+                log.warning("spool: %s is unreadable (%s); moved to %s.bad", p, exc, p.name)
+                p.replace(p.with_suffix(".bad"))
+        return out
+
+
+class SpoolingSubmitter:
+    """Spool, then submit in the background until acknowledged; the actor never waits on the queue.
+
+    At start it resubmits whatever an earlier run left in the spool.
+    """
+
+    def __init__(self, client: QueueClient, spool: Spool) -> None:
+        self.client, self.spool = client, spool
+        self._todo: queue.Queue = queue.Queue()
+        self._stop = threading.Event()
+        self.acked: list[SubmitAck] = []
+        for report in spool.pending():
+            self._todo.put(report)
+        self._thread = threading.Thread(target=self._loop, name="queue-submitter", daemon=True)
+        self._thread.start()
+
+    def submit(self, report: FailureReport) -> None:
+        self.spool.put(report)
+        self._todo.put(report)
+
+    def _loop(self) -> None:
+        while not self._stop.is_set():
+            try:
+                report = self._todo.get(timeout=0.2)
+            except queue.Empty:
+                continue
+            ack = self.client.submit_until_acked(report, stop=self._stop)
+            if ack is None:  # stopping: it stays in the spool for the next start
+                return
+            self.spool.remove(report.episode_id)
+            self.acked.append(ack)
+            self._todo.task_done()
+
+    def flush(self, timeout: float) -> int:
+        """Wait up to ``timeout`` s for every submitted report to be acknowledged; returns how many are left."""
+        deadline = time.monotonic() + timeout
+        while self._todo.unfinished_tasks and time.monotonic() < deadline:
+            time.sleep(0.05)
+        return self._todo.unfinished_tasks
+
+    def close(self) -> None:
+        self._stop.set()
+        self._thread.join(timeout=10)

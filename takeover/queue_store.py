@@ -1,0 +1,391 @@
+"""The takeover queue's durable state: one SQLite file (WAL, ``synchronous=FULL``).
+
+Every state change is committed before it is acknowledged. Items are keyed by the report's
+episode id, so a resubmission is idempotent. Claims are leases with a visibility timeout:
+:meth:`QueueStore.sweep` returns expired ones to pending, and after ``max_attempts``
+claims an item goes to the dead letters with the reasons.
+
+Priority (fixed at submit): ``severity + 0.25 · rarity + 0.25 · novelty`` where rarity is
+``1 / (1 + items of the family already queued)`` and novelty ``1 / (1 + items in the same
+cluster)``. The cluster groups near-identical failures: same family and reason, ego speed in
+5 m/s bins, gap to the object ahead in 10 m bins, and the kind of that object. Human claims
+skip clusters a human has already claimed or answered, so a human budget is not spent on
+duplicates; per-round budgets cap the answers of each worker kind.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import sqlite3
+import threading
+import time
+import uuid
+from pathlib import Path
+from typing import Any, Callable
+
+from corevla.schemas import FailureReport
+from corevla.takeover import (
+    AnswerRejected,
+    Claim,
+    ItemState,
+    LeaseError,
+    QueueError,
+    QueueItem,
+    SubmitAck,
+    TakeoverOutcome,
+    TakeoverRecord,
+    UnknownItemError,
+    WorkerKind,
+)
+
+log = logging.getLogger(__name__)
+
+FORMAT = "corevla.queue/1"
+
+_SCHEMA = """
+CREATE TABLE meta (key TEXT PRIMARY KEY, value TEXT NOT NULL);
+CREATE TABLE items (
+    id TEXT PRIMARY KEY,
+    state TEXT NOT NULL,
+    family TEXT NOT NULL,
+    reason TEXT NOT NULL,
+    severity REAL NOT NULL,
+    priority REAL NOT NULL,
+    cluster TEXT NOT NULL,
+    attempts INTEGER NOT NULL DEFAULT 0,
+    submitted_at REAL NOT NULL,
+    updated_at REAL NOT NULL,
+    lease_id TEXT, lease_worker TEXT, lease_kind TEXT, lease_expires REAL,
+    answered_kind TEXT, answered_round INTEGER, consumed_round INTEGER,
+    dead_reason TEXT,
+    report TEXT NOT NULL,
+    record TEXT
+);
+CREATE INDEX items_pending ON items (state, priority DESC, submitted_at);
+CREATE INDEX items_cluster ON items (cluster);
+CREATE TABLE events (
+    seq INTEGER PRIMARY KEY AUTOINCREMENT, item_id TEXT NOT NULL, state TEXT NOT NULL, at REAL NOT NULL,
+    worker TEXT, detail TEXT NOT NULL DEFAULT ''
+);
+CREATE INDEX events_item ON events (item_id, seq);
+CREATE INDEX events_at ON events (state, at);
+"""
+
+
+def cluster_of(report: FailureReport) -> str:
+    """The cluster of near-identical failures a report belongs to."""
+    s = report.situation or {}
+    speed = s.get("ego_speed")
+    gap = s.get("gap")
+    parts = [report.replay_key.family, report.reason.value,
+             f"v{int(speed // 5)}" if isinstance(speed, (int, float)) else "v?",
+             f"g{min(int(gap // 10), 6)}" if isinstance(gap, (int, float)) else "g-",
+             str(s.get("other_kind", "-"))]
+    return "/".join(parts)
+
+
+Verifier = Callable[[TakeoverRecord, FailureReport], None]  # raises AnswerRejected
+
+
+class QueueStore:
+    """The queue's single owner of its database.
+
+    Args:
+        path: the SQLite file (created with its folder when missing).
+        lease_s: visibility timeout of a claim [s].
+        max_attempts: claims before an item goes to the dead letters.
+        budgets: answers allowed per round per worker kind (missing: unlimited).
+    """
+
+    def __init__(self, path: str | Path, *, lease_s: float = 60.0, max_attempts: int = 3,
+                 budgets: dict[str, int | None] | None = None) -> None:
+        self.path = Path(path)
+        self.lease_s, self.max_attempts = float(lease_s), int(max_attempts)
+        self.budgets = {k: v for k, v in (budgets or {}).items() if v is not None}
+        self._lock = threading.RLock()
+        exists = self.path.exists()
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        try:
+            self._conn = sqlite3.connect(self.path, timeout=30.0, isolation_level=None, check_same_thread=False)
+            if exists:
+                ok = self._conn.execute("PRAGMA quick_check").fetchone()
+                if not ok or ok[0] != "ok":
+                    raise sqlite3.DatabaseError(f"integrity check failed: {ok}")
+                row = self._conn.execute("SELECT value FROM meta WHERE key='format'").fetchone()
+                if not row or row[0] != FORMAT:
+                    raise sqlite3.DatabaseError(f"format {row[0] if row else None!r}, expected {FORMAT!r}")
+            self._conn.execute("PRAGMA journal_mode = WAL")
+            self._conn.execute("PRAGMA synchronous = FULL")
+            if not exists:
+                with self._tx() as db:
+                    for stmt in _SCHEMA.split(";\n"):
+                        if stmt.strip():
+                            db.execute(stmt)
+                    db.execute("INSERT INTO meta VALUES ('format', ?), ('round', '1')", (FORMAT,))
+        except sqlite3.DatabaseError as exc:
+            raise QueueError(f"{self.path}: not a usable corevla queue database ({exc})") from exc
+
+    # -- plumbing --------------------------------------------------------------------------
+    def _tx(self):
+        store = self
+
+        class _Tx:
+            def __enter__(self_inner):
+                store._lock.acquire()
+                store._conn.execute("BEGIN IMMEDIATE")
+                return store._conn
+
+            def __exit__(self_inner, typ, exc, tb):
+                try:
+                    store._conn.execute("COMMIT" if typ is None else "ROLLBACK")
+                finally:
+                    store._lock.release()
+
+        return _Tx()
+
+    def _event(self, db, item_id: str, state: ItemState, at: float, worker: str | None = None,
+               detail: str = "") -> None:
+        db.execute("INSERT INTO events (item_id, state, at, worker, detail) VALUES (?, ?, ?, ?, ?)",
+                   (item_id, state.value, at, worker, detail))
+
+    def close(self) -> None:
+        with self._lock:
+            self._conn.close()
+
+    @property
+    def round(self) -> int:
+        with self._lock:
+            return int(self._conn.execute("SELECT value FROM meta WHERE key='round'").fetchone()[0])
+
+    # -- submit ----------------------------------------------------------------------------
+    def submit_many(self, reports: list[FailureReport]) -> list[SubmitAck]:
+        """Commit reports in one transaction (group commit); each ack says whether it was new."""
+        now = time.time()
+        acks = []
+        with self._tx() as db:
+            for report in reports:
+                item_id = report.episode_id
+                row = db.execute("SELECT state FROM items WHERE id=?", (item_id,)).fetchone()
+                if row:
+                    acks.append(SubmitAck(item_id=item_id, created=False, state=ItemState(row[0])))
+                    continue
+                cluster = cluster_of(report)
+                fam = report.replay_key.family
+                n_family = db.execute("SELECT COUNT(*) FROM items WHERE family=? AND state IN "
+                                      "('pending', 'claimed', 'answered')", (fam,)).fetchone()[0]
+                n_cluster = db.execute("SELECT COUNT(*) FROM items WHERE cluster=?", (cluster,)).fetchone()[0]
+                priority = report.severity + 0.25 / (1 + n_family) + 0.25 / (1 + n_cluster)
+                db.execute("INSERT INTO items (id, state, family, reason, severity, priority, cluster, submitted_at, "
+                           "updated_at, report) VALUES (?, 'pending', ?, ?, ?, ?, ?, ?, ?, ?)",
+                           (item_id, fam, report.reason.value, report.severity, priority, cluster, now, now,
+                            report.model_dump_json(by_alias=True)))
+                self._event(db, item_id, ItemState.PENDING, now, report.sender, "submitted")
+                acks.append(SubmitAck(item_id=item_id, created=True, state=ItemState.PENDING))
+        return acks
+
+    def submit(self, report: FailureReport) -> SubmitAck:
+        return self.submit_many([report])[0]
+
+    # -- claim / lease ---------------------------------------------------------------------
+    def claim(self, worker_id: str, kind: WorkerKind, takeover_before_s: float = 3.0) -> Claim | None:
+        """The highest-priority pending item under a new lease, or None (empty, or budget spent)."""
+        now = time.time()
+        with self._tx() as db:
+            budget = self.budgets.get(kind.value)
+            if budget is not None:
+                used = db.execute("SELECT COUNT(*) FROM items WHERE answered_kind=? AND answered_round=?",
+                                  (kind.value, self.round)).fetchone()[0]
+                held = db.execute("SELECT COUNT(*) FROM items WHERE state='claimed' AND lease_kind=?",
+                                  (kind.value,)).fetchone()[0]
+                if used + held >= budget:
+                    return None
+            sql = "SELECT id, attempts, report FROM items WHERE state='pending'"
+            if kind == WorkerKind.HUMAN:
+                sql += (" AND cluster NOT IN (SELECT cluster FROM items WHERE (state='claimed' AND lease_kind='human') "
+                        "OR answered_kind='human')")
+            row = db.execute(sql + " ORDER BY priority DESC, submitted_at LIMIT 1").fetchone()
+            if row is None:
+                return None
+            item_id, attempts, report = row
+            lease_id, expires = uuid.uuid4().hex, now + self.lease_s
+            db.execute("UPDATE items SET state='claimed', attempts=attempts+1, lease_id=?, lease_worker=?, lease_kind=?, "
+                       "lease_expires=?, updated_at=? WHERE id=?",
+                       (lease_id, worker_id, kind.value, expires, now, item_id))
+            self._event(db, item_id, ItemState.CLAIMED, now, worker_id, f"{kind.value}, attempt {attempts + 1}")
+        return Claim(item_id=item_id, lease_id=lease_id, lease_expires=expires, attempts=attempts + 1,
+                     report=FailureReport.model_validate_json(report), takeover_before_s=takeover_before_s)
+
+    def _leased(self, db, lease_id: str, now: float) -> tuple[str, str, float]:
+        row = db.execute("SELECT id, lease_worker, lease_expires FROM items WHERE state='claimed' AND lease_id=?",
+                         (lease_id,)).fetchone()
+        if row is None:
+            raise LeaseError(f"lease {lease_id!r} is not held: unknown, already answered or released, or expired "
+                             "and returned to the queue")
+        if row[2] < now:
+            raise LeaseError(f"lease {lease_id!r} on item {row[0]} expired {now - row[2]:.1f} s ago")
+        return row
+
+    def extend(self, lease_id: str) -> float:
+        """Extend a current lease by ``lease_s``; returns the new expiry."""
+        now = time.time()
+        with self._tx() as db:
+            item_id, _, _ = self._leased(db, lease_id, now)
+            db.execute("UPDATE items SET lease_expires=?, updated_at=? WHERE id=?", (now + self.lease_s, now, item_id))
+        return now + self.lease_s
+
+    def release(self, lease_id: str, reason: str = "released") -> QueueItem:
+        """Give an item back (it counts as an attempt)."""
+        now = time.time()
+        with self._tx() as db:
+            item_id, worker, _ = self._leased(db, lease_id, now)
+            self._return(db, item_id, worker, f"released by {worker}: {reason}", now)
+        return self.show(item_id)
+
+    def reject(self, lease_id: str, reason: str) -> QueueItem:
+        """A worker marks the report as bad: the item goes to the dead letters with the reason."""
+        now = time.time()
+        with self._tx() as db:
+            item_id, worker, _ = self._leased(db, lease_id, now)
+            why = f"rejected by {worker}: {reason}"
+            db.execute("UPDATE items SET state='dead', dead_reason=?, lease_id=NULL, lease_expires=NULL, updated_at=? "
+                       "WHERE id=?", (why, now, item_id))
+            self._event(db, item_id, ItemState.DEAD, now, worker, why)
+        return self.show(item_id)
+
+    def _return(self, db, item_id: str, worker: str | None, why: str, now: float) -> None:
+        attempts, reasons = db.execute("SELECT attempts, COALESCE(dead_reason, '') FROM items WHERE id=?",
+                                       (item_id,)).fetchone()
+        if attempts >= self.max_attempts:
+            all_reasons = "; ".join([r for r in reasons.split("; ") if r] + [why])
+            db.execute("UPDATE items SET state='dead', dead_reason=?, lease_id=NULL, lease_expires=NULL, updated_at=? "
+                       "WHERE id=?", (f"{attempts} attempts: {all_reasons}", now, item_id))
+            self._event(db, item_id, ItemState.DEAD, now, worker, f"max attempts ({attempts}); {why}")
+        else:
+            # dead_reason keeps the history of returns until the item dies or is answered
+            db.execute("UPDATE items SET state='pending', lease_id=NULL, lease_worker=NULL, lease_kind=NULL, "
+                       "lease_expires=NULL, dead_reason=?, updated_at=? WHERE id=?",
+                       ("; ".join([r for r in reasons.split("; ") if r] + [why]), now, item_id))
+            self._event(db, item_id, ItemState.PENDING, now, worker, why)
+
+    def sweep(self, now: float | None = None) -> list[str]:
+        """Return every expired lease's item to pending (or the dead letters); returns their ids."""
+        now = time.time() if now is None else now
+        with self._tx() as db:
+            rows = db.execute("SELECT id, lease_worker FROM items WHERE state='claimed' AND lease_expires<?",
+                              (now,)).fetchall()
+            for item_id, worker in rows:
+                self._return(db, item_id, worker, f"lease of {worker} expired", now)
+        if rows:
+            log.info("sweeper returned %d expired lease(s)", len(rows))
+        return [r[0] for r in rows]
+
+    # -- answer ----------------------------------------------------------------------------
+    def answer(self, record: TakeoverRecord, verify: Verifier | None = None) -> QueueItem:
+        """Validate and commit a worker's answer.
+
+        The lease must be current; the record must answer the claimed report; ``verify``
+        (re-simulation) must accept it. Verification runs outside the database lock.
+        """
+        now = time.time()
+        with self._lock:
+            row = self._conn.execute("SELECT id, report FROM items WHERE state='claimed' AND lease_id=?",
+                                     (record.lease_id,)).fetchone()
+        if row is None:
+            raise LeaseError(f"answer for lease {record.lease_id!r}: no item is claimed under it (unknown, expired and "
+                             "returned, or already answered)")
+        item_id, report_json = row
+        if record.episode_id != item_id:
+            raise AnswerRejected(f"answer names episode {record.episode_id}, but lease {record.lease_id} holds {item_id}")
+        stored = FailureReport.model_validate_json(report_json)
+        if record.report != stored:
+            raise AnswerRejected(f"answer for {item_id}: its report is not the one that was claimed")
+        if verify is not None:
+            verify(record, stored)
+        with self._tx() as db:
+            self._leased(db, record.lease_id, time.time())  # still ours after the (slow) verification
+            db.execute("UPDATE items SET state='answered', record=?, answered_kind=?, answered_round=?, lease_id=NULL, "
+                       "lease_expires=NULL, updated_at=? WHERE id=?",
+                       (record.model_dump_json(by_alias=True), record.worker_kind.value, self.round, now, item_id))
+            detail = record.outcome.value + ("" if record.outcome == TakeoverOutcome.RECOVERED
+                                             else f": {record.outcome_reason}")
+            self._event(db, item_id, ItemState.ANSWERED, now, record.worker_id, detail)
+        return self.show(item_id)
+
+    def consume(self, item_ids: list[str], round_: int) -> list[str]:
+        """Mark answered items as used by learner round ``round_``; the queue's round moves past it."""
+        now = time.time()
+        with self._tx() as db:
+            done = []
+            for item_id in item_ids:
+                row = db.execute("SELECT state FROM items WHERE id=?", (item_id,)).fetchone()
+                if row is None:
+                    raise UnknownItemError(f"unknown item {item_id!r}")
+                if row[0] != ItemState.ANSWERED.value:
+                    raise QueueError(f"item {item_id} is {row[0]}; only answered items can be consumed")
+                db.execute("UPDATE items SET state='consumed', consumed_round=?, updated_at=? WHERE id=?",
+                           (round_, now, item_id))
+                self._event(db, item_id, ItemState.CONSUMED, now, None, f"round {round_}")
+                done.append(item_id)
+            db.execute("UPDATE meta SET value=? WHERE key='round' AND CAST(value AS INTEGER) <= ?",
+                       (str(round_ + 1), round_))
+        return done
+
+    # -- queries ---------------------------------------------------------------------------
+    _COLS = ("id, state, family, reason, severity, priority, cluster, attempts, submitted_at, updated_at, "
+             "lease_worker, lease_expires, consumed_round, dead_reason")
+
+    def _item(self, row, full: bool = False) -> QueueItem:
+        doc = dict(zip([c.strip() for c in self._COLS.split(",")], row[:14]))
+        if doc["state"] != ItemState.CLAIMED.value:
+            doc["lease_worker"], doc["lease_expires"] = (doc["lease_worker"] if doc["state"] == "answered" else None,
+                                                         None)
+        if doc["state"] == ItemState.PENDING.value:
+            doc["dead_reason"] = None
+        if full:
+            with self._lock:
+                doc["history"] = [{"state": s, "at": at, "worker": w, "detail": d} for s, at, w, d in self._conn.execute(
+                    "SELECT state, at, worker, detail FROM events WHERE item_id=? ORDER BY seq", (doc["id"],))]
+            doc["report"] = json.loads(row[14])
+            doc["record"] = json.loads(row[15]) if row[15] else None
+        return QueueItem.model_validate(doc)
+
+    def show(self, item_id: str) -> QueueItem:
+        with self._lock:
+            row = self._conn.execute(f"SELECT {self._COLS}, report, record FROM items WHERE id=?", (item_id,)).fetchone()
+            if row is None:
+                import difflib
+
+                ids = [r[0] for r in self._conn.execute("SELECT id FROM items ORDER BY submitted_at DESC LIMIT 1000")]
+                close = [i for i in ids if i.startswith(item_id)] or difflib.get_close_matches(item_id, ids, n=3)
+                raise UnknownItemError(f"unknown item {item_id!r}" + (f"; did you mean {', '.join(close)}?" if close else ""))
+        return self._item(row, full=True)
+
+    def ls(self, state: ItemState | None = None, limit: int = 100) -> list[QueueItem]:
+        sql = f"SELECT {self._COLS} FROM items"
+        args: tuple = ()
+        if state is not None:
+            sql += " WHERE state=?"
+            args = (state.value,)
+        with self._lock:
+            rows = self._conn.execute(sql + " ORDER BY priority DESC, submitted_at LIMIT ?", (*args, limit)).fetchall()
+        return [self._item(r) for r in rows]
+
+    def stats(self, window_s: float = 600.0) -> dict[str, Any]:
+        now = time.time()
+        with self._lock:
+            depth = {s.value: 0 for s in ItemState}
+            depth.update(dict(self._conn.execute("SELECT state, COUNT(*) FROM items GROUP BY state").fetchall()))
+            oldest = self._conn.execute("SELECT MIN(submitted_at) FROM items WHERE state='pending'").fetchone()[0]
+            per_kind = dict(self._conn.execute(
+                "SELECT i.answered_kind, COUNT(*) FROM events e JOIN items i ON i.id=e.item_id "
+                "WHERE e.state='answered' AND e.at>=? GROUP BY i.answered_kind", (now - window_s,)).fetchall())
+            by_family = {f: dict(zip(("pending", "answered", "dead"), c)) for f, *c in self._conn.execute(
+                "SELECT family, SUM(state='pending'), SUM(state IN ('answered', 'consumed')), SUM(state='dead') "
+                "FROM items GROUP BY family").fetchall()}
+            clusters = self._conn.execute("SELECT COUNT(DISTINCT cluster) FROM items").fetchone()[0]
+        minutes = window_s / 60.0
+        return {"depth": depth, "oldest_pending_age_s": (now - oldest) if oldest else None,
+                "answers_per_minute": {k: round(v / minutes, 3) for k, v in per_kind.items()},
+                "window_s": window_s, "round": self.round, "clusters": clusters, "by_family": by_family,
+                "budgets": self.budgets}

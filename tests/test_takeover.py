@@ -1,0 +1,398 @@
+"""The takeover queue and its oracle worker: real SQLite, real zenoh sessions on loopback,
+real highway-env failures, real processes killed with SIGKILL."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import time
+from pathlib import Path
+
+import pytest
+
+from corevla.config import CorevlaConfig
+from corevla.episode.rollout import run_episode
+from corevla.episode.takeover import verify_record
+from corevla.policy.builtin import make_policy
+from corevla.queue_client import QueueClient, Spool
+from corevla.scenarios.suite import ScenarioSuite
+from corevla.takeover import (
+    AnswerRejected,
+    ItemState,
+    LeaseError,
+    TakeoverOutcome,
+    WorkerKind,
+)
+from corevla.transport import Keys, free_port, open_session
+from takeover.oracle import oracle_answer
+from takeover.queue_store import QueueStore, cluster_of
+from takeover.service import QueueService
+from tests.conftest import COREVLA
+
+DETECTORS = CorevlaConfig().detectors
+
+
+@pytest.fixture(scope="module")
+def failure():
+    """A real failure: the idm demonstrator crashes in cut-in, collection seed 0."""
+    suite = ScenarioSuite.default()
+    res = run_episode(suite.get("cut-in"), 0, make_policy("idm"), DETECTORS)
+    assert res.failure_report is not None and not res.success
+    return res.failure_report
+
+
+def synthetic(report, i: int, **update):
+    """A distinct report (own id) for queue-logic tests that do not re-simulate."""
+    return report.model_copy(update={"episode_id": f"syn-{i:05d}", **update})
+
+
+@pytest.fixture
+def store(tmp_path):
+    s = QueueStore(tmp_path / "queue.db", lease_s=60, max_attempts=2, budgets={"human": 2})
+    yield s
+    s.close()
+
+
+# -- the store's logic, on a real SQLite file ------------------------------------------------
+def test_submit_is_idempotent_and_durable(store, failure, tmp_path):
+    a = store.submit(failure)
+    b = store.submit(failure)
+    assert a.created and not b.created and a.item_id == b.item_id == failure.episode_id
+    store.close()
+    again = QueueStore(tmp_path / "queue.db")
+    try:
+        assert [i.id for i in again.ls()] == [failure.episode_id]
+        assert again.show(failure.episode_id).report == failure
+    finally:
+        again.close()
+
+
+def test_priority_severity_rarity_novelty(store, failure):
+    store.submit(synthetic(failure, 1, severity=0.5))
+    store.submit(synthetic(failure, 2, severity=0.5))  # same family and cluster: less rare, less novel
+    store.submit(synthetic(failure, 3, severity=0.9))
+    p = {i.id: i.priority for i in store.ls()}
+    assert p["syn-00001"] > p["syn-00002"]
+    claim = store.claim("w", WorkerKind.ORACLE)
+    assert claim.item_id == "syn-00003"  # most severe first
+
+
+def test_leases_expire_and_items_die_after_max_attempts(store, failure):
+    store.submit(failure)
+    c1 = store.claim("w1", WorkerKind.ORACLE)
+    assert store.claim("w2", WorkerKind.ORACLE) is None  # nothing else pending
+    assert store.extend(c1.lease_id) > c1.lease_expires - 1
+    assert store.sweep(now=time.time() + 3600) == [failure.episode_id]  # the lease expired
+    with pytest.raises(LeaseError):
+        store.extend(c1.lease_id)
+    c2 = store.claim("w2", WorkerKind.ORACLE)
+    assert c2.attempts == 2
+    store.sweep(now=time.time() + 3600)
+    item = store.show(failure.episode_id)
+    assert item.state == ItemState.DEAD and "lease of w1 expired" in item.dead_reason
+    assert "lease of w2 expired" in item.dead_reason
+    assert [h["state"] for h in item.history] == ["pending", "claimed", "pending", "claimed", "dead"]
+
+
+def test_release_and_reject(store, failure):
+    store.submit(failure)
+    store.submit(synthetic(failure, 1))
+    c = store.claim("w", WorkerKind.ORACLE)
+    assert store.release(c.lease_id, "shutting down").state == ItemState.PENDING
+    c = store.claim("w", WorkerKind.ORACLE)
+    dead = store.reject(c.lease_id, "the replay key is from a broken build")
+    assert dead.state == ItemState.DEAD and "broken build" in dead.dead_reason
+
+
+def test_human_claims_skip_duplicate_clusters_and_respect_the_budget(store, failure):
+    for i in range(4):
+        store.submit(synthetic(failure, i))
+    other = synthetic(failure, 9, situation={**failure.situation, "ego_speed": 3.0})
+    store.submit(other)
+    assert cluster_of(other) != cluster_of(failure)
+    h1 = store.claim("alice", WorkerKind.HUMAN)
+    h2 = store.claim("bob", WorkerKind.HUMAN)
+    assert cluster_of(h1.report) != cluster_of(h2.report)  # one human per cluster
+    assert store.claim("carol", WorkerKind.HUMAN) is None  # clusters covered (and the budget of 2 is held)
+    assert store.claim("oracle", WorkerKind.ORACLE) is not None  # oracles are not deduplicated
+
+
+def test_consume_marks_the_round(store, failure):
+    store.submit(failure)
+    c = store.claim("w", WorkerKind.ORACLE)
+    rec = oracle_answer(c, ScenarioSuite.default(), DETECTORS, worker_id="w")
+    store.answer(rec)
+    assert store.consume([failure.episode_id], 1) == [failure.episode_id]
+    item = store.show(failure.episode_id)
+    assert item.state == ItemState.CONSUMED and item.consumed_round == 1 and store.round == 2
+    stats = store.stats()
+    assert stats["depth"]["consumed"] == 1 and stats["answers_per_minute"]["oracle"] > 0
+
+
+def test_a_foreign_database_is_refused(tmp_path):
+    (tmp_path / "q.db").write_bytes(b"definitely not sqlite" * 50)
+    with pytest.raises(Exception, match="not a usable corevla queue database"):
+        QueueStore(tmp_path / "q.db")
+
+
+# -- the oracle and the answer check ---------------------------------------------------------
+def test_oracle_recovers_a_real_failure_and_the_record_verifies(failure):
+    suite = ScenarioSuite.default()
+    from corevla.takeover import Claim
+
+    claim = Claim(item_id=failure.episode_id, lease_id="l", lease_expires=0, attempts=1, report=failure,
+                  takeover_before_s=3.0)
+    rec = oracle_answer(claim, suite, DETECTORS, worker_id="o")
+    assert rec.outcome == TakeoverOutcome.RECOVERED and rec.success
+    assert rec.start_step <= failure.step - 6  # 3 s at 2 Hz before the failure, or earlier
+    assert rec.attention_target is not None and rec.attention_target.kind == "vehicle"
+    assert rec.policy_actions[0] == failure.replay_key.actions[rec.start_step]
+    res = verify_record(rec, failure, suite, DETECTORS)
+    assert res.digest == rec.digest
+    # A record whose actions are not the ones it claims fails the check ...
+    with pytest.raises(AnswerRejected, match="outcome does not hold|digest"):
+        verify_record(rec.model_copy(update={"takeover_actions": [4] * len(rec.takeover_actions)}), failure, suite,
+                      DETECTORS)
+    # ... and so does one that does not start from the claimed episode.
+    other = failure.model_copy(update={"replay_key": failure.replay_key.model_copy(
+        update={"step_digests": ["0" * 16] * len(failure.replay_key.step_digests)})})
+    with pytest.raises(AnswerRejected, match="does not replay to the claimed episode"):
+        verify_record(rec.model_copy(update={"report": other}), other, suite, DETECTORS)
+
+
+# -- the service over zenoh ------------------------------------------------------------------
+class Served:
+    def __init__(self, tmp_path: Path, **store_kw) -> None:
+        self.endpoint = f"tcp/127.0.0.1:{free_port()}"
+        self.keys = Keys("corevla", f"q{free_port()}")
+        self.store = QueueStore(tmp_path / "queue.db", **store_kw)
+        self.server = open_session("router", listen=[self.endpoint])
+        self.svc = QueueService(self.store, self.server, self.keys, ScenarioSuite.default(), DETECTORS, sweep_s=0.2)
+        self.session = open_session("client", connect=[self.endpoint])
+        self.client = QueueClient(self.session, self.keys)
+        self.client.wait_ready(20)
+
+    def close(self) -> None:
+        self.session.close()
+        self.svc.close()
+        self.server.close()
+        self.store.close()
+
+
+@pytest.fixture
+def served(tmp_path):
+    s = Served(tmp_path, lease_s=60.0)
+    yield s
+    s.close()
+
+
+def test_service_refuses_bad_input_and_keeps_serving(served, failure):
+    s, keys = served.session, served.keys
+
+    def err_of(op, payload):
+        replies = list(s.get(f"{keys.root}/queue/rpc/{op}", payload=payload, timeout=10))
+        assert len(replies) == 1 and replies[0].err is not None
+        return json.loads(replies[0].err.payload.to_bytes())
+
+    assert err_of("submit", b"nope")["type"] == "bad_request"
+    assert err_of("submit", b'{"report": {"episode_id": 3}}')["type"] == "bad_request"
+    assert err_of("claim", b'{"worker_id": "w", "kind": "robot"}')["type"] == "bad_request"
+    assert err_of("show", b'{"id": "nothing"}')["type"] == "unknown_item"
+    ack = served.client.submit(failure)  # still serving
+    assert ack.created
+    claim = served.client.claim("w", WorkerKind.ORACLE)
+    rec = oracle_answer(claim, ScenarioSuite.default(), DETECTORS, worker_id="w")
+    with pytest.raises(LeaseError):  # an unknown lease
+        served.client.answer(rec.model_copy(update={"lease_id": "forged"}))
+    bad = rec.model_copy(update={"takeover_actions": [4] * len(rec.takeover_actions)})
+    with pytest.raises(AnswerRejected, match="outcome does not hold|digest"):
+        served.client.answer(bad)
+    lying = rec.model_copy(update={"success": False, "failure_reason": "collision"})
+    with pytest.raises(AnswerRejected, match="claimed outcome does not hold"):
+        served.client.answer(lying)
+    served.client.extend(claim.lease_id)
+    item = served.client.answer(rec)
+    assert item.state == ItemState.ANSWERED and item.record.outcome == TakeoverOutcome.RECOVERED
+    with pytest.raises(LeaseError):  # answered already: the lease is gone
+        served.client.answer(rec)
+
+
+def test_an_answer_after_the_lease_expired_is_refused(tmp_path, failure):
+    served = Served(tmp_path, lease_s=2.0)
+    try:
+        served.client.submit(failure)
+        claim = served.client.claim("slow", WorkerKind.ORACLE)
+        rec = oracle_answer(claim, ScenarioSuite.default(), DETECTORS, worker_id="slow")
+        time.sleep(max(0.0, claim.lease_expires + 0.5 - time.time()))  # the sweeper runs every 0.2 s
+        with pytest.raises(LeaseError):
+            served.client.answer(rec)
+        item = served.client.show(failure.episode_id)
+        assert item.state == ItemState.PENDING and "lease of slow expired" in item.history[-1]["detail"]
+    finally:
+        served.close()
+
+
+# -- reliability: processes killed with SIGKILL ----------------------------------------------
+def _serve(tmp_path: Path, port: int, run: str, *extra: str) -> subprocess.Popen:
+    p = subprocess.Popen([COREVLA, "queue", "serve", "--listen", f"tcp/127.0.0.1:{port}", "--workdir", str(tmp_path),
+                          "--set", f"run.name={run}", *extra], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                         text=True, cwd=tmp_path)
+    return p
+
+
+def _client(port: int, run: str):
+    deadline = time.time() + 60
+    while True:  # the service's router comes up a moment after the process starts
+        try:
+            session = open_session("client", connect=[f"tcp/127.0.0.1:{port}"])
+            break
+        except Exception:
+            if time.time() > deadline:
+                raise
+            time.sleep(0.2)
+    client = QueueClient(session, Keys("corevla", run), timeout=2.0)
+    client.wait_ready(60)
+    return session, client
+
+
+def test_kill9_the_queue_mid_stream_loses_no_acknowledged_report(tmp_path, failure):
+    port, run = free_port(), f"k{free_port()}"
+    srv = _serve(tmp_path, port, run)
+    session, client = _client(port, run)
+    acked: list[str] = []
+    try:
+        for i in range(2000):
+            if i == 300:
+                os.kill(srv.pid, signal.SIGKILL)  # in the middle of the stream
+            try:
+                acked.append(client.submit(synthetic(failure, i)).item_id)
+            except Exception:
+                if i < 300:
+                    raise
+                break
+        assert len(acked) >= 300
+    finally:
+        session.close()
+        srv.wait(timeout=10)
+    srv = _serve(tmp_path, port, run)
+    session, client = _client(port, run)
+    try:
+        stored = {i.id for i in client.ls(limit=10000)}
+        assert set(acked) <= stored  # every acknowledged report survived
+        for item_id in acked[:50] + acked[-50:]:  # a resubmission finds it, never queues it twice
+            ack = client.submit(synthetic(failure, int(item_id.split("-")[1])))
+            assert not ack.created
+        assert len(client.ls(limit=10000)) == len(stored)
+    finally:
+        session.close()
+        srv.terminate()
+        srv.wait(timeout=20)
+
+
+def test_kill9_a_worker_holding_a_lease_another_answers(tmp_path, failure):
+    port, run = free_port(), f"w{free_port()}"
+    srv = _serve(tmp_path, port, run, "--set", "queue.lease_s=3")
+    session, client = _client(port, run)
+    try:
+        client.submit(failure)
+        args = ["takeover", "--worker", "oracle", "--connect", f"tcp/127.0.0.1:{port}", "--set", f"run.name={run}",
+                "--max-items", "1", "--workdir", str(tmp_path)]
+        doomed = subprocess.Popen([COREVLA, *args, "--id", "doomed"], cwd=tmp_path, stdout=subprocess.PIPE,
+                                  stderr=subprocess.PIPE, text=True)
+        deadline = time.time() + 60
+        while client.show(failure.episode_id).state != ItemState.CLAIMED and time.time() < deadline:
+            time.sleep(0.05)
+        assert client.show(failure.episode_id).state == ItemState.CLAIMED
+        doomed.kill()  # SIGKILL while it holds the lease
+        doomed.wait(timeout=10)
+        rescuer = subprocess.run([COREVLA, *args, "--id", "rescuer"], cwd=tmp_path, capture_output=True,
+                                 text=True, timeout=180)
+        assert rescuer.returncode == 0, rescuer.stderr
+        assert "recovered 1" in rescuer.stdout, rescuer.stdout + rescuer.stderr
+        item = client.show(failure.episode_id)
+        assert item.state == ItemState.ANSWERED and item.record.worker_id == "rescuer"
+        states = [(h["state"], h["worker"]) for h in item.history]
+        assert states[:3] == [("pending", failure.sender), ("claimed", "doomed"), ("pending", "doomed")]
+        assert states[-2:] == [("claimed", "rescuer"), ("answered", "rescuer")]
+    finally:
+        session.close()
+        srv.terminate()
+        srv.wait(timeout=20)
+
+
+def test_kill9_an_actor_before_the_ack_the_report_arrives_after_restart(tmp_path):
+    port, run = free_port(), f"a{free_port()}"
+    router = open_session("router", listen=[f"tcp/127.0.0.1:{port}"])  # no queue yet: nothing acknowledges
+    actor_args = [COREVLA, "actor", "--connect", f"tcp/127.0.0.1:{port}", "--id", "actor-x", "--workdir", str(tmp_path),
+                  "--set", f"run.name={run}", "--set", "scenarios.mix={cut-in: 1}", "--set", "actor.record=false",
+                  "--set", "actor.seed_set=gate", "--set", "queue.timeout=1"]
+    spool = tmp_path / "spool" / "actor-x"
+    actor = subprocess.Popen([*actor_args, "--forever"], cwd=tmp_path, stdout=subprocess.PIPE,
+                             stderr=subprocess.PIPE, text=True)
+    try:
+        deadline = time.time() + 120
+        while not list(spool.glob("*.json")) and time.time() < deadline:
+            time.sleep(0.1)
+        spooled = sorted(p.stem for p in spool.glob("*.json"))
+        assert spooled, "the actor flagged nothing within 2 minutes"
+        actor.kill()  # flagged, not acknowledged
+        actor.wait(timeout=10)
+        leftover = {r.episode_id for r in Spool(spool).pending()}
+        assert set(spooled) <= leftover
+        srv = _serve(tmp_path, free_port(), run, "--connect", f"tcp/127.0.0.1:{port}")
+        try:
+            session = open_session("client", connect=[f"tcp/127.0.0.1:{port}"])
+            client = QueueClient(session, Keys("corevla", run), timeout=2.0)
+            client.wait_ready(60)
+            restarted = subprocess.run([*actor_args, "--episodes", "1"], cwd=tmp_path, capture_output=True, text=True,
+                                       timeout=180)
+            assert restarted.returncode == 0, restarted.stderr
+            queued = {i.id for i in client.ls(limit=1000)}
+            assert set(spooled) <= queued  # the report arrived after the restart
+            assert not list(spool.glob("*.json"))  # and left the spool once acknowledged
+            session.close()
+        finally:
+            srv.terminate()
+            srv.wait(timeout=20)
+    finally:
+        if actor.poll() is None:
+            actor.kill()
+        router.close()
+
+
+# -- the CLI, end to end ---------------------------------------------------------------------
+def test_rollout_submit_takeover_show(cli, cli_popen, tmp_path):
+    port, run = free_port(), f"c{free_port()}"
+    common = ["--set", f"run.name={run}", "--workdir", str(tmp_path / "wd")]
+    conn = ["--connect", f"tcp/127.0.0.1:{port}"]
+    srv = cli_popen("queue", "serve", "--listen", f"tcp/127.0.0.1:{port}", *common)
+    r = cli("rollout", "--scenario", "cut-in", "--seed", "0", "--policy", "idm", "--json")
+    assert r.returncode == 0 and json.loads(r.stdout)["failure_report"] is not None
+    (tmp_path / "r.json").write_text(r.stdout)
+    deadline = time.time() + 60
+    while True:
+        sub = cli("queue", "submit", tmp_path / "r.json", "--json", *conn, *common)
+        if sub.returncode == 0 or time.time() > deadline:
+            break
+        time.sleep(0.5)
+    assert sub.returncode == 0, sub.stderr
+    item_id = json.loads(sub.stdout)["item_id"]
+    again = cli("queue", "submit", "-", *conn, *common, env=None)
+    assert again.returncode != 0  # stdin was empty: a clear error, no traceback
+    assert "Traceback" not in again.stderr
+    work = cli("takeover", "--worker", "oracle", "--max-items", "1", "--json", *conn, *common, timeout=300)
+    assert work.returncode == 0, work.stderr
+    show = cli("queue", "show", item_id, "--json", *conn, *common)
+    item = json.loads(show.stdout)
+    assert item["state"] == "answered" and item["record"]["outcome"] == "recovered" and item["record"]["success"]
+    stats = json.loads(cli("queue", "stats", "--json", *conn, *common).stdout)
+    assert stats["depth"]["answered"] == 1
+    garbage = tmp_path / "g.json"
+    garbage.write_text('{"schema": "corevla.failure_report/1", "episode_id": 5}')
+    bad = cli("queue", "submit", garbage, *conn, *common)
+    assert bad.returncode == 2 and "malformed FailureReport" in bad.stderr
+    srv.terminate()
+    srv.wait(timeout=20)
+
