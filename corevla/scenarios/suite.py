@@ -138,8 +138,9 @@ BUILTIN_FAMILIES: tuple[ScenarioFamily, ...] = (
                    "Three-lane highway with on-ramp traffic merging into the right lane.", _SUCCESS,
                    F.MergeRampEnv),
     ScenarioFamily("stalled-reveal", FamilyKind.LONG_TAIL,
-                   "On a wet road (the ego brakes at 5-6.5 m/s2 at most) the lead changes lanes late and "
-                   "reveals a broken-down car standing in the ego's lane; under line-of-sight observation the car is hidden until the lead moves away.",
+                   "On a wet road (the ego brakes at 4-5 m/s2 at most) the lead changes lanes late (6-20 m before it) and "
+                   "reveals a broken-down car standing in the ego's lane; cars beside the ego keep the escape lanes busy; "
+                   "under line-of-sight observation the car is hidden until the lead moves away.",
                    _SUCCESS, F.StalledRevealEnv),
     ScenarioFamily("cut-in", FamilyKind.LONG_TAIL,
                    "A car in the next lane cuts in abruptly a few metres ahead and then brakes.",
