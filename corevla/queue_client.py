@@ -19,6 +19,7 @@ from typing import Any
 
 import zenoh
 
+from corevla.durable import fsync_dir
 from corevla.rpc import RpcClient, ServiceUnavailable
 from corevla.schemas import FailureReport, WireError, decode
 from corevla.takeover import (
@@ -119,11 +120,7 @@ class Spool:
             fh.flush()
             os.fsync(fh.fileno())
         os.replace(tmp, target)
-        fd = os.open(self.dir, os.O_RDONLY)
-        try:
-            os.fsync(fd)
-        finally:
-            os.close(fd)
+        fsync_dir(self.dir)
         return target
 
     def remove(self, episode_id: str) -> None:

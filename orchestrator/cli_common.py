@@ -33,3 +33,25 @@ def handle_errors(fn):
             raise typer.Exit(exc.exit_code) from None
 
     return wrapper
+
+
+def service_session(cfg, listen: list[str] | None, connect: list[str] | None):
+    """The zenoh session of a service role: a client of ``connect``, else a router on ``listen``
+    (default ``zenoh.listen``, port 0 → a free port). Returns (session, endpoints, how)."""
+    from corevla.transport import concrete_endpoints, open_session
+
+    if connect:
+        return open_session("client", connect=list(connect), scouting=cfg.zenoh.scouting), list(connect), "connected to"
+    eps = concrete_endpoints(list(listen or cfg.zenoh.listen))
+    return open_session("router", listen=eps, scouting=cfg.zenoh.scouting), eps, "listening on"
+
+
+def stop_on_signals():
+    """An event set by SIGINT or SIGTERM: services stop cleanly (and exit 0) when asked to."""
+    import signal
+    import threading
+
+    stop = threading.Event()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, lambda *_: stop.set())
+    return stop

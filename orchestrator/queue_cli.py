@@ -4,9 +4,7 @@ from __future__ import annotations
 
 import datetime as dt
 import json
-import signal
 import sys
-import threading
 from pathlib import Path
 from typing import Annotated, Optional
 
@@ -15,7 +13,8 @@ from rich.table import Table
 
 from corevla.config import CorevlaConfig, load_config
 from corevla.errors import CorevlaError
-from orchestrator.cli_common import ConfigOpt, ConnectOpt, JsonOpt, SetOpt, WorkdirOpt, err, handle_errors, out
+from orchestrator.cli_common import (ConfigOpt, ConnectOpt, JsonOpt, SetOpt, WorkdirOpt, err, handle_errors, out,
+                                     service_session, stop_on_signals)
 
 app = typer.Typer(no_args_is_help=True, help="The takeover queue: durable, leased, prioritised failure reports.")
 
@@ -42,27 +41,21 @@ def serve(listen: Annotated[Optional[list[str]], typer.Option(help="Listen on th
           connect: ConnectOpt = None, config: ConfigOpt = None, set_: SetOpt = None, workdir: WorkdirOpt = None) -> None:
     """Serve the takeover queue over zenoh until interrupted (the queue database's single owner)."""
     from corevla.scenarios.suite import ScenarioSuite
-    from corevla.transport import Keys, concrete_endpoints, open_session
+    from corevla.transport import Keys
     from takeover.queue_store import QueueStore
     from takeover.service import serve as run_service
 
     cfg = load_config(config, set_ or [], workdir)
-    if connect:
-        session, where = open_session("client", connect=list(connect), scouting=cfg.zenoh.scouting), list(connect)
-    else:
-        eps = concrete_endpoints(list(listen or cfg.zenoh.listen))
-        session, where = open_session("router", listen=eps, scouting=cfg.zenoh.scouting), eps
+    session, where, how = service_session(cfg, listen, connect)
     q = cfg.queue
     store = QueueStore(q.db_path(cfg.run.workdir), lease_s=q.lease_s, max_attempts=q.max_attempts,
                        budgets={"human": q.budget_human, "oracle": q.budget_oracle})
-    stop = threading.Event()
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(sig, lambda *_: stop.set())
+    stop = stop_on_signals()
     keys = Keys(cfg.zenoh.prefix, cfg.run.name)
 
     def ready(_svc) -> None:
         err.print(f"queue service: database {store.path}, keys {keys.root}/queue/**, "
-                  f"{'connected to' if connect else 'listening on'} {', '.join(where)}", highlight=False)
+                  f"{how} {', '.join(where)}", highlight=False)
         err.print("ready", highlight=False)
 
     try:

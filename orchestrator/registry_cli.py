@@ -9,9 +9,7 @@ from __future__ import annotations
 import contextlib
 import datetime as dt
 import json
-import signal
 import sys
-import threading
 from pathlib import Path
 from typing import Annotated, Any, Iterator, Optional
 
@@ -19,7 +17,8 @@ import typer
 from rich.table import Table
 
 from corevla.config import CorevlaConfig, load_config
-from orchestrator.cli_common import ConfigOpt, JsonOpt, SetOpt, WorkdirOpt, err, handle_errors, out
+from orchestrator.cli_common import (ConfigOpt, JsonOpt, SetOpt, WorkdirOpt, err, handle_errors, out, service_session,
+                                     stop_on_signals)
 from corevla.registry_api import (
     GateAnnotation,
     IntegrityError,
@@ -463,25 +462,19 @@ def serve(listen: Annotated[Optional[list[str]], typer.Option(help="Listen on th
           connect: ConnectOpt = None,
           config: ConfigOpt = None, set_: SetOpt = None, workdir: WorkdirOpt = None) -> None:
     """Serve the local store over zenoh until interrupted (the store's single owner)."""
-    from corevla.transport import Keys, concrete_endpoints, open_session
+    from corevla.transport import Keys
     from registry.service import serve as run_service
     from registry.store import RegistryStore
 
     cfg = load_config(config, set_ or [], workdir)
-    if connect:
-        session, where = open_session("client", connect=list(connect), scouting=cfg.zenoh.scouting), list(connect)
-    else:
-        eps = concrete_endpoints(list(listen or cfg.zenoh.listen))
-        session, where = open_session("router", listen=eps, scouting=cfg.zenoh.scouting), eps
+    session, where, how = service_session(cfg, listen, connect)
     store = RegistryStore(cfg.registry.store_root(cfg.run.workdir), keep_days=cfg.registry.keep_days)
-    stop = threading.Event()
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(sig, lambda *_: stop.set())
+    stop = stop_on_signals()
     keys = Keys(cfg.zenoh.prefix, cfg.run.name)
 
     def ready(_svc) -> None:
         err.print(f"registry service: store {store.root}, keys {keys.root}/registry/**, "
-                  f"{'connected to' if connect else 'listening on'} {', '.join(where)}", highlight=False)
+                  f"{how} {', '.join(where)}", highlight=False)
         err.print("ready", highlight=False)
 
     try:

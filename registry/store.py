@@ -30,6 +30,7 @@ from typing import Any, Iterator
 
 import pydantic
 
+from corevla.durable import fsync_dir, write_transaction
 from corevla.registry_api import (
     DEFAULT_MODEL,
     PROTECTED_ALIASES,
@@ -104,19 +105,6 @@ def sha256_hex(data: bytes) -> str:
     return hashlib.sha256(data).hexdigest()
 
 
-def _fsync_dir(path: Path) -> None:
-    try:
-        fd = os.open(path, os.O_RDONLY)
-    except OSError:  # pragma: no cover - platforms without directory fds
-        return
-    try:
-        os.fsync(fd)
-    except OSError:  # pragma: no cover
-        pass
-    finally:
-        os.close(fd)
-
-
 class BlobStore:
     """Content-addressed files: ``blobs/sha256/<2 hex>/<64 hex>``."""
 
@@ -145,7 +133,7 @@ class BlobStore:
             fh.flush()
             os.fsync(fh.fileno())
         os.replace(tmp, target)
-        _fsync_dir(target.parent)
+        fsync_dir(target.parent)
         return sha
 
     def adopt(self, staged: Path, sha: str) -> None:
@@ -153,7 +141,7 @@ class BlobStore:
         target = self.path(sha)
         target.parent.mkdir(parents=True, exist_ok=True)
         os.replace(staged, target)
-        _fsync_dir(target.parent)
+        fsync_dir(target.parent)
 
     def read(self, sha: str) -> bytes:
         """The blob's bytes, hash-checked; :class:`IntegrityError` when missing or corrupt."""
@@ -266,21 +254,7 @@ class RegistryStore:
 
     # -- transactions ----------------------------------------------------------------------
     def _write(self):
-        store = self
-
-        class _Tx:
-            def __enter__(self_inner):
-                store._lock.acquire()
-                store._conn.execute("BEGIN IMMEDIATE")
-                return store._conn
-
-            def __exit__(self_inner, typ, exc, tb):
-                try:
-                    store._conn.execute("COMMIT" if typ is None else "ROLLBACK")
-                finally:
-                    store._lock.release()
-
-        return _Tx()
+        return write_transaction(self._conn, self._lock)
 
     def _q(self, sql: str, args: tuple = ()) -> list[tuple]:
         with self._lock:

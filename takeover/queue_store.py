@@ -24,6 +24,7 @@ import uuid
 from pathlib import Path
 from typing import Any, Callable
 
+from corevla.durable import write_transaction
 from corevla.schemas import FailureReport
 from corevla.takeover import (
     AnswerRejected,
@@ -128,21 +129,7 @@ class QueueStore:
 
     # -- plumbing --------------------------------------------------------------------------
     def _tx(self):
-        store = self
-
-        class _Tx:
-            def __enter__(self_inner):
-                store._lock.acquire()
-                store._conn.execute("BEGIN IMMEDIATE")
-                return store._conn
-
-            def __exit__(self_inner, typ, exc, tb):
-                try:
-                    store._conn.execute("COMMIT" if typ is None else "ROLLBACK")
-                finally:
-                    store._lock.release()
-
-        return _Tx()
+        return write_transaction(self._conn, self._lock)
 
     def _event(self, db, item_id: str, state: ItemState, at: float, worker: str | None = None,
                detail: str = "") -> None:

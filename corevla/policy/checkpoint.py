@@ -29,6 +29,7 @@ from safetensors import SafetensorError
 from safetensors.torch import load as st_load
 from safetensors.torch import save as st_save
 
+from corevla.durable import fsync_dir
 from corevla.errors import CorevlaError
 from corevla.policy.network import EgoAttentionPolicy, PolicySpec, build_policy
 
@@ -75,19 +76,6 @@ def _write_synced(path: Path, data: bytes) -> None:
         os.fsync(fh.fileno())
 
 
-def _fsync_dir(path: Path) -> None:
-    try:
-        fd = os.open(path, os.O_RDONLY)
-    except OSError:  # pragma: no cover - platforms without directory fds
-        return
-    try:
-        os.fsync(fd)
-    except OSError:  # pragma: no cover
-        pass
-    finally:
-        os.close(fd)
-
-
 def save_checkpoint(
     directory: str | os.PathLike[str],
     net: EgoAttentionPolicy,
@@ -127,12 +115,12 @@ def save_checkpoint(
     try:
         _write_synced(tmp / WEIGHTS_FILE, weights)
         _write_synced(tmp / SIDECAR_FILE, sidecar_bytes)
-        _fsync_dir(tmp)
+        fsync_dir(tmp)
         if target.is_dir() and any(target.iterdir()):
             trash = Path(tempfile.mkdtemp(prefix=f".{target.name}.old-", dir=target.parent))
             os.replace(target, trash)  # rename onto the (empty) trash dir
         os.replace(tmp, target)  # onto a missing or empty directory: atomic on POSIX
-        _fsync_dir(target.parent)
+        fsync_dir(target.parent)
     except OSError as exc:
         shutil.rmtree(tmp, ignore_errors=True)
         if trash is not None and not target.exists():
