@@ -56,6 +56,14 @@ class QueueUnavailable(QueueError, ServiceUnavailable):
     kind = "service"
 
 
+class SkipItem(Exception):
+    """Raised by a worker's answer function: give the item back to the queue (release)."""
+
+
+class RejectItem(Exception):
+    """Raised by a worker's answer function: the report is bad (reject: dead-lettered)."""
+
+
 def queue_error_from_wire(doc: dict[str, Any]) -> Exception:
     from corevla.rpc import RequestError
 

@@ -193,6 +193,7 @@ def takeover(worker: Annotated[str, typer.Option(help="oracle or human.")] = "or
              max_items: Annotated[Optional[int], typer.Option(help="Stop after answering this many.")] = None,
              until_empty: Annotated[bool, typer.Option(help="Stop when nothing is left to claim.")] = False,
              parallel: Annotated[int, typer.Option(help="Oracle worker processes to run side by side.")] = 1,
+             slow_motion: Annotated[float, typer.Option(help="Human console: stretch the decision period by this factor.")] = 1.0,
              config: ConfigOpt = None, set_: SetOpt = None, workdir: WorkdirOpt = None, as_json: JsonOpt = False) -> None:
     """Answer takeover requests: replay each failure to the takeover point and drive from there."""
     import os
@@ -226,12 +227,9 @@ def takeover(worker: Annotated[str, typer.Option(help="oracle or human.")] = "or
         raise typer.Exit(max(codes))
     answer_fn = None
     if kind == WorkerKind.HUMAN:
-        try:
-            from takeover.console import HumanConsole
-        except ImportError as exc:
-            raise CorevlaError(f"the human console is not available here ({exc})") from exc
+        from takeover.console import HumanConsole
 
-        answer_fn = HumanConsole(cfg, worker_id=ident or f"human-{os.getpid()}").answer
+        answer_fn = HumanConsole(cfg, worker_id=ident or f"human-{os.getpid()}", slow_motion=slow_motion).answer
     counts = run_worker(cfg, kind, ident or f"{kind.value}-{os.getpid()}", eps, max_items=max_items,
                         until_empty=until_empty, answer_fn=answer_fn,
                         progress=None if as_json else (lambda m: out.print(m, highlight=False)))

@@ -6,8 +6,8 @@ episode id, so a resubmission is idempotent. Claims are leases with a visibility
 claims an item goes to the dead letters with the reasons.
 
 Priority (fixed at submit): ``severity + 0.25 · rarity + 0.25 · novelty`` where rarity is
-``1 / (1 + items of the family already queued)`` and novelty ``1 / (1 + items in the same
-cluster)``. The cluster groups near-identical failures: same family and reason, ego speed in
+``1 / (1 + items of the family submitted before)`` and novelty ``1 / (1 + items in the same
+cluster)`` (counts kept in memory, loaded from the database at start). The cluster groups near-identical failures: same family and reason, ego speed in
 5 m/s bins, gap to the object ahead in 10 m bins, and the kind of that object. Human claims
 skip clusters a human has already claimed or answered, so a human budget is not spent on
 duplicates; per-round budgets cap the answers of each worker kind.
@@ -124,6 +124,7 @@ class QueueStore:
                         if stmt.strip():
                             db.execute(stmt)
                     db.execute("INSERT INTO meta VALUES ('format', ?), ('round', '1')", (FORMAT,))
+            self._load_counts()
         except sqlite3.DatabaseError as exc:
             raise QueueError(f"{self.path}: not a usable corevla queue database ({exc})") from exc
 
@@ -146,8 +147,20 @@ class QueueStore:
             return int(self._conn.execute("SELECT value FROM meta WHERE key='round'").fetchone()[0])
 
     # -- submit ----------------------------------------------------------------------------
+    def _load_counts(self) -> None:
+        with self._lock:
+            self._families = dict(self._conn.execute("SELECT family, COUNT(*) FROM items GROUP BY family").fetchall())
+            self._clusters = dict(self._conn.execute("SELECT cluster, COUNT(*) FROM items GROUP BY cluster").fetchall())
+
     def submit_many(self, reports: list[FailureReport]) -> list[SubmitAck]:
         """Commit reports in one transaction (group commit); each ack says whether it was new."""
+        try:
+            return self._submit_many(reports)
+        except BaseException:
+            self._load_counts()  # the transaction rolled back: so do the counters
+            raise
+
+    def _submit_many(self, reports: list[FailureReport]) -> list[SubmitAck]:
         now = time.time()
         acks = []
         with self._tx() as db:
@@ -159,9 +172,7 @@ class QueueStore:
                     continue
                 cluster = cluster_of(report)
                 fam = report.replay_key.family
-                n_family = db.execute("SELECT COUNT(*) FROM items WHERE family=? AND state IN "
-                                      "('pending', 'claimed', 'answered')", (fam,)).fetchone()[0]
-                n_cluster = db.execute("SELECT COUNT(*) FROM items WHERE cluster=?", (cluster,)).fetchone()[0]
+                n_family, n_cluster = self._families.get(fam, 0), self._clusters.get(cluster, 0)
                 priority = report.severity + 0.25 / (1 + n_family) + 0.25 / (1 + n_cluster)
                 db.execute("INSERT INTO items (id, state, family, reason, severity, priority, cluster, submitted_at, "
                            "updated_at, report) VALUES (?, 'pending', ?, ?, ?, ?, ?, ?, ?, ?)",
@@ -169,6 +180,8 @@ class QueueStore:
                             report.model_dump_json(by_alias=True)))
                 self._event(db, item_id, ItemState.PENDING, now, report.sender, "submitted")
                 acks.append(SubmitAck(item_id=item_id, created=True, state=ItemState.PENDING))
+                self._families[fam] = n_family + 1  # later reports of this batch see it
+                self._clusters[cluster] = n_cluster + 1
         return acks
 
     def submit(self, report: FailureReport) -> SubmitAck:

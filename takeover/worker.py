@@ -15,7 +15,7 @@ from corevla.config import CorevlaConfig
 from corevla.queue_client import QueueClient
 from corevla.rpc import ServiceUnavailable
 from corevla.scenarios.suite import ScenarioSuite
-from corevla.takeover import AnswerRejected, Claim, LeaseError, TakeoverRecord, WorkerKind
+from corevla.takeover import AnswerRejected, Claim, LeaseError, RejectItem, SkipItem, TakeoverRecord, WorkerKind
 from corevla.transport import Heartbeat, Keys, open_session
 
 log = logging.getLogger(__name__)
@@ -60,7 +60,8 @@ def run_worker(cfg: CorevlaConfig, kind: WorkerKind, worker_id: str, connect: li
     client = QueueClient(session, keys, timeout=cfg.queue.timeout)
     beat = Heartbeat(session, keys, "takeover", worker_id)
     say = progress or (lambda msg: log.info(msg))
-    counts = {"answered": 0, "recovered": 0, "unrecoverable": 0, "refused": 0, "lost_leases": 0}
+    counts = {"answered": 0, "recovered": 0, "unrecoverable": 0, "refused": 0, "lost_leases": 0, "skipped": 0,
+              "rejected": 0}
     if answer_fn is None:
         if kind != WorkerKind.ORACLE:
             raise ValueError("a human worker needs its console as answer_fn")
@@ -71,7 +72,7 @@ def run_worker(cfg: CorevlaConfig, kind: WorkerKind, worker_id: str, connect: li
                                  earlier_s=cfg.takeover.earlier_s, max_tries=cfg.takeover.max_tries)
     try:
         client.wait_ready(timeout=60.0)
-        while max_items is None or counts["answered"] + counts["refused"] < max_items:
+        while max_items is None or counts["answered"] + counts["refused"] + counts["rejected"] < max_items:
             claim = client.claim(worker_id, kind)
             if claim is None:
                 if until_empty:
@@ -85,7 +86,20 @@ def run_worker(cfg: CorevlaConfig, kind: WorkerKind, worker_id: str, connect: li
             # The lease is kept alive while the answer is computed and while the queue verifies it.
             keeper = LeaseKeeper(client, claim, every=max(0.2, (claim.lease_expires - time.time()) / 3))
             try:
-                record = answer_fn(claim)
+                try:
+                    record = answer_fn(claim)
+                except SkipItem as exc:
+                    client.release(claim.lease_id, str(exc))
+                    counts["skipped"] += 1
+                    say(f"{worker_id}: released {claim.item_id}: {exc}")
+                    if "quit" in str(exc):
+                        break
+                    continue
+                except RejectItem as exc:
+                    client.reject(claim.lease_id, str(exc))
+                    counts["rejected"] += 1
+                    say(f"{worker_id}: rejected {claim.item_id}: {exc}")
+                    continue
                 if keeper.lost:
                     counts["lost_leases"] += 1
                     say(f"{worker_id}: lost the lease on {claim.item_id}: {keeper.lost}")

@@ -396,3 +396,109 @@ def test_rollout_submit_takeover_show(cli, cli_popen, tmp_path):
     srv.terminate()
     srv.wait(timeout=20)
 
+
+
+# -- the human console, headless -------------------------------------------------------------
+@pytest.fixture
+def console_env(monkeypatch):
+    monkeypatch.setenv("SDL_VIDEODRIVER", "dummy")
+    monkeypatch.setenv("SDL_AUDIODRIVER", "dummy")
+
+
+def _claim(report):
+    from corevla.takeover import Claim
+
+    return Claim(item_id=report.episode_id, lease_id="lease-h", lease_expires=time.time() + 60, attempts=1,
+                 report=report, takeover_before_s=3.0)
+
+
+def test_human_console_drives_with_keys_and_clicks(console_env, failure):
+    import pygame
+
+    from takeover.console import HumanConsole
+
+    suite = ScenarioSuite.default()
+    oracle = oracle_answer(_claim(failure), suite, DETECTORS, worker_id="o")
+    keys = {0: pygame.K_LEFT, 2: pygame.K_RIGHT, 3: pygame.K_UP, 4: pygame.K_DOWN}  # LANE_LEFT, LANE_RIGHT, FASTER, SLOWER
+    phases = []
+
+    def feed(phase, step):
+        phases.append(phase)
+        if phase != "drive":
+            return
+        k = step - oracle.start_step
+        if k == 0:  # the person clicks the car that cuts in, then drives as the oracle did
+            console._draw_pending_click = True
+        a = oracle.takeover_actions[k] if k < len(oracle.takeover_actions) else 1
+        if a in keys:
+            pygame.event.post(pygame.event.Event(pygame.KEYDOWN, key=keys[a], mod=0, unicode="", scancode=0))
+
+    console = HumanConsole(CorevlaConfig(), "alice", realtime=False, feed=feed)
+    original = console._handle_events
+
+    def handle(env, allow_drive):
+        if getattr(console, "_draw_pending_click", False) and env.viewer is not None:
+            console._draw_pending_click = False
+            uid = failure.situation["other_uid"]
+            car = next(o for o in env.road.vehicles if getattr(o, "uid", None) == uid)
+            pygame.event.post(pygame.event.Event(pygame.MOUSEBUTTONDOWN, pos=env.viewer.sim_surface.pos2pix(*car.position),
+                                                 button=1))
+        return original(env, allow_drive)
+
+    console._handle_events = handle
+    rec = console.answer(_claim(failure))
+    console.close()
+    assert phases.count("replay") == oracle.start_step and "drive" in phases
+    assert rec.worker_kind == WorkerKind.HUMAN and rec.start_step == oracle.start_step
+    assert rec.takeover_actions[:len(oracle.takeover_actions)] == oracle.takeover_actions
+    assert rec.outcome == TakeoverOutcome.RECOVERED and rec.success
+    assert rec.attention_target.how == "clicked" and rec.attention_target.uid == failure.situation["other_uid"]
+    assert console.frames > len(rec.takeover_actions)
+    verify_record(rec, failure, suite, DETECTORS)  # the same check the queue runs
+
+
+@pytest.mark.parametrize("key, outcome", [("s", "skip"), ("b", "reject"), ("escape", "skip")])
+def test_human_console_skip_and_bad_report(console_env, failure, key, outcome):
+    import pygame
+
+    from corevla.takeover import RejectItem, SkipItem
+    from takeover.console import HumanConsole
+
+    def feed(phase, step):
+        if step == 0:
+            pygame.event.post(pygame.event.Event(pygame.KEYDOWN, key=pygame.key.key_code(key), mod=0, unicode="",
+                                                 scancode=0))
+
+    console = HumanConsole(CorevlaConfig(), "bob", realtime=False, feed=feed)
+    with pytest.raises(SkipItem if outcome == "skip" else RejectItem):
+        console.answer(_claim(failure))
+    console.close()
+
+
+def test_human_worker_loop_rejects_and_skips_through_the_queue(console_env, tmp_path, failure):
+    import pygame
+
+    from takeover.console import HumanConsole
+    from takeover.worker import run_worker
+
+    served = Served(tmp_path, lease_s=60.0)
+    try:
+        served.client.submit(failure)
+        served.client.submit(synthetic(failure, 1, situation={**failure.situation, "ego_speed": 1.0}))
+        presses = iter([pygame.K_b, pygame.K_s, pygame.K_ESCAPE])  # bad report, skip, quit
+
+        def feed(phase, step):
+            if step == 0:
+                pygame.event.post(pygame.event.Event(pygame.KEYDOWN, key=next(presses), mod=0, unicode="", scancode=0))
+
+        console = HumanConsole(CorevlaConfig(), "carol", realtime=False, feed=feed)
+        cfg = CorevlaConfig().model_copy(update={"run": CorevlaConfig().run.model_copy(update={"name": served.keys.run})})
+        counts = run_worker(cfg, WorkerKind.HUMAN, "carol", [served.endpoint], max_items=2, until_empty=True,
+                            answer_fn=console.answer)
+        console.close()
+        assert counts["rejected"] == 1 and counts["skipped"] == 2
+        states = {i.id: i for i in served.client.ls(limit=10)}
+        dead = [i for i in states.values() if i.state == ItemState.DEAD]
+        assert len(dead) == 1 and "bad report" in served.client.show(dead[0].id).dead_reason
+    finally:
+        served.close()
