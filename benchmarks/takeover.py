@@ -12,7 +12,7 @@
 
 Writes ``benchmarks/results/takeover.{json,md}``.
 
-    python benchmarks/takeover.py [--submits 5000] [--threads 32] [--per-family 6] [--workers 2]
+    python benchmarks/takeover.py [--submits 5000] [--threads 12] [--per-family 6] [--workers 2]
 """
 
 from __future__ import annotations
@@ -102,7 +102,7 @@ def _oracle(claim_json: str) -> str:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--submits", type=int, default=5000)
-    ap.add_argument("--threads", type=int, default=32)
+    ap.add_argument("--threads", type=int, default=12)
     ap.add_argument("--per-family", type=int, default=6)
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--out", type=Path, default=REPO / "benchmarks" / "results")

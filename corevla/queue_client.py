@@ -59,7 +59,8 @@ class QueueClient:
                 time.sleep(0.1)
 
     def submit(self, report: FailureReport) -> SubmitAck:
-        return SubmitAck.model_validate(self.rpc.call("submit", report=report.model_dump(mode="json", by_alias=True)))
+        payload = b'{"report":' + report.model_dump_json(by_alias=True).encode() + b"}"
+        return SubmitAck.model_validate(self.rpc.call_raw("submit", payload))
 
     def submit_until_acked(self, report: FailureReport, *, max_wait: float | None = None,
                            stop: threading.Event | None = None) -> SubmitAck | None:

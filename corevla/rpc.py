@@ -186,7 +186,10 @@ class RpcClient:
         return self.session.get(sel, payload=payload, timeout=self.timeout)
 
     def call(self, op: str, **args: Any) -> Any:
-        payload = json.dumps({k: v for k, v in args.items() if v is not None}).encode()
+        return self.call_raw(op, json.dumps({k: v for k, v in args.items() if v is not None}).encode())
+
+    def call_raw(self, op: str, payload: bytes) -> Any:
+        """One RPC with an already encoded JSON object of arguments (skips re-encoding large models)."""
         sample = self.one(self.get("rpc", op, payload=payload), f"op {op}")
         try:
             return json.loads(sample.payload.to_bytes())["result"]

@@ -16,7 +16,6 @@ with a JSON object of arguments, replying ``{"result": ...}`` or an error reply
 from __future__ import annotations
 
 import logging
-import queue
 import threading
 import time
 from typing import Any
@@ -43,10 +42,10 @@ class QueueService:
                  ident: str = "queue-0") -> None:
         self.store, self.suite, self.detectors = store, suite, detectors
         self.takeover_before_s = takeover_before_s
-        self._submits: queue.Queue = queue.Queue()
+        self._pending: list = []
+        self._pending_lock = threading.Lock()
+        self._commit_lock = threading.Lock()
         self._stop = threading.Event()
-        self._writer = threading.Thread(target=self._write_loop, name="queue-writer", daemon=True)
-        self._writer.start()
         self._sweeper = threading.Thread(target=self._sweep_loop, args=(sweep_s,), name="queue-sweeper", daemon=True)
         self._sweeper.start()
         ops = {
@@ -66,41 +65,39 @@ class QueueService:
         self.rpc = RpcServer(session, f"{keys.root}/queue", ops, workers=workers, name="queue")
         self.heartbeat = Heartbeat(session, keys, "queue", ident)
 
-    # -- submit: group commit --------------------------------------------------------------
+    # -- submit: group commit ----------------------------------------------------------------
     def _submit(self, args: dict) -> Any:
+        """Leader/follower group commit: whoever takes the commit lock commits every report
+        waiting at that moment (its own and the others'), so concurrent submits share one
+        transaction and no request waits for a thread hand-off."""
         if not isinstance(args.get("report"), dict):
             raise RequestError("submit: 'report' must be a FailureReport JSON object")
         report = FailureReport.model_validate(args["report"])
-        slot: dict = {"done": threading.Event()}
-        self._submits.put((report, slot))
-        if not slot["done"].wait(30.0):
-            raise RequestError("submit: the queue's writer did not commit within 30 s")
+        slot: dict = {}
+        with self._pending_lock:
+            self._pending.append((report, slot))
+        with self._commit_lock:
+            if not slot:
+                with self._pending_lock:
+                    batch, self._pending = self._pending[:MAX_BATCH], self._pending[MAX_BATCH:]
+                try:
+                    acks = self.store.submit_many([r for r, _ in batch])
+                    for (_, s), ack in zip(batch, acks):
+                        s["ack"] = ack
+                except Exception as exc:  # every waiter of this batch hears about it
+                    log.exception("queue: a submit batch failed")
+                    for _, s in batch:
+                        s["error"] = exc
+            if not slot:  # more than MAX_BATCH were waiting: ours is in the next batch
+                return self._commit_own(report, slot)
         if "error" in slot:
             raise slot["error"]
         return slot["ack"]
 
-    def _write_loop(self) -> None:
-        while not self._stop.is_set():
-            try:
-                first = self._submits.get(timeout=0.2)
-            except queue.Empty:
-                continue
-            batch = [first]
-            while len(batch) < MAX_BATCH:
-                try:
-                    batch.append(self._submits.get_nowait())
-                except queue.Empty:
-                    break
-            try:
-                acks = self.store.submit_many([r for r, _ in batch])
-                for (_, slot), ack in zip(batch, acks):
-                    slot["ack"] = ack
-            except Exception as exc:  # every waiter hears about it; the writer keeps going
-                log.exception("queue: a submit batch failed")
-                for _, slot in batch:
-                    slot["error"] = exc
-            for _, slot in batch:
-                slot["done"].set()
+    def _commit_own(self, report: FailureReport, slot: dict) -> Any:
+        with self._pending_lock:
+            self._pending = [(r, s) for r, s in self._pending if s is not slot]
+        return self.store.submit(report)
 
     # -- answer: verified by re-simulation -------------------------------------------------
     def _answer(self, args: dict) -> Any:
@@ -125,7 +122,6 @@ class QueueService:
     def close(self) -> None:
         self.rpc.close()
         self._stop.set()
-        self._writer.join(timeout=5)
         self._sweeper.join(timeout=5)
         self.heartbeat.close()
 
