@@ -34,7 +34,7 @@ sys.path.insert(0, str(REPO))
 
 from corevla.config import CorevlaConfig  # noqa: E402
 from corevla.queue_client import QueueClient  # noqa: E402
-from corevla.transport import Keys, free_port, open_session  # noqa: E402
+from corevla.transport import Keys, free_port, open_client  # noqa: E402
 
 RUN = "bench"
 
@@ -52,15 +52,7 @@ def start_service(workdir: Path, port: int) -> subprocess.Popen:
 
 
 def connect(port: int) -> tuple:
-    deadline = time.time() + 60
-    while True:
-        try:
-            session = open_session("client", connect=[f"tcp/127.0.0.1:{port}"])
-            break
-        except Exception:
-            if time.time() > deadline:
-                raise
-            time.sleep(0.2)
+    session = open_client([f"tcp/127.0.0.1:{port}"])
     client = QueueClient(session, Keys("corevla", RUN), timeout=30.0)
     client.wait_ready(60)
     return session, client

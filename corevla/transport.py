@@ -112,6 +112,18 @@ def open_session(mode: str, listen: list[str] = (), connect: list[str] = (), sco
                            f"connect {list(connect)}): {exc}"]) from exc
 
 
+def open_client(connect: list[str], timeout: float = 60.0, scouting: bool = False) -> zenoh.Session:
+    """A client session, retrying while the router at ``connect`` is still starting (up to ``timeout`` s)."""
+    deadline = time.monotonic() + timeout
+    while True:
+        try:
+            return open_session("client", connect=connect, scouting=scouting)
+        except ConfigError:
+            if time.monotonic() > deadline:
+                raise
+            time.sleep(0.2)
+
+
 def put_reliable(session: zenoh.Session, key: str, payload: bytes) -> None:
     """Publish with back-pressure (BLOCK) instead of dropping under load."""
     session.put(key, payload, congestion_control=zenoh.CongestionControl.BLOCK)

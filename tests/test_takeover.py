@@ -25,7 +25,7 @@ from corevla.takeover import (
     TakeoverOutcome,
     WorkerKind,
 )
-from corevla.transport import Keys, free_port, open_session
+from corevla.transport import Keys, free_port, open_client, open_session
 from takeover.oracle import oracle_answer
 from takeover.queue_store import QueueStore, cluster_of
 from takeover.service import QueueService
@@ -243,15 +243,7 @@ def _serve(tmp_path: Path, port: int, run: str, *extra: str) -> subprocess.Popen
 
 
 def _client(port: int, run: str):
-    deadline = time.time() + 60
-    while True:  # the service's router comes up a moment after the process starts
-        try:
-            session = open_session("client", connect=[f"tcp/127.0.0.1:{port}"])
-            break
-        except Exception:
-            if time.time() > deadline:
-                raise
-            time.sleep(0.2)
+    session = open_client([f"tcp/127.0.0.1:{port}"])  # the service's router comes up a moment after it starts
     client = QueueClient(session, Keys("corevla", run), timeout=2.0)
     client.wait_ready(60)
     return session, client
