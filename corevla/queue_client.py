@@ -20,7 +20,8 @@ from typing import Any
 import zenoh
 
 from corevla.durable import fsync_dir
-from corevla.rpc import RpcClient, ServiceUnavailable
+from corevla.errors import CorevlaError
+from corevla.rpc import RequestError, RpcClient, ServiceUnavailable
 from corevla.schemas import FailureReport, WireError, decode
 from corevla.takeover import (
     Claim,
@@ -127,6 +128,12 @@ class Spool:
     def remove(self, episode_id: str) -> None:
         (self.dir / f"{episode_id}.json").unlink(missing_ok=True)
 
+    def set_aside(self, episode_id: str) -> None:
+        """Rename a report the queue refused to ``<id>.bad`` (kept for a person, never resubmitted)."""
+        p = self.dir / f"{episode_id}.json"
+        if p.exists():
+            p.replace(p.with_suffix(".bad"))
+
     def pending(self) -> list[FailureReport]:
         """Every spooled report, oldest first; unreadable files are moved aside with a warning."""
         out = []
@@ -134,8 +141,8 @@ class Spool:
             try:
                 out.append(decode(p.read_bytes(), FailureReport))
             except (OSError, WireError) as exc:
-                log.warning("spool: %s is unreadable (%s); moved to %s.bad", p, exc, p.name)
-                p.replace(p.with_suffix(".bad"))
+                log.warning("spool: %s is unreadable (%s); set aside as %s", p, exc, p.with_suffix(".bad").name)
+                self.set_aside(p.stem)
         return out
 
 
@@ -165,7 +172,20 @@ class SpoolingSubmitter:
                 report = self._todo.get(timeout=0.2)
             except queue.Empty:
                 continue
-            ack = self.client.submit_until_acked(report, stop=self._stop)
+            try:
+                ack = self.client.submit_until_acked(report, stop=self._stop)
+            except RequestError as exc:  # the queue refuses this report for good: keep it aside, go on
+                log.error("the queue refused report %s (%s); kept as %s.bad", report.episode_id, exc,
+                          report.episode_id)
+                self.spool.set_aside(report.episode_id)
+                self._todo.task_done()
+                continue
+            except CorevlaError as exc:  # a fault on the queue's side: try again later, never drop it
+                log.warning("submitting %s failed (%s); retrying", report.episode_id, exc)
+                self._todo.put(report)
+                self._todo.task_done()
+                self._stop.wait(1.0)
+                continue
             if ack is None:  # stopping: it stays in the spool for the next start
                 return
             self.spool.remove(report.episode_id)

@@ -29,7 +29,7 @@ from typing import Any, Literal, Protocol
 from pydantic import BaseModel, ConfigDict, Field
 
 from corevla.errors import CorevlaError
-from corevla.rpc import ServiceUnavailable
+from corevla.rpc import RequestError, ServiceUnavailable
 
 DEFAULT_MODEL = "policy"
 CHAMPION = "champion"
@@ -121,7 +121,7 @@ class StoreError(RegistryError):
     kind = "store"
 
 
-class BadRequestError(RegistryError):
+class BadRequestError(RegistryError, RequestError):
     """A request to the registry service that is malformed (bad JSON, missing or mistyped arguments)."""
 
     exit_code = 2

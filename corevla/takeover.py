@@ -28,9 +28,6 @@ class QueueError(CorevlaError):
     exit_code = 1
     kind = "queue"
 
-    def wire_extra(self) -> dict[str, Any]:
-        return {}
-
 
 class UnknownItemError(QueueError):
     exit_code = 2

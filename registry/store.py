@@ -315,7 +315,7 @@ class RegistryStore:
         The weights must load into the spec's network; parents must exist. Blobs are
         durable before the version row commits.
         """
-        sha = self.blobs.put(weights) if not self.blobs.has(sha256_hex(weights)) else sha256_hex(weights)
+        sha = self.blobs.put(weights)  # hashes once; a blob already stored is not rewritten
         return self.publish_blob(sha, len(weights), spec, draft, weights=weights)
 
     def publish_blob(self, sha: str, size: int, spec: dict[str, Any], draft: VersionDraft,

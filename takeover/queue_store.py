@@ -254,18 +254,17 @@ class QueueStore:
         return self.show(item_id)
 
     def _return(self, db, item_id: str, worker: str | None, why: str, now: float) -> None:
-        attempts, reasons = db.execute("SELECT attempts, COALESCE(dead_reason, '') FROM items WHERE id=?",
-                                       (item_id,)).fetchone()
+        attempts = db.execute("SELECT attempts FROM items WHERE id=?", (item_id,)).fetchone()[0]
         if attempts >= self.max_attempts:
-            all_reasons = "; ".join([r for r in reasons.split("; ") if r] + [why])
+            # every earlier return is in the item's events: the dead letter names them all
+            earlier = [d for (d,) in db.execute("SELECT detail FROM events WHERE item_id=? AND state='pending' "
+                                                "AND detail != 'submitted' ORDER BY seq", (item_id,))]
             db.execute("UPDATE items SET state='dead', dead_reason=?, lease_id=NULL, lease_expires=NULL, updated_at=? "
-                       "WHERE id=?", (f"{attempts} attempts: {all_reasons}", now, item_id))
+                       "WHERE id=?", (f"{attempts} attempts: {'; '.join([*earlier, why])}", now, item_id))
             self._event(db, item_id, ItemState.DEAD, now, worker, f"max attempts ({attempts}); {why}")
         else:
-            # dead_reason keeps the history of returns until the item dies or is answered
             db.execute("UPDATE items SET state='pending', lease_id=NULL, lease_worker=NULL, lease_kind=NULL, "
-                       "lease_expires=NULL, dead_reason=?, updated_at=? WHERE id=?",
-                       ("; ".join([r for r in reasons.split("; ") if r] + [why]), now, item_id))
+                       "lease_expires=NULL, updated_at=? WHERE id=?", (now, item_id))
             self._event(db, item_id, ItemState.PENDING, now, worker, why)
 
     def sweep(self, now: float | None = None) -> list[str]:
@@ -337,11 +336,6 @@ class QueueStore:
 
     def _item(self, row, full: bool = False) -> QueueItem:
         doc = dict(zip([c.strip() for c in self._COLS.split(",")], row[:14]))
-        if doc["state"] != ItemState.CLAIMED.value:
-            doc["lease_worker"], doc["lease_expires"] = (doc["lease_worker"] if doc["state"] == "answered" else None,
-                                                         None)
-        if doc["state"] == ItemState.PENDING.value:
-            doc["dead_reason"] = None
         if full:
             with self._lock:
                 doc["history"] = [{"state": s, "at": at, "worker": w, "detail": d} for s, at, w, d in self._conn.execute(

@@ -77,7 +77,7 @@ class QueueService:
         with self._pending_lock:
             self._pending.append((report, slot))
         with self._commit_lock:
-            if not slot:
+            while not slot:  # more than MAX_BATCH may be waiting: ours is then in a later batch
                 with self._pending_lock:
                     batch, self._pending = self._pending[:MAX_BATCH], self._pending[MAX_BATCH:]
                 try:
@@ -88,16 +88,9 @@ class QueueService:
                     log.exception("queue: a submit batch failed")
                     for _, s in batch:
                         s["error"] = exc
-            if not slot:  # more than MAX_BATCH were waiting: ours is in the next batch
-                return self._commit_own(report, slot)
         if "error" in slot:
             raise slot["error"]
         return slot["ack"]
-
-    def _commit_own(self, report: FailureReport, slot: dict) -> Any:
-        with self._pending_lock:
-            self._pending = [(r, s) for r, s in self._pending if s is not slot]
-        return self.store.submit(report)
 
     # -- answer: verified by re-simulation -------------------------------------------------
     def _answer(self, args: dict) -> Any:

@@ -149,7 +149,8 @@ def run_episode(family: ScenarioFamily, seed: int, policy: Policy, detectors: De
                 d = detect(ctx)
                 if d is not None:
                     found.append(d)
-                    situations.setdefault(d.step, situation(ctx, d))
+                    if d.step not in situations:  # near misses can fire every step: snapshot once
+                        situations[d.step] = situation(ctx, d)
                     if recorder is not None:
                         recorder.log_failure(d.step, d.time, d.reason.value, d.severity, d.score, d.detail)
                     stopped |= d.reason.terminal
