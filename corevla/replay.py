@@ -8,6 +8,7 @@ can name the first step at which it diverged.
 
 from __future__ import annotations
 
+import functools
 import hashlib
 import logging
 import struct
@@ -25,15 +26,20 @@ log = logging.getLogger(__name__)
 SIM_PACKAGES = ("corevla", "highway-env", "gymnasium", "numpy")
 
 
-def package_versions() -> dict[str, str]:
-    """Versions of the packages that determine a trajectory."""
+@functools.cache
+def _package_versions() -> tuple[tuple[str, str], ...]:
     out = {}
     for name in SIM_PACKAGES:
         try:
             out[name] = metadata.version(name)
         except metadata.PackageNotFoundError:
             out[name] = "unknown"
-    return out
+    return tuple(out.items())
+
+
+def package_versions() -> dict[str, str]:
+    """Versions of the packages that determine a trajectory (read once per process)."""
+    return dict(_package_versions())
 
 
 def state_bytes(env) -> bytes:

@@ -15,7 +15,7 @@ from corevla.policy.checkpoint import (
     load_checkpoint,
     save_checkpoint,
 )
-from corevla.policy.network import EgoAttentionPolicy, PolicySpec, build_policy, make_actor
+from corevla.policy.network import EgoAttentionPolicy, NumpyEgoAttention, PolicySpec, build_policy, make_actor
 
 SPEC = PolicySpec()
 F, N, D = SPEC.obs_shape
@@ -148,6 +148,28 @@ def test_training_sanity():
         opt.step()
     final = torch.nn.functional.cross_entropy(net(obs), labels).item()
     assert final < 0.25 * first, (first, final)
+
+
+@pytest.mark.parametrize("present", [1, 3, N])
+def test_numpy_inference_matches_module(present):
+    """The actor's numpy forward pass agrees with the torch module, trained weights included."""
+    net = build_policy(SPEC, seed=5)
+    with torch.no_grad():
+        for p in net.parameters():
+            p.add_(0.3 * torch.randn_like(p))
+    net.eval()
+    fast = NumpyEgoAttention(net)
+    obs = make_obs(16, present, seed=present)
+    with torch.inference_mode():
+        logits, attn = net.forward_with_attention(obs)
+    for i in range(obs.shape[0]):
+        lg, at = fast(obs[i].numpy())
+        assert lg.shape == (A,) and at.shape == (SPEC.heads, N)
+        assert abs(lg - logits[i].numpy()).max() < 1e-4 * (1 + abs(logits[i]).max().item())
+        assert abs(at - attn[i].numpy()).max() < 1e-5
+        assert int(lg.argmax()) == int(logits[i].argmax())
+    with pytest.raises(ValueError, match="observation shape mismatch"):
+        fast(obs[0, :, :-1].numpy())
 
 
 # ----------------------------------------------------------------------------- torchrl

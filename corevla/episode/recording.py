@@ -121,31 +121,49 @@ def _time_ns(time: float) -> int:
     return int(round(time * 1e9))
 
 
+# carried exactly by the entity itself (id) or its cube (position x/y, size x/y)
+_SKIP_META = frozenset(("id", "kind", "x", "y", "length", "width"))
+_NO_LIFETIME = {"sec": 0, "nsec": 0}
+_COLOR_DICTS = {k: {"r": r, "g": g, "b": b, "a": 1.0} for k, (r, g, b) in _COLORS.items()}
+
+
 def _scene_entity(v: dict[str, Any], stamp: dict[str, int]) -> dict[str, Any]:
-    """Build a foxglove SceneEntity (one cube) for a vehicle dict; fields go to metadata."""
+    """Build a foxglove SceneEntity (one cube) for a vehicle dict.
+
+    The cube carries x, y, length and width exactly; every other field (kind, heading, speed,
+    anything the caller adds) goes to metadata as JSON text. On the actor's step path (one call per road object per step): constant parts are shared
+    dicts (they are only ever serialised) and float metadata skips the JSON encoder.
+    """
     try:
         kind = str(v["kind"])
-        x, y, heading, length, width = (float(v[k]) for k in ("x", "y", "heading", "length",
-                                                               "width"))
+        x, y, heading, length, width = (float(v["x"]), float(v["y"]), float(v["heading"]),
+                                        float(v["length"]), float(v["width"]))
     except KeyError as exc:
         raise ValueError(f"vehicle {v.get('id')!r} lacks field {exc.args[0]!r}") from None
     meta = [{"key": "kind", "value": kind}]
-    meta += [{"key": k, "value": _meta_value(val)} for k, val in v.items() if k not in ("id", "kind")]
-    r, g, b = _COLORS.get(kind, _COLORS["vehicle"])
+    for k, val in v.items():
+        if k not in _SKIP_META:
+            meta.append({"key": k, "value": float.__repr__(val) if type(val) is float and math.isfinite(val)
+                         else _meta_value(val)})
+    half = heading / 2
     cube = {"pose": {"position": {"x": x, "y": y, "z": _VEHICLE_HEIGHT / 2},
-                     "orientation": {"x": 0.0, "y": 0.0, "z": math.sin(heading / 2),
-                                     "w": math.cos(heading / 2)}},
+                     "orientation": {"x": 0.0, "y": 0.0, "z": math.sin(half), "w": math.cos(half)}},
             "size": {"x": length, "y": width, "z": _VEHICLE_HEIGHT},
-            "color": {"r": r, "g": g, "b": b, "a": 1.0}}
+            "color": _COLOR_DICTS.get(kind, _COLOR_DICTS["vehicle"])}
     return {"timestamp": stamp, "frame_id": "world", "id": str(v["id"]),
-            "lifetime": {"sec": 0, "nsec": 0}, "frame_locked": False, "metadata": meta,
+            "lifetime": _NO_LIFETIME, "frame_locked": False, "metadata": meta,
             "arrows": [], "cubes": [cube], "spheres": [], "cylinders": [], "lines": [],
             "triangles": [], "texts": [], "models": []}
 
 
 def _vehicle_from_entity(entity: dict[str, Any]) -> dict[str, Any]:
-    """Rebuild the vehicle dict given to ``log_step`` from a SceneEntity's metadata."""
+    """Rebuild the vehicle dict given to ``log_step`` from a SceneEntity (cube and metadata)."""
     out: dict[str, Any] = {"id": entity["id"]}
+    cubes = entity.get("cubes") or []
+    if cubes:
+        cube = cubes[0]
+        out.update(x=cube["pose"]["position"]["x"], y=cube["pose"]["position"]["y"],
+                   length=cube["size"]["x"], width=cube["size"]["y"])
     for kv in entity.get("metadata", []):
         out[kv["key"]] = kv["value"] if kv["key"] == "kind" else json.loads(kv["value"])
     return out

@@ -164,10 +164,14 @@ class NetworkPolicy:
     def __init__(self, net, version: str, source: str, device: str = "cpu") -> None:
         import torch
 
+        from corevla.policy.network import NumpyEgoAttention
+
         self._torch = torch
         self.net = net.to(device).eval()
         self.device, self.version, self.source = device, str(version), source
         self.spec = net.spec
+        # one observation per step on a CPU: the numpy forward pass (same weights, same maths)
+        self._numpy = NumpyEgoAttention(self.net) if str(device) == "cpu" else None
 
     @classmethod
     def from_checkpoint(cls, path: str | Path, device: str = "cpu") -> "NetworkPolicy":
@@ -190,12 +194,17 @@ class NetworkPolicy:
         pass
 
     def act(self, obs: np.ndarray, env) -> Decision:
-        torch = self._torch
         if tuple(obs.shape) != tuple(self.spec.obs_shape):
             raise CorevlaError(
                 f"checkpoint {self.source} expects observations of shape {tuple(self.spec.obs_shape)} "
                 f"(frames, vehicles, features) but the scenario gives {tuple(obs.shape)}; set the env's "
                 f"observation config to the checkpoint's: {self.spec.observation or 'frames/vehicles of its spec'}")
+        if self._numpy is not None:
+            logits, att = self._numpy(obs)
+            e = np.exp(logits - logits.max())
+            probs = e / e.sum()
+            return Decision(int(np.argmax(probs)), probs=probs, attention=att.mean(axis=0))
+        torch = self._torch
         with torch.inference_mode():
             x = torch.as_tensor(obs, dtype=torch.float32, device=self.device)
             logits, att = self.net.forward_with_attention(x)
