@@ -60,3 +60,31 @@ takeover:
   max_tries: 4
   idle_poll_s: 1.0
   wait_s: 120.0
+learner:
+  device: cpu
+  seed: 0
+  processes: 2
+  batch_size: 256
+  demo_episodes: 120
+  dagger_rounds: 2
+  dagger_episodes: 60
+  pretrain_epochs: 12
+  pretrain_lr: 0.001
+  holdout: 0.1
+  eval_seeds: 20
+  method: dpo
+  base: '@champion'
+  loss: sigmoid
+  beta: 0.5
+  label_smoothing: 0.0
+  anchor: 1.0
+  kl: 1.0
+  epochs: 20
+  lr: 0.0003
+  max_grad_norm: 1.0
+  trajectory_pairs: true
+  failure_window: 2
+  failure_window_weight: 0.0
+  retention_episodes: 16
+  trigger_takeovers: 8
+  poll_s: 5.0

@@ -125,6 +125,38 @@ class TakeoverSection(_Frozen):
     wait_s: float = Field(120.0, ge=0, description="[s] the embedded run waits this long after its actors for open takeovers")
 
 
+class LearnerSection(_Frozen):
+    device: str = Field("cpu", pattern=r"^(cpu|cuda(:[0-9]+)?)$", description="torch device for training: cpu, cuda or cuda:N")
+    seed: int = Field(0, ge=0, description="training seed: the same seed and data give the same weights")
+    processes: int = Field(2, ge=1, le=64, description="processes that collect demonstrations and evaluate")
+    batch_size: int = Field(256, ge=1, description="minibatch size (states or pairs)")
+    # pre-stage (behaviour cloning from the idm demonstrator on nominal collection seeds, then DAgger)
+    demo_episodes: int = Field(120, ge=1, description="idm demonstration episodes, spread over the nominal families")
+    dagger_rounds: int = Field(2, ge=0, description="rounds where the clone drives and idm labels the states it visits")
+    dagger_episodes: int = Field(60, ge=1, description="episodes per DAgger round")
+    pretrain_epochs: int = Field(12, ge=1, description="passes over the aggregated demonstrations per fit")
+    pretrain_lr: float = Field(1e-3, gt=0, description="Adam learning rate of the pre-stage")
+    holdout: float = Field(0.1, ge=0, lt=1, description="share of demonstration episodes held out to measure the loss")
+    eval_seeds: int = Field(20, ge=0, description="gate seeds per family on which the pre-stage reports success (0: skip)")
+    # refinement rounds
+    method: Literal["dpo", "bc", "dpo-no-anchor"] = Field("dpo", description="what the learner worker runs: dpo, bc (HG-DAgger) or dpo-no-anchor")
+    base: str = Field("@champion", description="the reference version a worker's round starts from")
+    loss: Literal["sigmoid", "ipo", "hinge"] = Field("sigmoid", description="preference loss: DPO (sigmoid), IPO or hinge (SLiC)")
+    beta: float = Field(0.5, gt=0, description="DPO temperature on the log-ratio")
+    label_smoothing: float = Field(0.0, ge=0, lt=0.5, description="conservative DPO: assumed share of flipped preferences")
+    anchor: float = Field(1.0, ge=0, description="alpha: weight of the NLL of the takeover actions (behaviour-cloning anchor)")
+    kl: float = Field(1.0, ge=0, description="lambda: weight of KL(pi || pi_ref) on the retention set of nominal states")
+    epochs: int = Field(20, ge=1, description="passes over the per-state pairs in one round")
+    lr: float = Field(3e-4, gt=0, description="Adam learning rate of a round")
+    max_grad_norm: float = Field(1.0, gt=0, description="gradient clipping")
+    trajectory_pairs: bool = Field(True, description="also contrast the takeover continuation with the policy's own failing one")
+    failure_window: int = Field(2, ge=0, description="[decision steps] states this close before the failure step get failure_window_weight")
+    failure_window_weight: float = Field(0.0, ge=0, le=1, description="weight of those states (0: excluded)")
+    retention_episodes: int = Field(16, ge=1, description="idm episodes on nominal collection seeds for the retention set (when the pre-stage's demonstrations are not at hand)")
+    trigger_takeovers: int = Field(8, ge=1, description="the learner worker runs a round once this many answered takeovers wait")
+    poll_s: float = Field(5.0, gt=0, description="[s] how often the learner worker looks at the queue")
+
+
 class CorevlaConfig(_Frozen):
     """The whole configuration of a run."""
 
@@ -136,6 +168,7 @@ class CorevlaConfig(_Frozen):
     registry: RegistrySection = RegistrySection()
     queue: QueueSection = QueueSection()
     takeover: TakeoverSection = TakeoverSection()
+    learner: LearnerSection = LearnerSection()
 
     def with_workdir(self, workdir: Path | str | None) -> CorevlaConfig:
         if workdir is None:

@@ -1,4 +1,4 @@
-"""Durable-write helpers shared by the stores: directory fsync, SQLite write transactions."""
+"""Durable-write helpers shared by the stores: directory fsync, atomic file writes, SQLite write transactions."""
 
 from __future__ import annotations
 
@@ -22,6 +22,20 @@ def fsync_dir(path: str | os.PathLike[str]) -> None:
         pass
     finally:
         os.close(fd)
+
+
+def write_file_atomic(target: str | os.PathLike[str], data: bytes) -> Path:
+    """Write ``data`` to a temporary file beside ``target``, fsync it, rename it over ``target``
+    and fsync the folder: readers see the old file or the whole new one, also after a crash."""
+    target = Path(target)
+    tmp = target.with_name(f".{target.name}.{os.getpid()}.{threading.get_ident()}.tmp")
+    with open(tmp, "wb") as fh:
+        fh.write(data)
+        fh.flush()
+        os.fsync(fh.fileno())
+    os.replace(tmp, target)
+    fsync_dir(target.parent)
+    return target
 
 
 @contextlib.contextmanager

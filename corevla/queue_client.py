@@ -10,7 +10,6 @@ report acknowledged just before a crash and resubmitted is not queued twice.
 from __future__ import annotations
 
 import logging
-import os
 import queue
 import threading
 import time
@@ -19,7 +18,7 @@ from typing import Any
 
 import zenoh
 
-from corevla.durable import fsync_dir
+from corevla.durable import write_file_atomic
 from corevla.errors import CorevlaError
 from corevla.rpc import RequestError, RpcClient, ServiceUnavailable
 from corevla.schemas import FailureReport, WireError, decode
@@ -115,15 +114,7 @@ class Spool:
         self.dir.mkdir(parents=True, exist_ok=True)
 
     def put(self, report: FailureReport) -> Path:
-        target = self.dir / f"{report.episode_id}.json"
-        tmp = self.dir / f".{report.episode_id}.{os.getpid()}.tmp"
-        with open(tmp, "wb") as fh:
-            fh.write(report.model_dump_json(by_alias=True).encode())
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.replace(tmp, target)
-        fsync_dir(self.dir)
-        return target
+        return write_file_atomic(self.dir / f"{report.episode_id}.json", report.model_dump_json(by_alias=True).encode())
 
     def remove(self, episode_id: str) -> None:
         (self.dir / f"{episode_id}.json").unlink(missing_ok=True)

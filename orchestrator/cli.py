@@ -22,6 +22,9 @@ from corevla.config import CorevlaConfig, dump_config, load_config
 from orchestrator.cli_common import ConfigOpt, JsonOpt, SetOpt, WorkdirOpt, err, handle_errors, out
 from orchestrator.queue_cli import app as queue_app
 from orchestrator.queue_cli import takeover as queue_takeover
+from orchestrator.learner_cli import app as learner_app
+from orchestrator.learner_cli import learn as learner_learn
+from orchestrator.learner_cli import pretrain as learner_pretrain
 from orchestrator.registry_cli import app as registry_app
 
 app = typer.Typer(no_args_is_help=True, add_completion=False, pretty_exceptions_enable=False,
@@ -33,6 +36,9 @@ app.add_typer(config_app, name="config")
 app.add_typer(registry_app, name="registry")
 app.add_typer(queue_app, name="queue")
 app.command("takeover")(handle_errors(queue_takeover))
+app.add_typer(learner_app, name="learner")
+app.command("pretrain")(handle_errors(learner_pretrain))
+app.command("learn")(handle_errors(learner_learn))
 
 
 def _config(config: Path | None, sets: list[str] | None, workdir: Path | None) -> CorevlaConfig:

@@ -36,12 +36,13 @@ def handle_errors(fn):
 
 
 def service_session(cfg, listen: list[str] | None, connect: list[str] | None):
-    """The zenoh session of a service role: a client of ``connect``, else a router on ``listen``
-    (default ``zenoh.listen``, port 0 → a free port). Returns (session, endpoints, how)."""
-    from corevla.transport import concrete_endpoints, open_session
+    """The zenoh session of a service role: a client of ``connect`` (waiting up to a minute for a
+    router that is still starting), else a router on ``listen`` (default ``zenoh.listen``, port
+    0 → a free port). Returns (session, endpoints, how)."""
+    from corevla.transport import concrete_endpoints, open_client, open_session
 
     if connect:
-        return open_session("client", connect=list(connect), scouting=cfg.zenoh.scouting), list(connect), "connected to"
+        return open_client(list(connect), scouting=cfg.zenoh.scouting), list(connect), "connected to"
     eps = concrete_endpoints(list(listen or cfg.zenoh.listen))
     return open_session("router", listen=eps, scouting=cfg.zenoh.scouting), eps, "listening on"
 

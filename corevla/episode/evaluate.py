@@ -1,0 +1,169 @@
+"""Closed-loop evaluation of a policy on many (family, seed) episodes, in parallel processes.
+
+The pre-stage reports its success table with it, the learner's benchmarks measure rounds with
+it, and the regression gate drives its paired episodes with it. A policy crosses the process
+boundary as a :class:`PolicyRef` (a built-in name, or a network's spec and safetensors bytes),
+never as a pickled module.
+
+Example:
+    >>> ref = PolicyRef.builtin("idm")
+    >>> results = evaluate(ref, [("cut-in", s) for s in range(3)], processes=2)
+    >>> success_table(results)["cut-in"]["rate"]
+"""
+
+from __future__ import annotations
+
+import hashlib
+import logging
+import multiprocessing as mp
+import os
+from collections import Counter
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from dataclasses import dataclass
+from typing import Any, Callable, Iterable, Sequence
+
+log = logging.getLogger(__name__)
+
+Progress = Callable[[int, int], None]  # (done, total)
+
+
+@dataclass(frozen=True)
+class PolicyRef:
+    """A picklable description of a policy: ``name`` is a built-in (idm, constant, random), or
+    ``"network"`` with the network's spec (a :class:`~corevla.policy.network.PolicySpec` dict)
+    and its safetensors bytes."""
+
+    name: str
+    version: str = ""
+    spec: dict | None = None
+    weights: bytes | None = None
+
+    @classmethod
+    def builtin(cls, name: str) -> PolicyRef:
+        from corevla.policy.builtin import BUILTIN_POLICIES
+
+        if name not in BUILTIN_POLICIES:
+            raise ValueError(f"unknown built-in policy {name!r}; expected one of {', '.join(BUILTIN_POLICIES)}")
+        return cls(name=name, version=name)
+
+    @classmethod
+    def of_network(cls, net, version: str) -> PolicyRef:
+        from corevla.policy.checkpoint import weights_bytes
+
+        return cls(name="network", version=str(version), spec=net.spec.model_dump(mode="json"),
+                   weights=weights_bytes(net))
+
+    def build(self):
+        """The policy object (in the calling process)."""
+        from corevla.policy.builtin import NetworkPolicy, make_policy
+
+        if self.name != "network":
+            return make_policy(self.name)
+        from corevla.policy.checkpoint import net_from_bytes
+        from corevla.policy.network import PolicySpec
+
+        data = self.weights or b""
+        net = net_from_bytes(PolicySpec.model_validate(self.spec), data, hashlib.sha256(data).hexdigest(),
+                             where=f"policy {self.version}")
+        return NetworkPolicy(net, self.version, f"network:{self.version}")
+
+
+# -- a process pool whose workers hold one policy ---------------------------------------------
+_WORKER: dict[str, Any] = {}
+
+
+def _init_worker(ref: PolicyRef | None, extra_families: tuple[str, ...], detectors: dict | None,
+                 one_thread: bool = True) -> None:
+    if one_thread:  # a spawned worker: one torch thread each, the pool is the parallelism
+        import torch
+
+        torch.set_num_threads(1)
+    from corevla.config import DetectorsSection
+    from corevla.scenarios import ScenarioSuite
+
+    _WORKER["policy"] = ref.build() if ref is not None else None
+    _WORKER["suite"] = ScenarioSuite.default(extra_families)
+    _WORKER["detectors"] = DetectorsSection.model_validate(detectors or {})
+
+
+def worker_state() -> dict[str, Any]:
+    """Inside a pool worker: ``policy``, ``suite`` and ``detectors`` set up by the initializer."""
+    return _WORKER
+
+
+def run_pool(fn: Callable, tasks: Sequence, *, policy: PolicyRef | None, processes: int,
+             extra_families: Iterable[str] = (), detectors: dict | None = None,
+             progress: Progress | None = None) -> list:
+    """``[fn(task) for task in tasks]`` over ``processes`` spawned workers, in task order.
+
+    Each worker builds ``policy``, the scenario suite and the detectors once
+    (:func:`worker_state`); with ``processes`` 1 everything runs in this process.
+    """
+    tasks = list(tasks)
+    extra = tuple(extra_families)
+    out: list = [None] * len(tasks)
+    if processes <= 1 or len(tasks) <= 1:
+        saved = dict(_WORKER)
+        try:
+            _init_worker(policy, extra, detectors, one_thread=False)
+            for i, t in enumerate(tasks):
+                out[i] = fn(t)
+                if progress:
+                    progress(i + 1, len(tasks))
+        finally:
+            _WORKER.clear()
+            _WORKER.update(saved)
+        return out
+    ctx = mp.get_context("spawn")
+    with ProcessPoolExecutor(max_workers=min(processes, len(tasks)), mp_context=ctx, initializer=_init_worker,
+                             initargs=(policy, extra, detectors)) as pool:
+        futures = {pool.submit(fn, t): i for i, t in enumerate(tasks)}
+        done = 0
+        for fut in as_completed(futures):
+            out[futures[fut]] = fut.result()
+            done += 1
+            if progress:
+                progress(done, len(tasks))
+    return out
+
+
+# -- evaluation -------------------------------------------------------------------------------
+def _episode(task: tuple[str, int]) -> dict:
+    from corevla.episode.rollout import run_episode
+
+    family, seed = task
+    w = worker_state()
+    res = run_episode(w["suite"].get(family), int(seed), w["policy"], w["detectors"])
+    return {"family": family, "seed": int(seed), "success": bool(res.success),
+            "failure_reason": res.failure_reason.value if res.failure_reason else None,
+            "steps": int(res.steps), "digest": res.digest, "flagged": res.failure_report is not None,
+            "metrics": res.metrics}
+
+
+def evaluate(policy: PolicyRef, tasks: Sequence[tuple[str, int]], *, processes: int = os.cpu_count() or 1,
+             extra_families: Iterable[str] = (), detectors: dict | None = None,
+             progress: Progress | None = None) -> list[dict]:
+    """Drive ``policy`` on every (family, seed) of ``tasks``; one result dict per task, in order:
+    family, seed, success, failure_reason, steps, digest, flagged, metrics."""
+    return run_pool(_episode, tasks, policy=policy, processes=processes, extra_families=extra_families,
+                    detectors=detectors, progress=progress)
+
+
+def gate_tasks(families: Iterable, seeds: int) -> list[tuple[str, int]]:
+    """The first ``seeds`` gate seeds of each family (ScenarioFamily objects)."""
+    return [(f.name, int(s)) for f in families for s in list(f.seeds.gate)[:seeds]]
+
+
+def success_table(results: Iterable[dict]) -> dict[str, dict]:
+    """Per family: episodes, successes, rate and the failure reasons counted."""
+    table: dict[str, dict] = {}
+    for r in results:
+        row = table.setdefault(r["family"], {"episodes": 0, "successes": 0, "failures": Counter()})
+        row["episodes"] += 1
+        row["successes"] += int(r["success"])
+        if not r["success"]:
+            row["failures"][r["failure_reason"] or "unknown"] += 1
+    for row in table.values():
+        row["rate"] = row["successes"] / row["episodes"]
+        row["failures"] = dict(row["failures"])
+    return table

@@ -1,0 +1,87 @@
+"""Demonstrations for the pre-stage: the ``idm`` demonstrator's meta-actions on the states a
+driver visits.
+
+With no driver the demonstrator drives (behaviour cloning data). With a driver (the clone
+being trained) the clone drives and the demonstrator labels every state it visits, with the
+demonstrator's action executed instead at a rate ``beta`` (DAgger, Ross et al. 2011): the
+clone learns what to do in the situations its own mistakes lead to.
+"""
+
+from __future__ import annotations
+
+from typing import Iterable, Sequence
+
+import numpy as np
+import torch
+from tensordict import TensorDict
+
+from corevla.episode.evaluate import PolicyRef, Progress, run_pool, worker_state
+
+
+def _episode(task: tuple[str, int, float, int]) -> dict:
+    from corevla.policy.builtin import IDMPolicy
+
+    family, seed, beta, coin_seed = task
+    w = worker_state()
+    fam = w["suite"].get(family)
+    driver = w["policy"]
+    expert = IDMPolicy()
+    expert.reset(seed)
+    if driver is not None:
+        driver.reset(seed)
+    coin = np.random.default_rng([int(coin_seed), int(seed)])
+    env, obs = fam.make_env(seed)
+    observations, labels = [], []
+    done = False
+    try:
+        while not done:
+            label = expert.act(obs, env).action
+            observations.append(np.asarray(obs, dtype=np.float32))
+            labels.append(int(label))
+            action = label if driver is None or coin.random() < beta else driver.act(obs, env).action
+            obs, _, terminated, truncated, _ = env.step(int(action))
+            done = terminated or truncated
+        success = bool(env.route_completed) and not env.vehicle.crashed
+    finally:
+        env.close()
+    return {"family": family, "seed": int(seed), "obs": np.stack(observations), "labels": np.asarray(labels),
+            "success": success}
+
+
+def collect(tasks: Sequence[tuple[str, int]], *, driver: PolicyRef | None = None, beta: float = 1.0,
+            coin_seed: int = 0, processes: int = 1, extra_families: Iterable[str] = (),
+            progress: Progress | None = None) -> tuple[TensorDict, list[dict]]:
+    """Label the states of one episode per (family, seed) with the demonstrator's action.
+
+    Returns the states as a TensorDict (``observation`` (M, F, N, D) float32, ``action`` (M,)
+    int64, ``episode`` (M,) index into ``tasks``, ``step`` (M,)) and one summary per episode
+    (family, seed, steps, success of the driven episode).
+    """
+    runs = run_pool(_episode, [(f, int(s), float(beta), int(coin_seed)) for f, s in tasks], policy=driver,
+                    processes=processes, extra_families=extra_families, progress=progress)
+    obs = np.concatenate([r["obs"] for r in runs]) if runs else np.zeros((0, 1, 1, 1), np.float32)
+    labels = np.concatenate([r["labels"] for r in runs]) if runs else np.zeros(0, np.int64)
+    episode = np.concatenate([np.full(len(r["labels"]), i) for i, r in enumerate(runs)]) if runs else np.zeros(0)
+    step = np.concatenate([np.arange(len(r["labels"])) for r in runs]) if runs else np.zeros(0)
+    td = TensorDict({"observation": torch.from_numpy(obs), "action": torch.from_numpy(labels).long(),
+                     "episode": torch.from_numpy(episode).long(), "step": torch.from_numpy(step).long()},
+                    batch_size=[len(labels)])
+    summaries = [{"family": r["family"], "seed": r["seed"], "steps": int(len(r["labels"])), "success": r["success"]}
+                 for r in runs]
+    return td, summaries
+
+
+def nominal_tasks(families: Sequence, episodes: int, offset: int = 0) -> list[tuple[str, int]]:
+    """``episodes`` (family, seed) pairs from the collection seeds of ``families``, round robin,
+    starting ``offset`` seeds into each family's set (so DAgger rounds see fresh seeds)."""
+    out: list[tuple[str, int]] = []
+    seeds = {f.name: list(f.seeds.collection) for f in families}
+    k = 0
+    while len(out) < episodes:
+        f = families[k % len(families)]
+        i = offset + k // len(families)
+        if i >= len(seeds[f.name]):
+            raise ValueError(f"family {f.name} has {len(seeds[f.name])} collection seeds; asked for seed #{i}")
+        out.append((f.name, seeds[f.name][i]))
+        k += 1
+    return out

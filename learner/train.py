@@ -1,0 +1,284 @@
+"""Training loops: behaviour cloning (the pre-stage and the ``bc`` baseline) and a refinement
+round (DPO with the behaviour-cloning anchor and the KL term).
+
+Both are deterministic for a given seed and data on one device: every random draw (the
+initial weights, the minibatch order) comes from generators seeded here. A non-finite loss
+stops training with :class:`TrainingDiverged`, naming the batch that produced it.
+"""
+
+from __future__ import annotations
+
+import copy
+import logging
+import math
+import time
+from dataclasses import dataclass
+from typing import Callable
+
+import torch
+import torch.nn.functional as F
+from tensordict import TensorDict
+
+from corevla.errors import CorevlaError
+from learner.data import replay_buffer, seeded
+from learner.losses import gather_logp, kl_to_reference, preference_loss, weighted_mean
+
+log = logging.getLogger(__name__)
+
+EpochLog = Callable[[dict], None]
+
+
+class TrainingDiverged(CorevlaError):
+    """A loss became NaN or infinite; the round stops and publishes nothing."""
+
+    exit_code = 3
+
+
+@dataclass(frozen=True)
+class RoundParams:
+    """The hyper-parameters of one refinement round (recorded in the candidate's lineage)."""
+
+    method: str = "dpo"  # dpo | dpo-no-anchor | bc
+    loss: str = "sigmoid"
+    beta: float = 0.5
+    label_smoothing: float = 0.0
+    anchor: float = 1.0  # alpha
+    kl: float = 1.0  # lambda
+    epochs: int = 20
+    lr: float = 3e-4
+    batch_size: int = 256
+    trajectory_batch: int = 4
+    min_steps_per_epoch: int = 10  # a few dozen takeovers give fewer pairs than one batch: still take steps
+    max_grad_norm: float = 1.0
+    seed: int = 0
+
+    def as_dict(self) -> dict:
+        return dict(self.__dict__)
+
+
+def _device(name: str) -> torch.device:
+    dev = torch.device(name)
+    if dev.type == "cuda" and not torch.cuda.is_available():
+        raise CorevlaError(f"device {name!r}: CUDA is not available on this machine; use --device cpu")
+    return dev
+
+
+def _check_finite(loss: torch.Tensor, what: str, epoch: int, batch: int, ids: torch.Tensor | None) -> None:
+    if not torch.isfinite(loss):
+        where = f" (takeover rows {sorted(set(ids.tolist()))[:10]})" if ids is not None else ""
+        raise TrainingDiverged(f"{what} loss is {loss.item()} at epoch {epoch}, batch {batch}{where}; stopped, "
+                               "nothing published")
+
+
+def _batch(rb, device) -> TensorDict:
+    return rb.sample().to(device)
+
+
+def fit_bc(net, data: TensorDict, *, epochs: int, lr: float, batch_size: int, seed: int, device: str = "cpu",
+           holdout: TensorDict | None = None, on_epoch: EpochLog | None = None) -> list[dict]:
+    """Cross-entropy on ``data`` (``observation``, ``action``, optional ``weight``); trains ``net``
+    in place. Returns one log row per epoch (train loss and accuracy; held-out ones with ``holdout``)."""
+    dev = _device(device)
+    seeded(seed)
+    net.to(dev).train()
+    opt = torch.optim.Adam(net.parameters(), lr=lr)
+    rb = replay_buffer(data, batch_size)
+    history = []
+    for epoch in range(1, epochs + 1):
+        t0, total, correct, n = time.perf_counter(), 0.0, 0, 0
+        for b, batch in enumerate(rb):
+            batch = batch.to(dev)
+            logits = net(batch["observation"])
+            ce = F.cross_entropy(logits, batch["action"], reduction="none")
+            w = batch.get("weight", None)
+            loss = weighted_mean(ce, w) if w is not None else ce.mean()
+            _check_finite(loss, "behaviour-cloning", epoch, b, batch.get("takeover", None))
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+            total += loss.item() * len(ce)
+            correct += int((logits.argmax(-1) == batch["action"]).sum())
+            n += len(ce)
+        row = {"epoch": epoch, "loss": total / n, "accuracy": correct / n, "wall_s": time.perf_counter() - t0}
+        if holdout is not None and holdout.batch_size[0] > 0:
+            row.update({f"holdout_{k}": v for k, v in bc_eval(net, holdout, device).items()})
+        history.append(row)
+        if on_epoch:
+            on_epoch(row)
+    net.eval()
+    return history
+
+
+@torch.no_grad()
+def bc_eval(net, data: TensorDict, device: str = "cpu") -> dict:
+    """Mean cross-entropy and accuracy of ``net`` on ``data``."""
+    was = net.training
+    net.eval()
+    total, correct, n = 0.0, 0, 0
+    for i in range(0, int(data.batch_size[0]), 1024):
+        b = data[i:i + 1024].to(_device(device))
+        logits = net(b["observation"])
+        total += F.cross_entropy(logits, b["action"], reduction="sum").item()
+        correct += int((logits.argmax(-1) == b["action"]).sum())
+        n += int(b.batch_size[0])
+    net.train(was)
+    return {"loss": total / max(n, 1), "accuracy": correct / max(n, 1)}
+
+
+@torch.no_grad()
+def _with_reference(reference, pairs, retention: TensorDict | None, device) -> tuple:
+    """The reference's log-probabilities on every stored state (it is frozen: computed once)."""
+    reference.to(device).eval()
+
+    def logp(obs):
+        return torch.cat([torch.log_softmax(reference(obs[i:i + 2048].to(device)), -1).cpu()
+                          for i in range(0, len(obs), 2048)]) if len(obs) else torch.zeros(0, reference.spec.num_actions)
+
+    state = pairs.state.clone()
+    lp = logp(state["observation"])
+    state["ref_chosen"] = gather_logp(lp, state["chosen"])
+    state["ref_rejected"] = gather_logp(lp, state["rejected"])
+    traj = None
+    if pairs.trajectory is not None:
+        traj = pairs.trajectory.clone()
+        q, t = traj.batch_size
+        for side in ("chosen", "rejected"):
+            obs = traj[f"{side}_observation"].reshape(q * t, *traj[f"{side}_observation"].shape[2:])
+            traj[f"ref_{side}"] = gather_logp(logp(obs), traj[f"{side}_action"].reshape(-1)).reshape(q, t)
+        traj = TensorDict({k: traj[k] for k in traj.keys()}, batch_size=[q, t])
+    ret = None
+    if retention is not None and retention.batch_size[0] > 0:
+        ret = TensorDict({"observation": retention["observation"], "ref_logp": logp(retention["observation"])},
+                         batch_size=retention.batch_size)
+    return state, traj, ret
+
+
+def _traj_logp(net, td: TensorDict, side: str) -> torch.Tensor:
+    q, t = td.batch_size
+    obs = td[f"{side}_observation"].reshape(q * t, *td[f"{side}_observation"].shape[2:])
+    lp = gather_logp(torch.log_softmax(net(obs), -1), td[f"{side}_action"].reshape(-1)).reshape(q, t)
+    return lp
+
+
+def dpo_round(policy, reference, pairs, retention: TensorDict | None, hp: RoundParams, *, device: str = "cpu",
+              on_epoch: EpochLog | None = None) -> list[dict]:
+    """One refinement round on ``pairs`` (a :class:`learner.pairs.PairSet`); trains ``policy`` in place.
+
+    An epoch is one pass over the per-state pairs, at least ``min_steps_per_epoch`` batches.
+
+    Loss per step = preference loss on a batch of per-state pairs (weighted), + the same on a
+    few trajectory pairs (summed log-likelihoods), + ``anchor`` x NLL of the takeover actions on
+    a batch of anchor states, + ``kl`` x KL(pi || pi_ref) on a batch of retention states.
+    """
+    dev = _device(device)
+    seeded(hp.seed)
+    state, traj, ret = _with_reference(reference, pairs, retention, dev)
+    policy.to(dev).train()
+    opt = torch.optim.Adam(policy.parameters(), lr=hp.lr)
+    rb_state = replay_buffer(state, hp.batch_size)
+    rb_anchor = replay_buffer(pairs.anchor, hp.batch_size) if hp.anchor > 0 else None
+    rb_ret = replay_buffer(ret, hp.batch_size) if (hp.kl > 0 and ret is not None) else None
+    rb_traj = replay_buffer(traj, hp.trajectory_batch) if traj is not None else None
+    history = []
+    n_state = int(state.batch_size[0])
+    steps = max(math.ceil(n_state / min(hp.batch_size, n_state)), hp.min_steps_per_epoch)
+    for epoch in range(1, hp.epochs + 1):
+        t0 = time.perf_counter()
+        sums: dict[str, float] = {}
+        n_batches = 0
+        for b in range(steps):
+            batch = _batch(rb_state, dev)
+            logp = torch.log_softmax(policy(batch["observation"]), -1)
+            pi_c, pi_r = gather_logp(logp, batch["chosen"]), gather_logp(logp, batch["rejected"])
+            terms = preference_loss(pi_c, pi_r, batch["ref_chosen"], batch["ref_rejected"], beta=hp.beta,
+                                    kind=hp.loss, label_smoothing=hp.label_smoothing)
+            w = batch["weight"]
+            pref = weighted_mean(terms.losses, w)
+            loss = pref
+            row = {"loss/preference": pref.item(),
+                   "rewards/chosen": weighted_mean(terms.chosen_rewards, w).item(),
+                   "rewards/rejected": weighted_mean(terms.rejected_rewards, w).item(),
+                   "rewards/accuracies": weighted_mean((terms.chosen_rewards > terms.rejected_rewards).float(), w).item(),
+                   "rewards/margins": weighted_mean(terms.chosen_rewards - terms.rejected_rewards, w).item(),
+                   "logps/chosen": weighted_mean(pi_c.detach(), w).item(),
+                   "logps/rejected": weighted_mean(pi_r.detach(), w).item()}
+            if rb_traj is not None:
+                tb = _batch(rb_traj, dev)
+                sc = (_traj_logp(policy, tb, "chosen") * tb["chosen_weight"]).sum(1)
+                sr = (_traj_logp(policy, tb, "rejected") * tb["rejected_weight"]).sum(1)
+                rc = (tb["ref_chosen"] * tb["chosen_weight"]).sum(1)
+                rr = (tb["ref_rejected"] * tb["rejected_weight"]).sum(1)
+                tt = preference_loss(sc, sr, rc, rr, beta=hp.beta, kind=hp.loss, label_smoothing=hp.label_smoothing)
+                loss = loss + tt.losses.mean()
+                row["loss/trajectory"] = tt.losses.mean().item()
+                row["trajectory/accuracies"] = (tt.chosen_rewards > tt.rejected_rewards).float().mean().item()
+                row["trajectory/margins"] = (tt.chosen_rewards - tt.rejected_rewards).mean().item()
+            if rb_anchor is not None:
+                ab = _batch(rb_anchor, dev)
+                nll = weighted_mean(-gather_logp(torch.log_softmax(policy(ab["observation"]), -1), ab["action"]),
+                                    ab["weight"])
+                loss = loss + hp.anchor * nll
+                row["nll"] = nll.item()
+            if rb_ret is not None:
+                rtb = _batch(rb_ret, dev)
+                kl = kl_to_reference(torch.log_softmax(policy(rtb["observation"]), -1), rtb["ref_logp"]).mean()
+                loss = loss + hp.kl * kl
+                row["kl"] = kl.item()
+            _check_finite(loss, "round", epoch, b, batch["takeover"])
+            opt.zero_grad()
+            loss.backward()
+            torch.nn.utils.clip_grad_norm_(policy.parameters(), hp.max_grad_norm)
+            opt.step()
+            row["loss"] = loss.item()
+            for k, v in row.items():
+                sums[k] = sums.get(k, 0.0) + v
+            n_batches += 1
+        out = {"epoch": epoch, **{k: v / n_batches for k, v in sums.items()}, "wall_s": time.perf_counter() - t0}
+        history.append(out)
+        if on_epoch:
+            on_epoch(out)
+    policy.eval()
+    return history
+
+
+@torch.no_grad()
+def drift(policy, reference, states: TensorDict, device: str = "cpu") -> dict:
+    """How far ``policy`` moved from ``reference`` on ``states``: mean KL(pi || ref) and the
+    share of states where their greedy actions agree."""
+    if states is None or states.batch_size[0] == 0:
+        return {"kl": float("nan"), "agreement": float("nan")}
+    dev = _device(device)
+    policy.to(dev).eval()
+    reference.to(dev).eval()
+    kls, agree, n = 0.0, 0, 0
+    for i in range(0, int(states.batch_size[0]), 2048):
+        obs = states["observation"][i:i + 2048].to(dev)
+        lp, lr = torch.log_softmax(policy(obs), -1), torch.log_softmax(reference(obs), -1)
+        kls += kl_to_reference(lp, lr).sum().item()
+        agree += int((lp.argmax(-1) == lr.argmax(-1)).sum())
+        n += len(obs)
+    return {"kl": kls / n, "agreement": agree / n}
+
+
+@torch.no_grad()
+def pair_accuracy(policy, pairs, device: str = "cpu") -> dict:
+    """On the per-state pairs: the share where the policy's greedy action is the chosen one."""
+    dev = _device(device)
+    policy.to(dev).eval()
+    obs = pairs.state["observation"].to(dev)
+    greedy = policy(obs).argmax(-1).cpu()
+    return {"chosen_greedy": float((greedy == pairs.state["chosen"]).float().mean()),
+            "rejected_greedy": float((greedy == pairs.state["rejected"]).float().mean())}
+
+
+def clone(net):
+    """A deep copy of a network (the trainable candidate next to the frozen reference)."""
+    out = copy.deepcopy(net)
+    for p in out.parameters():
+        p.requires_grad_(True)
+    return out
+
+
+def finite_metrics(d: dict) -> dict:
+    """``d`` without NaN/inf values (the registry stores JSON)."""
+    return {k: v for k, v in d.items() if not (isinstance(v, float) and not math.isfinite(v))}

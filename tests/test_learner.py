@@ -1,0 +1,464 @@
+"""The learner: losses, training loops, pairs from real takeovers, rounds, the CLI, the worker.
+
+Unit tests of the losses and loops use synthetic observations (pure maths on a real network);
+everything else runs real highway-env episodes, real oracle takeovers, a real SQLite registry
+and, for the CLI and the worker, real zenoh services on loopback.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import signal
+import subprocess
+import time
+from pathlib import Path
+
+import pytest
+import torch
+from tensordict import TensorDict
+
+from corevla.config import load_config
+from corevla.episode.rollout import run_episode
+from corevla.errors import CorevlaError
+from corevla.policy.builtin import NetworkPolicy
+from corevla.policy.checkpoint import weights_bytes
+from corevla.policy.network import PolicySpec, build_policy
+from corevla.registry_api import SearchQuery, UnknownReferenceError, VersionDraft
+from corevla.scenarios import ScenarioSuite
+from corevla.schemas import FailureReason, FailureReport
+from corevla.takeover import Claim, TakeoverOutcome, TakeoverRecord, WorkerKind
+from corevla.transport import free_port
+from learner.data import load_dataset
+from learner.demos import collect, nominal_tasks
+from learner.losses import gather_logp, preference_loss
+from learner.pairs import PairSet
+from learner.rounds import RoundError, pending_rounds, read_takeovers, run_round
+from learner.train import RoundParams, TrainingDiverged, bc_eval, clone, dpo_round, drift, fit_bc, pair_accuracy
+from registry.store import RegistryStore
+from takeover.oracle import oracle_answer
+from tests.conftest import COREVLA, _cli_env
+
+SPEC = PolicySpec()
+F, N, D = SPEC.obs_shape
+A = SPEC.num_actions
+
+
+# -- synthetic data for the maths ------------------------------------------------------------
+def synthetic_obs(n: int, seed: int) -> torch.Tensor:
+    g = torch.Generator().manual_seed(seed)
+    obs = torch.randn(n, F, N, D, generator=g)
+    obs[..., 0] = 0.0
+    obs[:, :, :4, 0] = 1.0
+    obs[:, :, 4:, 1:] = 0.0
+    return obs
+
+
+def synthetic_pairs(reference, n: int = 96, seed: int = 0) -> PairSet:
+    """Per-state pairs where the chosen action is never the reference's greedy one."""
+    obs = synthetic_obs(n, seed)
+    with torch.no_grad():
+        ref_act = reference(obs).argmax(-1)
+    chosen = (ref_act + 1) % A
+    state = TensorDict({"observation": obs, "chosen": chosen, "rejected": ref_act, "weight": torch.ones(n),
+                        "takeover": torch.zeros(n, dtype=torch.long), "step": torch.arange(n)}, batch_size=[n])
+    anchor = TensorDict({"observation": obs, "action": chosen, "weight": torch.ones(n),
+                         "takeover": torch.zeros(n, dtype=torch.long)}, batch_size=[n])
+    return PairSet(state=state, trajectory=None, anchor=anchor, manifest={"takeovers": []})
+
+
+def retention_states(n: int = 256, seed: int = 99) -> TensorDict:
+    return TensorDict({"observation": synthetic_obs(n, seed), "action": torch.zeros(n, dtype=torch.long)},
+                      batch_size=[n])
+
+
+# -- the losses ------------------------------------------------------------------------------
+def test_preference_losses_equal_hand_computed_values():
+    pi_c, pi_r = torch.tensor([-1.0, -0.5]), torch.tensor([-2.0, -0.3])
+    ref_c, ref_r = torch.tensor([-1.5, -0.6]), torch.tensor([-1.0, -0.4])
+    # h = (pi_c - pi_r) - (ref_c - ref_r) = [1.5, 0.0]; beta = 0.5 -> beta h = [0.75, 0]
+    t = preference_loss(pi_c, pi_r, ref_c, ref_r, beta=0.5)
+    assert t.losses.tolist() == pytest.approx([math.log(1 + math.exp(-0.75)), math.log(2.0)], abs=1e-6)
+    assert t.chosen_rewards.tolist() == pytest.approx([0.25, 0.05], abs=1e-6)
+    assert t.rejected_rewards.tolist() == pytest.approx([-0.5, 0.05], abs=1e-6)
+    smooth = preference_loss(pi_c, pi_r, ref_c, ref_r, beta=0.5, label_smoothing=0.1)
+    assert smooth.losses[0].item() == pytest.approx(
+        0.9 * math.log(1 + math.exp(-0.75)) + 0.1 * math.log(1 + math.exp(0.75)), abs=1e-6)
+    ipo = preference_loss(pi_c, pi_r, ref_c, ref_r, beta=0.5, kind="ipo")
+    assert ipo.losses.tolist() == pytest.approx([(1.5 - 1.0) ** 2, 1.0], abs=1e-6)
+    hinge = preference_loss(pi_c, pi_r, ref_c, ref_r, beta=0.5, kind="hinge")
+    assert hinge.losses.tolist() == pytest.approx([0.25, 1.0], abs=1e-6)
+    with pytest.raises(ValueError, match="unknown preference loss 'kto'"):
+        preference_loss(pi_c, pi_r, ref_c, ref_r, beta=0.5, kind="kto")
+
+
+def test_one_gradient_step_raises_chosen_and_lowers_rejected():
+    reference = build_policy(SPEC, seed=0).eval()
+    policy = clone(reference)
+    pairs = synthetic_pairs(reference, n=64)
+    obs, c, r = pairs.state["observation"], pairs.state["chosen"], pairs.state["rejected"]
+    with torch.no_grad():
+        ref_lp = torch.log_softmax(reference(obs), -1)
+        before = torch.log_softmax(policy(obs), -1)
+    lp = torch.log_softmax(policy(obs), -1)
+    loss = preference_loss(gather_logp(lp, c), gather_logp(lp, r), gather_logp(ref_lp, c), gather_logp(ref_lp, r),
+                           beta=0.5).losses.mean()
+    torch.optim.SGD(policy.parameters(), lr=0.05).zero_grad()
+    loss.backward()
+    with torch.no_grad():
+        for p in policy.parameters():
+            p -= 0.05 * p.grad
+        after = torch.log_softmax(policy(obs), -1)
+    assert gather_logp(after, c).mean() > gather_logp(before, c).mean()
+    assert gather_logp(after, r).mean() < gather_logp(before, r).mean()
+
+
+def test_dpo_flips_the_argmax_to_the_chosen_action():
+    reference = build_policy(SPEC, seed=0).eval()
+    pairs = synthetic_pairs(reference)
+    policy = clone(reference)
+    assert pair_accuracy(policy, pairs)["chosen_greedy"] == 0.0
+    dpo_round(policy, reference, pairs, None, RoundParams(epochs=30, lr=1e-3, kl=0.0))
+    assert pair_accuracy(policy, pairs)["chosen_greedy"] > 0.95
+
+
+def test_anchor_and_kl_reduce_drift_from_the_reference():
+    reference = build_policy(SPEC, seed=0).eval()
+    pairs, keep = synthetic_pairs(reference), retention_states()
+    anchored, bare = clone(reference), clone(reference)
+    dpo_round(anchored, reference, pairs, keep, RoundParams(epochs=30, lr=1e-3, anchor=1.0, kl=1.0))
+    dpo_round(bare, reference, pairs, keep, RoundParams(epochs=30, lr=1e-3, anchor=0.0, kl=0.0))
+    d_anchored, d_bare = drift(anchored, reference, keep), drift(bare, reference, keep)
+    assert d_anchored["kl"] < 0.5 * d_bare["kl"], (d_anchored, d_bare)
+    assert d_anchored["agreement"] >= d_bare["agreement"]
+    # and the anchored policy still learned the preferences
+    assert pair_accuracy(anchored, pairs)["chosen_greedy"] > 0.8
+
+
+def test_rounds_are_deterministic_for_a_seed():
+    reference = build_policy(SPEC, seed=0).eval()
+    pairs, keep = synthetic_pairs(reference), retention_states()
+    a, b, c = clone(reference), clone(reference), clone(reference)
+    hp = RoundParams(epochs=3, seed=7)
+    ha = dpo_round(a, reference, pairs, keep, hp)
+    hb = dpo_round(b, reference, pairs, keep, hp)
+    dpo_round(c, reference, pairs, keep, RoundParams(epochs=3, seed=8))
+    assert weights_bytes(a) == weights_bytes(b)
+    assert [r["loss"] for r in ha] == [r["loss"] for r in hb]
+    assert weights_bytes(a) != weights_bytes(c)
+
+
+def test_nan_loss_stops_the_round_naming_the_batch():
+    reference = build_policy(SPEC, seed=0).eval()
+    pairs = synthetic_pairs(reference, n=16)
+    pairs.state["observation"][3, 0, 0, 1] = float("nan")
+    pairs.state["takeover"][3] = 5
+    with pytest.raises(TrainingDiverged, match=r"round loss is nan at epoch 1, batch 0 \(takeover rows \[0, 5\]\)"):
+        dpo_round(clone(reference), reference, pairs, None, RoundParams(epochs=1))
+
+
+# -- the pre-stage on real demonstrations ----------------------------------------------------
+def test_behaviour_cloning_reduces_held_out_loss(suite):
+    nominal = [suite.get("highway-dense"), suite.get("merge-ramp")]
+    train, _ = collect(nominal_tasks(nominal, 4), processes=2)
+    held, summaries = collect(nominal_tasks(nominal, 2, offset=10), processes=1)
+    assert train.batch_size[0] > 60 and held.batch_size[0] > 30
+    assert train["observation"].shape[1:] == (F, N, D) and set(train["action"].unique().tolist()) <= set(range(A))
+    assert all(s["success"] for s in summaries)  # the demonstrator drives nominal traffic
+    net = build_policy(SPEC, seed=0)
+    before = bc_eval(net, held)["loss"]
+    hist = fit_bc(net, train, epochs=6, lr=1e-3, batch_size=64, seed=0, holdout=held)
+    assert hist[-1]["holdout_loss"] < 0.7 * before, (before, hist[-1])
+    assert hist[-1]["loss"] < hist[0]["loss"]
+
+
+# -- real takeovers, rounds and the registry -------------------------------------------------
+SMALL = ["learner.dagger_rounds=1", "learner.dagger_episodes=4", "learner.pretrain_epochs=4",
+         "learner.eval_seeds=1", "learner.epochs=4", "learner.retention_episodes=4"]
+
+
+def _records(store, suite, cfg, family: str = "cut-in", want: int = 3) -> list[TakeoverRecord]:
+    """Failures of the champion on ``family``'s collection seeds, answered by the oracle."""
+    policy = NetworkPolicy.from_registry(store, "@champion")
+    fam = suite.get(family)
+    out = []
+    for seed in list(fam.seeds.collection)[:12]:
+        res = run_episode(fam, seed, policy, cfg.detectors)
+        if res.failure_report is None or res.success:
+            continue
+        claim = Claim(item_id=res.failure_report.episode_id, lease_id="lease", lease_expires=time.time() + 600,
+                      attempts=1, report=res.failure_report, takeover_before_s=3.0)
+        rec = oracle_answer(claim, suite, cfg.detectors, worker_id="oracle-test")
+        if rec.outcome == TakeoverOutcome.RECOVERED:
+            out.append(rec)
+        if len(out) == want:
+            break
+    assert out, f"the pre-stage clone did not fail on {family} (cannot build takeovers)"
+    return out
+
+
+@pytest.fixture(scope="module")
+def trained(tmp_path_factory):
+    """A workdir with a small pre-stage v1 (champion) and oracle takeovers of its cut-in failures."""
+    from learner.pretrain import run_pretrain
+
+    wd = tmp_path_factory.mktemp("learner")
+    cfg = load_config(None, [f"run.workdir={wd}", *SMALL])
+    store = RegistryStore(cfg.registry.store_root(wd))
+    summary = run_pretrain(cfg, store, episodes=6)
+    suite = ScenarioSuite.default()
+    records = _records(store, suite, cfg)
+    (wd / "takeovers.jsonl").write_text("".join(r.model_dump_json(by_alias=True) + "\n" for r in records))
+    store.close()
+    return {"workdir": wd, "cfg": cfg, "summary": summary, "records": records}
+
+
+def test_pretrain_publishes_v1_as_champion_with_lineage(trained):
+    s = trained["summary"]
+    assert s["version"] == "policy@v1" and s["champion"] == "policy@v1"
+    m = s["metrics"]
+    assert m["holdout_loss"] < m["holdout_loss_before"]
+    assert set(s["success"]) == set(ScenarioSuite.default().names())
+    store = RegistryStore(trained["cfg"].registry.store_root(trained["workdir"]))
+    rec = store.resolve("@champion")
+    assert rec.producer == "pretrain" and rec.parents == []
+    assert rec.data_manifest["demonstrations"]["demonstrator"] == "idm"
+    assert rec.data_manifest["dagger"][0]["states"] > 0
+    assert rec.spec["observation"]["frames"] == F
+    store.close()
+    data, manifest = load_dataset(trained["workdir"] / "learner" / "demos")
+    assert manifest["kind"] == "demonstrations" and data.batch_size[0] > 0
+
+
+def test_pairs_from_real_takeovers_replay_the_episode(trained):
+    from learner.pairs import build_pairs
+
+    store = RegistryStore(trained["cfg"].registry.store_root(trained["workdir"]))
+    from corevla.registry_api import load_policy
+
+    reference, _ = load_policy(store, "@champion")
+    store.close()
+    recs = trained["records"]
+    pairs = build_pairs(recs, reference, failure_window=2, failure_window_weight=0.0)
+    m = pairs.manifest
+    assert [t["id"] for t in m["takeovers"]] == [r.episode_id for r in recs]
+    assert sum(t["states"] for t in m["takeovers"]) == pairs.anchor.batch_size[0]
+    for t, r in zip(m["takeovers"], recs):  # the chosen side is the takeover, step for step
+        assert t["states"] <= len(r.takeover_actions) and t["start_step"] == r.start_step
+    rows = pairs.anchor["takeover"] == 0
+    assert pairs.anchor["action"][rows].tolist() == recs[0].takeover_actions[:int(rows.sum())]
+    # chosen != rejected in every per-state pair, and rejected is the reference's greedy action
+    assert bool((pairs.state["chosen"] != pairs.state["rejected"]).all())
+    with torch.no_grad():
+        assert pairs.state["rejected"].tolist() == reference(pairs.state["observation"]).argmax(-1).tolist()
+    # the failure window is excluded: no pair from the two steps before the reported failure
+    fail = {i: t["fail_step"] for i, t in enumerate(m["takeovers"])}
+    for k, step in zip(pairs.state["takeover"].tolist(), pairs.state["step"].tolist()):
+        assert not (fail[k] - 2 <= step < fail[k])
+    assert pairs.trajectory is not None and pairs.trajectory.batch_size[0] == m["trajectory_pairs"]
+    traj = pairs.trajectory[0]
+    n_rej = int((traj["rejected_weight"] > 0).sum())
+    key = recs[0].report.replay_key
+    assert traj["rejected_action"][:n_rej].tolist() == [a for a in key.actions[recs[0].start_step:]][:n_rej]
+
+
+def test_round_publishes_a_candidate_whose_lineage_names_parent_and_takeovers(trained, tmp_path):
+    cfg = trained["cfg"].with_workdir(tmp_path)
+    store = RegistryStore(trained["cfg"].registry.store_root(trained["workdir"]))
+    try:
+        res = run_round(cfg, store, trained["records"], base="@champion", method="dpo")
+        rec = store.resolve(res["version"])
+        assert rec.parents == ["policy@v1"] and rec.producer == "learner" and rec.round == 1
+        assert [t["id"] for t in rec.data_manifest["takeovers"]] == [r.episode_id for r in trained["records"]]
+        assert rec.hyperparams["anchor"] == 1.0 and rec.hyperparams["kl"] == 1.0 and rec.tags["method"] == "dpo"
+        for key in ("train/rewards/accuracies", "train/rewards/margins", "train/logps/chosen", "train/kl",
+                    "retention/agreement", "pairs/chosen_greedy"):
+            assert key in rec.metrics
+        assert len(res["history"]) == cfg.learner.epochs
+        assert (Path(res["round_dir"]) / "done.json").is_file() and not pending_rounds(cfg)
+        state, manifest = load_dataset(Path(res["round_dir"]) / "pairs" / "state")
+        assert manifest["state_pairs"] == state.batch_size[0] == rec.metrics["data/state_pairs"]
+        # the same round again is found by its tag, not published twice
+        again = run_round(cfg, store, trained["records"], base="policy@v1", method="dpo")
+        assert again["version"] == res["version"] and again["resumed"]
+        # the baselines run on the same data
+        for method in ("bc", "dpo-no-anchor"):
+            b = run_round(cfg, store, trained["records"], base="policy@v1", method=method)
+            brec = store.resolve(b["version"])
+            assert brec.tags["method"] == method and brec.parents == ["policy@v1"]
+        assert store.resolve(b["version"]).hyperparams["anchor"] == 0.0
+    finally:
+        store.close()
+
+
+def test_bad_rounds_are_refused_before_training(trained, tmp_path):
+    cfg = trained["cfg"].with_workdir(tmp_path)
+    store = RegistryStore(cfg.registry.store_root(tmp_path))
+    src = RegistryStore(trained["cfg"].registry.store_root(trained["workdir"]))
+    v1 = src.resolve("policy@v1")
+    store.publish(src.blob(v1.weights_sha256), v1.spec, VersionDraft(producer="pretrain"))
+    src.close()
+    try:
+        n = len(store.versions())
+        with pytest.raises(RoundError, match="the set is empty"):
+            run_round(cfg, store, [], base="@champion")
+        with pytest.raises(UnknownReferenceError, match="policy@v9"):
+            run_round(cfg, store, trained["records"], base="v9")
+        three = PolicySpec(frames=3)
+        store.publish(weights_bytes(build_policy(three, seed=0)), three.model_dump(mode="json"),
+                      VersionDraft(producer="import"))
+        with pytest.raises(CorevlaError, match=r"does not match the observation config.*\(3, 8, 7\)"):
+            run_round(cfg, store, trained["records"], base="v2")
+        assert not (tmp_path / "learner" / "rounds").exists()  # refused before any work
+        # all-agreeing: "takeovers" whose actions are what v1 itself did (its own episode)
+        policy = NetworkPolicy.from_registry(store, "v1")
+        fam = ScenarioSuite.default().get("highway-dense")
+        res = run_episode(fam, fam.seeds.collection[0], policy, cfg.detectors)
+        key = res.replay_key
+        report = FailureReport(episode_id=key.episode_id, sender="test", reason=FailureReason.NEAR_MISS, severity=0.1,
+                               step=len(key.actions), time=1.0, policy_version="policy@v1", trigger_score=0.1,
+                               detections=[], replay_key=key, metrics={}, created_at=time.time())
+        agree = TakeoverRecord(episode_id=key.episode_id, report=report, worker_id="t", worker_kind=WorkerKind.ORACLE,
+                               lease_id="l", start_step=0, takeover_actions=list(key.actions), outcome="recovered",
+                               success=True)
+        with pytest.raises(RoundError, match="agrees with the takeover action at every weighted state"):
+            run_round(cfg, store, [agree], base="v1")
+        assert len(store.versions()) == n + 1  # only the v2 published above
+    finally:
+        store.close()
+
+
+# -- the CLI and the worker over zenoh -------------------------------------------------------
+def _start(args, cwd) -> subprocess.Popen:
+    return subprocess.Popen([COREVLA, *map(str, args)], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            cwd=cwd, env=_cli_env())
+
+
+def _run(args, cwd, timeout=300) -> subprocess.CompletedProcess:
+    return subprocess.run([COREVLA, *map(str, args)], capture_output=True, text=True, cwd=cwd, timeout=timeout,
+                          env=_cli_env())
+
+
+def _copy_workdir(src: Path, dst: Path) -> None:
+    import shutil
+
+    shutil.copytree(src / "registry", dst / "registry")
+    shutil.copytree(src / "learner" / "demos", dst / "learner" / "demos")
+
+
+def test_cli_learn_from_queue_over_zenoh_consumes_and_publishes(trained, tmp_path):
+    """pretrain's v1 → failures submitted to a queue service → oracle takeovers → `corevla learn
+    --from-queue --connect` publishes a candidate through the registry service and consumes them."""
+    from corevla.queue_client import QueueClient
+    from corevla.transport import Keys, open_client
+
+    _copy_workdir(trained["workdir"], tmp_path)
+    port, run = free_port(), f"l{free_port()}"
+    ep = f"tcp/127.0.0.1:{port}"
+    common = ["--workdir", tmp_path, "--set", f"run.name={run}"]
+    procs = [_start(["queue", "serve", "--listen", ep, *common], tmp_path)]
+    procs.append(_start(["registry", "serve", "--connect", ep, *common], tmp_path))
+    session = open_client([ep])
+    try:
+        client = QueueClient(session, Keys("corevla", run), timeout=5.0)
+        client.wait_ready(60)
+        reports = [r.report for r in trained["records"][:2]]
+        for rep in reports:
+            client.submit(rep)
+        work = _run(["takeover", "--worker", "oracle", "--until-empty", "--connect", ep, *common], tmp_path)
+        assert work.returncode == 0, work.stderr
+        res = None
+        deadline = time.time() + 60
+        while time.time() < deadline:  # the registry service may still be coming up
+            r = _run(["learn", "--method", "dpo", "--from-queue", "--connect", ep, "--json", *common,
+                      "--set", "learner.epochs=3"], tmp_path)
+            if r.returncode == 0:
+                res = json.loads(r.stdout)
+                break
+            assert "registry" in r.stderr or "did not answer" in r.stderr, r.stderr
+            time.sleep(1)
+        assert res is not None, r.stderr
+        assert res["parent"] == "policy@v1" and sorted(res["consumed"]) == sorted(x.episode_id for x in reports)
+        for rep in reports:
+            assert client.show(rep.episode_id).state.value == "consumed"
+            assert client.show(rep.episode_id).consumed_round == 1
+        lin = _run(["registry", "show", res["version"], "--json", "--connect", ep, *common], tmp_path)
+        shown = json.loads(lin.stdout)
+        assert shown["parents"] == ["policy@v1"]
+        assert sorted(t["id"] for t in shown["data_manifest"]["takeovers"]) == sorted(x.episode_id for x in reports)
+        # nothing left: a clear message, nothing published, exit 2
+        empty = _run(["learn", "--from-queue", "--connect", ep, *common], tmp_path)
+        assert empty.returncode == 2 and "the set is empty" in " ".join(empty.stderr.split())
+        assert "Traceback" not in empty.stderr
+    finally:
+        session.close()
+        for p in procs:
+            p.terminate()
+            p.wait(timeout=20)
+
+
+def test_learner_worker_runs_a_round_when_takeovers_arrive(trained, tmp_path):
+    from corevla.queue_client import QueueClient
+    from corevla.transport import Keys, open_client
+
+    _copy_workdir(trained["workdir"], tmp_path)
+    port, run = free_port(), f"w{free_port()}"
+    ep = f"tcp/127.0.0.1:{port}"
+    common = ["--workdir", tmp_path, "--set", f"run.name={run}"]
+    procs = [_start(["queue", "serve", "--listen", ep, *common], tmp_path),
+             _start(["registry", "serve", "--connect", ep, *common], tmp_path)]
+    session = open_client([ep])
+    try:
+        client = QueueClient(session, Keys("corevla", run), timeout=5.0)
+        client.wait_ready(60)
+        worker = _start(["learner", "serve", "--once", "--connect", ep, *common, "--set", "learner.trigger_takeovers=2",
+                         "--set", "learner.poll_s=0.5", "--set", "learner.epochs=2"], tmp_path)
+        procs.append(worker)
+        for rec in trained["records"][:2]:
+            client.submit(rec.report)
+        work = _run(["takeover", "--worker", "oracle", "--until-empty", "--connect", ep, *common], tmp_path)
+        assert work.returncode == 0, work.stderr
+        _, stderr = worker.communicate(timeout=300)
+        assert worker.returncode == 0, stderr
+        assert "round done: policy@v2" in stderr
+        assert client.stats()["depth"]["consumed"] == 2
+    finally:
+        session.close()
+        for p in procs:
+            if p.poll() is None:
+                p.terminate()
+                p.wait(timeout=20)
+
+
+def test_a_round_killed_mid_training_reruns_from_its_manifest(trained, tmp_path):
+    _copy_workdir(trained["workdir"], tmp_path)
+    common = ["--workdir", tmp_path, "--set", "learner.epochs=40"]
+    proc = _start(["learn", "--takeovers", trained["workdir"] / "takeovers.jsonl", *common], tmp_path)
+    rounds = tmp_path / "learner" / "rounds"
+    deadline = time.time() + 240
+    while time.time() < deadline and not any(rounds.glob("*/pairs/state/manifest.json")):
+        assert proc.poll() is None, proc.communicate()
+        time.sleep(0.2)
+    time.sleep(1.0)  # training has started
+    assert proc.poll() is None, "the round finished before it could be killed; make it longer"
+    os.kill(proc.pid, signal.SIGKILL)
+    proc.wait(timeout=10)
+    cfg = load_config(None, [f"run.workdir={tmp_path}"])
+    [pending] = pending_rounds(cfg)
+    store = RegistryStore(cfg.registry.store_root(tmp_path))
+    assert [v.label for v in store.versions()] == ["policy@v1"]  # nothing half-published
+    store.close()
+    r = _run(["learn", "--resume", "--json", *common], tmp_path)
+    assert r.returncode == 0, r.stderr
+    [res] = json.loads(r.stdout)["resumed"]
+    assert res["round_id"] == pending.name and res["parent"] == "policy@v1"
+    store = RegistryStore(cfg.registry.store_root(tmp_path))
+    try:
+        found = store.search(SearchQuery(tags={"round_id": pending.name}))
+        assert [v.label for v in found] == [res["version"]]
+        assert store.verify().ok
+    finally:
+        store.close()
+    assert not pending_rounds(cfg)
+    assert read_takeovers(pending)[0].episode_id == trained["records"][0].episode_id
