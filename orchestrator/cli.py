@@ -60,7 +60,7 @@ def run(config: ConfigOpt = None, set_: SetOpt = None, workdir: WorkdirOpt = Non
         as_json: JsonOpt = False) -> None:
     """Run the main job on the embedded default: every role on this machine, over loopback zenoh.
 
-    Today this starts the Collect half: the takeover queue, its oracle workers and N actor processes that drive the policy in closed loop on the scenario mix and flag failures into the queue; the learner and the gate join the loop in later releases.
+    Today this starts the Collect half: the takeover queue, its oracle workers and N actor processes that drive the policy in closed loop on the scenario mix and flag failures into the queue. The Refine half runs as `corevla pretrain` and `corevla learn --from-queue` on the same workdir; the gate and the unattended loop join them in a later release.
     """
     from orchestrator.launch import run_embedded
 
@@ -75,9 +75,9 @@ def run(config: ConfigOpt = None, set_: SetOpt = None, workdir: WorkdirOpt = Non
     mix = cfg.scenarios.mix or {n: 1.0 for n in ScenarioSuite.default(cfg.scenarios.extra).names()}
     if not as_json:
         out.print(f"[bold]corevla run[/] — run [cyan]{cfg.run.name}[/], workdir [cyan]{cfg.run.workdir}[/]")
-        out.print("Plan: the Collect-and-Refine loop. Available now: Collect — actors, the takeover queue and "
-                  "its oracle workers — and the registry. Coming: Refine (the learner: pre-stage SFT, DPO rounds) "
-                  "and the regression gate.")
+        out.print("Plan: the Collect-and-Refine loop. This command runs Collect — actors, the takeover queue and "
+                  "its oracle workers. Refine runs on the same workdir: `corevla pretrain`, then `corevla learn "
+                  "--from-queue`. Coming: the regression gate and the unattended loop.")
         out.print(f"This run: a zenoh router on loopback; {cfg.actor.count} actor process(es) × "
                   f"{cfg.actor.episodes} episode(s), policy [cyan]{cfg.actor.policy}[/], "
                   f"{cfg.actor.seed_set} seeds, families {', '.join(mix)}; each failure is flagged, "

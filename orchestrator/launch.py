@@ -123,6 +123,8 @@ def run_embedded(cfg: CorevlaConfig, progress=None, say=None) -> RunReport:
                 tail = (logs / "queue.log").read_text(errors="replace").strip().splitlines()[-5:]
                 raise CorevlaError(f"the takeover queue did not start: {exc} | " + " | ".join(tail)) from exc
             say(f"takeover queue up ({cfg.queue.db_path(workdir)}), {cfg.takeover.workers} oracle worker(s)")
+        if cfg.actor.policy.startswith("registry:"):  # the actors load (and follow) a registry version
+            _start_registry(roles, config_path, endpoint, logs, env, session, keys, cfg, say)
         for i in range(cfg.actor.count):
             actor_id = f"actor-{i}"
             with open(logs / f"{actor_id}.log", "wb") as out:
@@ -152,6 +154,29 @@ def run_embedded(cfg: CorevlaConfig, progress=None, say=None) -> RunReport:
         session.close()
     (run_dir / "summary.json").write_text(json.dumps(report.to_json(), indent=2))
     return report
+
+
+def _start_registry(roles, config_path, endpoint, logs, env, session, keys, cfg, say) -> None:
+    """Start the registry service role on the workdir's store and wait until it resolves the actors' version."""
+    from corevla.registry_client import RemoteRegistry
+    from corevla.rpc import ServiceUnavailable
+
+    with open(logs / "registry.log", "wb") as out:
+        roles["registry"] = subprocess.Popen(role_command(config_path, endpoint, "registry", "serve"), stdout=out,
+                                             stderr=subprocess.STDOUT, env=env)
+    ref = cfg.actor.policy.split(":", 1)[1]
+    reg = RemoteRegistry(session, keys, timeout=2.0)
+    deadline = time.monotonic() + 60
+    while True:
+        try:
+            rec = reg.resolve(ref)
+            break
+        except ServiceUnavailable as exc:
+            if time.monotonic() > deadline or roles["registry"].poll() is not None:
+                tail = (logs / "registry.log").read_text(errors="replace").strip().splitlines()[-5:]
+                raise CorevlaError(f"the registry service did not start: {exc} | " + " | ".join(tail)) from exc
+            time.sleep(0.3)
+    say(f"registry up ({cfg.registry.store_root(cfg.run.workdir)}); actors drive {rec.label} ({ref})")
 
 
 def _await_takeovers(client, cfg: CorevlaConfig, say) -> dict:

@@ -214,6 +214,13 @@ def trained(tmp_path_factory):
     return {"workdir": wd, "cfg": cfg, "summary": summary, "records": records}
 
 
+def _copy_workdir(src: Path, dst: Path) -> None:
+    import shutil
+
+    shutil.copytree(src / "registry", dst / "registry")
+    shutil.copytree(src / "learner" / "demos", dst / "learner" / "demos")
+
+
 def test_pretrain_publishes_v1_as_champion_with_lineage(trained):
     s = trained["summary"]
     assert s["version"] == "policy@v1" and s["champion"] == "policy@v1"
@@ -264,8 +271,9 @@ def test_pairs_from_real_takeovers_replay_the_episode(trained):
 
 
 def test_round_publishes_a_candidate_whose_lineage_names_parent_and_takeovers(trained, tmp_path):
+    _copy_workdir(trained["workdir"], tmp_path)  # the module's registry stays at v1 for the other tests
     cfg = trained["cfg"].with_workdir(tmp_path)
-    store = RegistryStore(trained["cfg"].registry.store_root(trained["workdir"]))
+    store = RegistryStore(cfg.registry.store_root(tmp_path))
     try:
         res = run_round(cfg, store, trained["records"], base="@champion", method="dpo")
         rec = store.resolve(res["version"])
@@ -338,13 +346,6 @@ def _start(args, cwd) -> subprocess.Popen:
 def _run(args, cwd, timeout=300) -> subprocess.CompletedProcess:
     return subprocess.run([COREVLA, *map(str, args)], capture_output=True, text=True, cwd=cwd, timeout=timeout,
                           env=_cli_env())
-
-
-def _copy_workdir(src: Path, dst: Path) -> None:
-    import shutil
-
-    shutil.copytree(src / "registry", dst / "registry")
-    shutil.copytree(src / "learner" / "demos", dst / "learner" / "demos")
 
 
 def test_cli_learn_from_queue_over_zenoh_consumes_and_publishes(trained, tmp_path):
@@ -462,3 +463,24 @@ def test_a_round_killed_mid_training_reruns_from_its_manifest(trained, tmp_path)
         store.close()
     assert not pending_rounds(cfg)
     assert read_takeovers(pending)[0].episode_id == trained["records"][0].episode_id
+
+
+def test_embedded_run_drives_the_champion_then_learn_from_the_workdir_queue(trained, tmp_path):
+    """`corevla run` with actors on registry:@champion (the launcher starts the registry service),
+    then `corevla learn --from-queue` with no service running: the workdir's queue is served
+    in-process, the round publishes v2 and consumes what the run's oracle answered."""
+    _copy_workdir(trained["workdir"], tmp_path)
+    common = ["--workdir", tmp_path]
+    run = _run(["run", "--actors", "1", "--episodes", "3", "--json", *common, "--set", "actor.policy=registry:@champion",
+                "--set", "scenarios.mix={cut-in: 1}", "--set", "actor.record=false"], tmp_path, timeout=600)
+    assert run.returncode == 0, run.stderr
+    doc = json.loads(run.stdout)
+    assert doc["episodes"] == 3 and doc["flagged"] >= 1, doc
+    assert doc["queue"]["depth"]["answered"] >= 1, doc["queue"]
+    reports = [json.loads(f.read_text()) for f in (Path(doc["run_dir"]) / "failures").glob("*.json")]
+    assert reports and {r["policy_version"] for r in reports} == {"policy@v1"}
+    learn = _run(["learn", "--from-queue", "--json", *common, "--set", "learner.epochs=2"], tmp_path)
+    assert learn.returncode == 0, learn.stderr
+    res = json.loads(learn.stdout)
+    assert res["version"] == "policy@v2" and res["parent"] == "policy@v1"
+    assert len(res["consumed"]) == doc["queue"]["depth"]["answered"]

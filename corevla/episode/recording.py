@@ -181,7 +181,7 @@ class EpisodeRecorder:
     """
 
     def __init__(self, path: str | os.PathLike, replay_key: dict, *,
-                 chunk_size: int = 256 * 1024) -> None:
+                 chunk_size: int = 64 * 1024) -> None:
         self.path = Path(path)
         self._chunk_size = int(chunk_size)
         self._pending = 0  # approx. uncompressed bytes in the open chunk
