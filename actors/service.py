@@ -15,6 +15,7 @@ from pathlib import Path
 import numpy as np
 
 from corevla.episode.rollout import EpisodeResult, run_episode
+from corevla.episode.writer import RecordingWriter
 from corevla.config import CorevlaConfig
 from corevla.policy.builtin import REGISTRY_PREFIX, make_policy
 from corevla.scenarios.suite import ScenarioSuite
@@ -111,6 +112,7 @@ def run_actor(cfg: CorevlaConfig, actor_id: str, actor_index: int, connect: list
     session = open_session("client" if connect else "peer", connect=connect, scouting=cfg.zenoh.scouting)
     beat = Heartbeat(session, keys, "actor", actor_id)
     source = submitter = None
+    writer = RecordingWriter() if record_dir is not None and cfg.actor.record_writer else None
     done = 0
     try:
         beat.beat(episodes=0, state="starting")
@@ -124,7 +126,7 @@ def run_actor(cfg: CorevlaConfig, actor_id: str, actor_index: int, connect: list
             policy = source.current()
             fam, seed = plan.next()
             res = run_episode(fam, seed, policy, cfg.detectors, record_dir=record_dir, sender=actor_id,
-                              max_steps=cfg.actor.max_steps)
+                              max_steps=cfg.actor.max_steps, writer=writer)
             done += 1
             if res.failure_report is not None:
                 if submitter is not None:
@@ -142,6 +144,8 @@ def run_actor(cfg: CorevlaConfig, actor_id: str, actor_index: int, connect: list
         beat.beat(episodes=done, state="finished")
         time.sleep(0.2)  # let the last puts leave before the session closes
     finally:
+        if writer is not None:
+            writer.close()
         if submitter is not None:
             submitter.close()
         if source is not None:

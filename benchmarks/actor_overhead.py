@@ -2,7 +2,8 @@
 
 1. Overhead: on the same scenario and seeds, a bare loop (build the env, ``env.step(IDLE)``
    until the episode ends) against the full actor step (``run_episode``: policy-network inference,
-   the five detectors, digest, MCAP recording). So that both loops drive the *same*
+   the five detectors, digest, MCAP recording through the writer process, as the actor service
+   records; and once more with recording in the actor's own process). So that the loops drive the *same*
    trajectory, the actor's policy runs the real network forward pass on every observation
    and records its probabilities and attention, but executes IDLE. Runs alternate
    bare/actor per seed so that machine noise hits both alike; the median of the paired
@@ -28,6 +29,7 @@ from pathlib import Path
 import torch
 
 from corevla.episode.rollout import run_episode
+from corevla.episode.writer import RecordingWriter
 from corevla.config import CorevlaConfig
 from corevla.policy.builtin import IDLE, Decision, NetworkPolicy, make_policy
 from corevla.policy.network import PolicySpec, build_policy
@@ -62,9 +64,9 @@ def bare(fam, seed: int, policy=None) -> tuple[int, float]:
     return steps, time.perf_counter() - t
 
 
-def actor(fam, seed: int, policy, record_dir: Path) -> tuple[int, float]:
+def actor(fam, seed: int, policy, record_dir: Path, writer=None) -> tuple[int, float]:
     t = time.perf_counter()
-    res = run_episode(fam, seed, policy, CorevlaConfig().detectors, record_dir=record_dir)
+    res = run_episode(fam, seed, policy, CorevlaConfig().detectors, record_dir=record_dir, writer=writer)
     return res.steps, time.perf_counter() - t
 
 
@@ -80,38 +82,50 @@ def main() -> None:
     suite = ScenarioSuite.default()
     fam = suite.get(args.scenario)
     shadow = ShadowNetworkPolicy()
-    tot = {"bare": [0, 0.0], "actor": [0, 0.0]}
-    paired: list[float] = []  # per (round, seed): bare seconds / actor seconds over the same steps
+    tot = {"bare": [0, 0.0], "actor": [0, 0.0], "in_process": [0, 0.0]}
+    paired: dict[str, list[float]] = {"actor": [], "in_process": []}  # bare seconds / actor seconds, same steps
+    writer = RecordingWriter()  # the actor service's default: recording in a writer process
     with tempfile.TemporaryDirectory() as tmp:
         bare(fam, fam.seeds.gate[0])  # warm-up
+        actor(fam, fam.seeds.gate[0], shadow, Path(tmp), writer)
         actor(fam, fam.seeds.gate[0], shadow, Path(tmp))
+        cpu0 = writer.cpu_seconds()
         for _ in range(args.rounds):
             for seed in fam.seeds.gate[: args.seeds]:
                 b_steps, b_dt = bare(fam, seed)
-                a_steps, a_dt = actor(fam, seed, shadow, Path(tmp))
-                assert a_steps == b_steps, f"seed {seed}: bare and actor drove different episodes"
                 tot["bare"][0] += b_steps
                 tot["bare"][1] += b_dt
-                tot["actor"][0] += a_steps
-                tot["actor"][1] += a_dt
-                paired.append(b_dt / a_dt)
+                for name, w in (("actor", writer), ("in_process", None)):
+                    a_steps, a_dt = actor(fam, seed, shadow, Path(tmp), w)
+                    assert a_steps == b_steps, f"seed {seed}: bare and actor drove different episodes"
+                    tot[name][0] += a_steps
+                    tot[name][1] += a_dt
+                    paired[name].append(b_dt / a_dt)
+        writer_ms = 1e3 * (writer.cpu_seconds() - cpu0) / tot["actor"][0]
+        writer.close()
         rate = {k: v[0] / v[1] for k, v in tot.items()}
         overhead = {"scenario": fam.name, "seeds": args.seeds, "rounds": args.rounds,
                     "bare_steps_per_s": rate["bare"], "actor_steps_per_s": rate["actor"],
-                    "ratio": rate["actor"] / rate["bare"], "ratio_median_paired": statistics.median(paired),
-                    "ratio_paired_quartiles": statistics.quantiles(paired, n=4), "steps": tot["bare"][0]}
+                    "ratio": rate["actor"] / rate["bare"], "ratio_median_paired": statistics.median(paired["actor"]),
+                    "ratio_paired_quartiles": statistics.quantiles(paired["actor"], n=4),
+                    "in_process_steps_per_s": rate["in_process"], "in_process_ratio": rate["in_process"] / rate["bare"],
+                    "in_process_ratio_median_paired": statistics.median(paired["in_process"]),
+                    "writer_cpu_ms_per_step": writer_ms, "steps": tot["bare"][0]}
         print(f"overhead on {fam.name}: bare {rate['bare']:.1f} steps/s, actor {rate['actor']:.1f} steps/s, "
-              f"ratio {overhead['ratio']:.3f} (median of {len(paired)} paired episodes "
-              f"{overhead['ratio_median_paired']:.3f})", flush=True)
+              f"ratio {overhead['ratio']:.3f} (median of {len(paired['actor'])} paired episodes "
+              f"{overhead['ratio_median_paired']:.3f}); recording in-process {rate['in_process']:.1f} steps/s, "
+              f"ratio {overhead['in_process_ratio']:.3f}; writer process {writer_ms:.2f} ms CPU per step", flush=True)
         per_family = {}
         idm = make_policy("idm")
+        fam_writer = RecordingWriter()
         for f in suite:
             b = [bare(f, s) for s in f.seeds.gate[: args.family_seeds]]
-            a = [actor(f, s, idm, Path(tmp)) for s in f.seeds.gate[: args.family_seeds]]
+            a = [actor(f, s, idm, Path(tmp), fam_writer) for s in f.seeds.gate[: args.family_seeds]]
             per_family[f.name] = {"bare_idle_steps_per_s": sum(x[0] for x in b) / sum(x[1] for x in b),
                                   "actor_idm_steps_per_s": sum(x[0] for x in a) / sum(x[1] for x in a)}
             print(f"  {f.name}: bare {per_family[f.name]['bare_idle_steps_per_s']:.0f}, "
                   f"actor (idm) {per_family[f.name]['actor_idm_steps_per_s']:.0f} steps/s", flush=True)
+        fam_writer.close()
     doc = {"overhead": overhead, "per_family": per_family,
            "note": "decision steps (2 Hz policy, 10 Hz simulation: 5 simulator frames per step); one process"}
     out = Path(args.out)
@@ -119,9 +133,12 @@ def main() -> None:
     out.with_suffix(".json").write_text(json.dumps(doc, indent=1))
     q1, _, q3 = overhead["ratio_paired_quartiles"]
     lines = [f"Actor overhead on `{fam.name}`, {args.seeds} gate seeds x {args.rounds} rounds, same trajectories: "
-             f"bare loop {rate['bare']:.1f} steps/s, full actor (network inference + detectors + digest + MCAP) "
-             f"{rate['actor']:.1f} steps/s, ratio **{overhead['ratio']:.3f}**; median of the paired per-episode "
-             f"ratios {overhead['ratio_median_paired']:.3f} (quartiles {q1:.3f}-{q3:.3f}).", "",
+             f"bare loop {rate['bare']:.1f} steps/s, full actor (network inference + detectors + digest + MCAP "
+             f"through its writer process) {rate['actor']:.1f} steps/s, ratio **{overhead['ratio']:.3f}**; median of "
+             f"the paired per-episode ratios {overhead['ratio_median_paired']:.3f} (quartiles {q1:.3f}-{q3:.3f}). "
+             f"The writer process used {writer_ms:.2f} ms of CPU per step on the other core. Recording in the "
+             f"actor's own process instead: {rate['in_process']:.1f} steps/s, ratio {overhead['in_process_ratio']:.3f} "
+             f"(paired median {overhead['in_process_ratio_median_paired']:.3f}).", "",
              "| family | bare loop, IDLE (steps/s) | actor, idm + detectors + MCAP (steps/s) |", "|---|---|---|"]
     lines += [f"| {k} | {v['bare_idle_steps_per_s']:.0f} | {v['actor_idm_steps_per_s']:.0f} |" for k, v in per_family.items()]
     out.with_suffix(".md").write_text("\n".join(lines) + "\n")

@@ -36,6 +36,7 @@ actor:
   policy: idm
   seed_set: collection
   record: true
+  record_writer: true
   max_steps: null
 registry:
   root: null

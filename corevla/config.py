@@ -87,6 +87,7 @@ class ActorSection(_Frozen):
     policy: str = Field("idm", description="idm, constant, random, a checkpoint directory, or registry:REF (e.g. registry:@champion: loaded from the registry service and swapped between episodes when the alias moves)")
     seed_set: Literal["collection", "gate", "report"] = "collection"
     record: bool = Field(True, description="write one MCAP file per episode under <workdir>/episodes")
+    record_writer: bool = Field(True, description="record from a writer process beside the actor, off its decision loop (false: in the actor's own process)")
     max_steps: int | None = Field(None, ge=1, description="cap on decision steps per episode")
 
 

@@ -34,7 +34,7 @@ from corevla.scenarios import ScenarioSuite
 from corevla.scenarios.suite import FamilyKind
 from learner.data import save_dataset
 from learner.demos import collect, nominal_tasks
-from learner.train import bc_eval, fit_bc
+from learner.train import bc_eval, check_device, fit_bc
 
 log = logging.getLogger(__name__)
 
@@ -80,6 +80,7 @@ def run_pretrain(cfg: CorevlaConfig, registry: Registry, *, episodes: int | None
     say = say or log.info
     lc = cfg.learner
     device = device or lc.device
+    check_device(device)  # before any collection
     episodes = int(episodes if episodes is not None else lc.demo_episodes)
     if episodes < 2:
         raise CorevlaError(f"--episodes {episodes}: the pre-stage needs at least 2 demonstration episodes")
@@ -163,14 +164,15 @@ def run_pretrain(cfg: CorevlaConfig, registry: Registry, *, episodes: int | None
                          tags={"stage": "pretrain"})
     record = registry.publish(weights_bytes(net), spec.model_dump(mode="json"), draft)
     champion = None
-    if "champion" not in registry.aliases(cfg.registry.model):
+    key = f"{cfg.registry.model}@champion"
+    if key not in registry.aliases(cfg.registry.model):
         try:
             registry.set_alias("champion", record.label, expect="none", by="pretrain",
                                why="first version: the pre-stage clone")
             champion = record.label
         except AliasConflictError:  # someone set it meanwhile: leave theirs
             pass
-    return {"version": record.label, "champion": champion or registry.aliases(cfg.registry.model).get("champion"),
+    return {"version": record.label, "champion": champion or registry.aliases(cfg.registry.model).get(key),
             "metrics": metrics, "success": table, "dagger": dagger, "history": history[-1] if history else {},
             "states": int(demos.batch_size[0]) + sum(d["states"] for d in dagger),
             "timings": {"collect_s": collect_s, "fit_s": fit_s, "eval_s": eval_s,

@@ -43,7 +43,7 @@ from learner.data import DataError, load_dataset, save_dataset
 from learner.demos import collect, nominal_tasks
 from learner.pairs import NoPairsError, PairSet, build_pairs, record_sha256
 from learner.pretrain import check_spec, demos_dir
-from learner.train import RoundParams, clone, dpo_round, drift, finite_metrics, fit_bc, pair_accuracy
+from learner.train import RoundParams, check_device, clone, dpo_round, drift, finite_metrics, fit_bc, pair_accuracy
 
 log = logging.getLogger(__name__)
 
@@ -175,6 +175,7 @@ def run_round(cfg: CorevlaConfig, registry: Registry, records: Sequence[Takeover
     say = say or log.info
     t_start = time.perf_counter()
     device = device or cfg.learner.device
+    check_device(device)
     hp = hp or round_params(cfg, method)
     if not records:
         raise RoundError("no takeovers to learn from: the set is empty (answer some first: corevla takeover, "

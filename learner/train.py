@@ -56,11 +56,24 @@ class RoundParams:
         return dict(self.__dict__)
 
 
-def _device(name: str) -> torch.device:
-    dev = torch.device(name)
-    if dev.type == "cuda" and not torch.cuda.is_available():
-        raise CorevlaError(f"device {name!r}: CUDA is not available on this machine; use --device cpu")
+class DeviceError(CorevlaError):
+    exit_code = 2
+
+
+def check_device(name: str) -> torch.device:
+    """The torch device ``name``, or a clear error when this machine has no such device."""
+    try:
+        dev = torch.device(name)
+    except RuntimeError as exc:
+        raise DeviceError(f"device {name!r}: not a torch device ({exc}); expected cpu, cuda or cuda:N") from None
+    if dev.type == "cuda":
+        if not torch.cuda.is_available():
+            raise DeviceError(f"device {name!r}: CUDA is not available on this machine; use --device cpu")
+        if dev.index is not None and dev.index >= torch.cuda.device_count():
+            raise DeviceError(f"device {name!r}: this machine has {torch.cuda.device_count()} CUDA device(s)")
     return dev
+
+
 
 
 def _check_finite(loss: torch.Tensor, what: str, epoch: int, batch: int, ids: torch.Tensor | None) -> None:
@@ -78,7 +91,7 @@ def fit_bc(net, data: TensorDict, *, epochs: int, lr: float, batch_size: int, se
            holdout: TensorDict | None = None, on_epoch: EpochLog | None = None) -> list[dict]:
     """Cross-entropy on ``data`` (``observation``, ``action``, optional ``weight``); trains ``net``
     in place. Returns one log row per epoch (train loss and accuracy; held-out ones with ``holdout``)."""
-    dev = _device(device)
+    dev = check_device(device)
     seeded(seed)
     net.to(dev).train()
     opt = torch.optim.Adam(net.parameters(), lr=lr)
@@ -116,7 +129,7 @@ def bc_eval(net, data: TensorDict, device: str = "cpu") -> dict:
     net.eval()
     total, correct, n = 0.0, 0, 0
     for i in range(0, int(data.batch_size[0]), 1024):
-        b = data[i:i + 1024].to(_device(device))
+        b = data[i:i + 1024].to(check_device(device))
         logits = net(b["observation"])
         total += F.cross_entropy(logits, b["action"], reduction="sum").item()
         correct += int((logits.argmax(-1) == b["action"]).sum())
@@ -170,7 +183,7 @@ def dpo_round(policy, reference, pairs, retention: TensorDict | None, hp: RoundP
     few trajectory pairs (summed log-likelihoods), + ``anchor`` x NLL of the takeover actions on
     a batch of anchor states, + ``kl`` x KL(pi || pi_ref) on a batch of retention states.
     """
-    dev = _device(device)
+    dev = check_device(device)
     seeded(hp.seed)
     state, traj, ret = _with_reference(reference, pairs, retention, dev)
     policy.to(dev).train()
@@ -247,7 +260,7 @@ def drift(policy, reference, states: TensorDict, device: str = "cpu") -> dict:
     share of states where their greedy actions agree."""
     if states is None or states.batch_size[0] == 0:
         return {"kl": float("nan"), "agreement": float("nan")}
-    dev = _device(device)
+    dev = check_device(device)
     policy.to(dev).eval()
     reference.to(dev).eval()
     kls, agree, n = 0.0, 0, 0
@@ -263,7 +276,7 @@ def drift(policy, reference, states: TensorDict, device: str = "cpu") -> dict:
 @torch.no_grad()
 def pair_accuracy(policy, pairs, device: str = "cpu") -> dict:
     """On the per-state pairs: the share where the policy's greedy action is the chosen one."""
-    dev = _device(device)
+    dev = check_device(device)
     policy.to(dev).eval()
     obs = pairs.state["observation"].to(dev)
     greedy = policy(obs).argmax(-1).cpu()

@@ -399,6 +399,23 @@ def test_cli_learn_from_queue_over_zenoh_consumes_and_publishes(trained, tmp_pat
             p.wait(timeout=20)
 
 
+def test_cli_pretrain_publishes_v1_and_refuses_a_missing_device(tmp_path):
+    common = ["--workdir", tmp_path, "--set", "learner.dagger_rounds=0", "--set", "learner.eval_seeds=1",
+              "--set", "learner.pretrain_epochs=2"]
+    if not torch.cuda.is_available():
+        bad = _run(["pretrain", "--episodes", "2", "--device", "cuda", *common], tmp_path)
+        assert bad.returncode == 2 and "CUDA is not available" in bad.stderr and "Traceback" not in bad.stderr
+        assert not (tmp_path / "learner").exists()  # refused before collecting anything
+    r = _run(["pretrain", "--episodes", "4", "--json", *common], tmp_path)
+    assert r.returncode == 0, r.stderr
+    doc = json.loads(r.stdout)
+    assert doc["version"] == "policy@v1" and doc["champion"] == "policy@v1"
+    assert set(doc["success"]) == set(ScenarioSuite.default().names())
+    again = _run(["pretrain", "--episodes", "4", "--json", *common], tmp_path)
+    assert json.loads(again.stdout)["version"] == "policy@v2"
+    assert json.loads(again.stdout)["champion"] == "policy@v1"  # an existing champion is left alone
+
+
 def test_learner_worker_runs_a_round_when_takeovers_arrive(trained, tmp_path):
     from corevla.queue_client import QueueClient
     from corevla.transport import Keys, open_client
@@ -424,6 +441,32 @@ def test_learner_worker_runs_a_round_when_takeovers_arrive(trained, tmp_path):
         assert worker.returncode == 0, stderr
         assert "round done: policy@v2" in stderr
         assert client.stats()["depth"]["consumed"] == 2
+        # asked over zenoh: a worker whose trigger is out of reach runs a round on request
+        from corevla.rpc import RpcClient
+
+        client.submit(trained["records"][2].report)
+        work = _run(["takeover", "--worker", "oracle", "--until-empty", "--connect", ep, *common], tmp_path)
+        assert work.returncode == 0, work.stderr
+        asked = _start(["learner", "serve", "--connect", ep, *common, "--set", "learner.trigger_takeovers=100",
+                        "--set", "learner.poll_s=0.5", "--set", "learner.epochs=2"], tmp_path)
+        procs.append(asked)
+        rpc = RpcClient(session, f"corevla/{run}/learner", timeout=2.0)
+        deadline = time.time() + 120
+        while True:
+            try:
+                rpc.call("ping")
+                break
+            except Exception:
+                assert time.time() < deadline and asked.poll() is None
+                time.sleep(0.5)
+        assert rpc.call("round", method="dpo")["queued"]
+        while not rpc.call("status")["rounds"]:
+            assert time.time() < deadline, "the requested round did not run"
+            time.sleep(0.5)
+        [entry] = rpc.call("status")["rounds"]
+        assert entry["ok"] and entry["version"] == "policy@v3" and entry["consumed"] == 1
+        with pytest.raises(Exception, match="method 'ppo'"):
+            rpc.call("round", method="ppo")
     finally:
         session.close()
         for p in procs:

@@ -287,3 +287,86 @@ def test_numpy_values_are_recorded_as_plain_json(tmp_path):
     assert step["vehicles"] == [veh]
     assert step["action"]["probs"] == [0.25, 0.75] and step["action"]["action_index"] == 1
     assert ep.summary == {"return": 1.5}
+
+
+# -- the writer process -----------------------------------------------------------------------
+def _compact(vehicles):
+    import numpy as np
+
+    from corevla.episode.recording import CompactScene
+
+    return CompactScene(ids=tuple(v["id"] for v in vehicles), kinds=tuple(v["kind"] for v in vehicles),
+                        values=np.array([[v[k] for k in CompactScene.FIELDS] for v in vehicles]))
+
+
+def test_writer_process_writes_the_same_bytes_as_the_in_process_recorder(tmp_path):
+    from corevla.episode.writer import RecordingWriter
+
+    with RecordingWriter() as writer:
+        for name in ("a", "b"):  # two episodes through one writer
+            rec = writer.open(tmp_path / f"{name}.mcap", KEY)
+            for i in range(40):
+                s = make_step(i)  # noqa: F821
+                rec.log_scene(s["step"], s["time"], s["ego"], _compact(s["vehicles"]), s["action"],
+                              s["action_index"], s["probs"], s["policy_version"])
+            rec.log_failure(39, 3.9, **FAILURE)
+            rec.finish(SUMMARY)
+            assert (tmp_path / f"{name}.mcap").is_file()  # finish returns once the file is closed
+        bad = writer.open(tmp_path / "bad.mcap", KEY)
+        s = make_step(0)  # noqa: F821
+        broken = _compact([{k: v for k, v in s["vehicles"][0].items()}])
+        bad.log_scene(-1, 0.0, s["ego"], broken, None, None, None, "pv")  # a step index the recorder refuses
+        with pytest.raises(RecordingError, match="step must be in"):
+            bad.finish(SUMMARY)
+        rec = writer.open(tmp_path / "after.mcap", KEY)  # the writer keeps serving
+        rec.finish(SUMMARY)
+        assert writer.cpu_seconds() > 0
+    with EpisodeRecorder(tmp_path / "ref.mcap", KEY) as ref:
+        for i in range(40):
+            ref.log_step(**make_step(i))  # noqa: F821
+        ref.log_failure(39, 3.9, **FAILURE)
+        ref.finish(SUMMARY)
+    data = (tmp_path / "ref.mcap").read_bytes()
+    assert (tmp_path / "a.mcap").read_bytes() == data == (tmp_path / "b.mcap").read_bytes()
+    assert read_episode(tmp_path / "after.mcap").complete
+
+
+_WRITER_CHILD = _GEN + '''
+import sys, time
+import numpy as np
+from corevla.episode.recording import CompactScene
+from corevla.episode.writer import RecordingWriter
+writer = RecordingWriter()
+rec = writer.open(sys.argv[1], {"seed": 2})
+for i in range(25):
+    s = make_step(i)
+    v = s["vehicles"]
+    scene = CompactScene(ids=tuple(x["id"] for x in v), kinds=tuple(x["kind"] for x in v),
+                         values=np.array([[x[k] for k in CompactScene.FIELDS] for x in v]))
+    rec.log_scene(s["step"], s["time"], s["ego"], scene, s["action"], s["action_index"], s["probs"], s["policy_version"])
+rec.log_failure(24, 2.4, "offroad", 0.5, 0.7)
+print("sent", flush=True)
+time.sleep(60)
+'''
+
+
+def test_writer_closes_the_file_when_its_actor_is_killed(tmp_path):
+    path = tmp_path / "orphan.mcap"
+    env = {**os.environ, "PYTHONPATH": str(REPO)}
+    child = subprocess.Popen([sys.executable, "-c", _WRITER_CHILD, str(path)], cwd=REPO, env=env,
+                             stdout=subprocess.PIPE, text=True)
+    try:
+        assert child.stdout.readline().strip() == "sent"
+    finally:
+        os.kill(child.pid, signal.SIGKILL)
+        child.wait(timeout=10)
+    deadline = time.time() + 30
+    while True:  # the writer reads the rest of the pipe, then the end of it, and closes the file
+        ep = read_episode(path) if path.exists() else None
+        if ep is not None and ep.problem == "no episode summary" or time.time() > deadline:
+            break
+        time.sleep(0.2)
+    assert ep is not None and len(ep.steps) == 25, ep and ep.problem
+    for i, step in enumerate(ep.steps):
+        assert step == expected_step(i)
+    assert ep.failures[0]["reason"] == "offroad" and ep.summary is None

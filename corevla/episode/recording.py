@@ -28,7 +28,7 @@ from mcap.writer import LIBRARY_IDENTIFIER, CompressionType, Writer
 
 log = logging.getLogger(__name__)
 
-__all__ = ["EpisodeRecorder", "RecordedEpisode", "RecordingError", "read_episode"]
+__all__ = ["CompactScene", "EpisodeRecorder", "RecordedEpisode", "RecordingError", "read_episode"]
 
 METADATA_NAME = "corevla.replay_key"
 _MAGIC = b"\x89MCAP0\r\n"
@@ -169,6 +169,23 @@ def _vehicle_from_entity(entity: dict[str, Any]) -> dict[str, Any]:
     return out
 
 
+@dataclass(frozen=True)
+class CompactScene:
+    """Every road object of one step as arrays: ``ids``, ``kinds`` and ``values`` (n, 6) float64
+    of x, y, heading, speed, length, width. Cheap to build and to send to another process;
+    :meth:`vehicles` gives the dicts :meth:`EpisodeRecorder.log_step` takes, same floats."""
+
+    ids: tuple[str, ...]
+    kinds: tuple[str, ...]
+    values: Any  # numpy array (n, 6)
+
+    FIELDS = ("x", "y", "heading", "speed", "length", "width")
+
+    def vehicles(self) -> list[dict[str, Any]]:
+        return [{"id": i, "kind": k, **dict(zip(self.FIELDS, row))}
+                for i, k, row in zip(self.ids, self.kinds, self.values.tolist())]
+
+
 class EpisodeRecorder:
     """Write one driving episode to an MCAP file (zstd chunks, JSON messages).
 
@@ -268,6 +285,11 @@ class EpisodeRecorder:
                 "policy_version": str(policy_version)}, step)
         if self._pending > self._chunk_size:
             self._flush(sync=False)
+
+    def log_scene(self, step: int, time: float, ego: dict, scene: "CompactScene", action: str | None,
+                  action_index: int | None, probs: list[float] | None, policy_version: str) -> None:
+        """:meth:`log_step` with the road objects in compact form (see :class:`CompactScene`)."""
+        self.log_step(step, time, ego, scene.vehicles(), action, action_index, probs, policy_version)
 
     def log_failure(self, step: int, time: float, reason: str, severity: float, score: float,
                     detail: dict | None = None) -> None:

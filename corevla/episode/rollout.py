@@ -18,10 +18,13 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
+import numpy as np
+
+from corevla.config import DetectorsSection
 from corevla.episode.detectors import StepContext, build_detectors, worst
 from corevla.episode.metrics import episode_metrics
-from corevla.episode.recording import EpisodeRecorder
-from corevla.config import DetectorsSection
+from corevla.episode.recording import CompactScene, EpisodeRecorder
+from corevla.episode.writer import RecordingWriter
 from corevla.policy.builtin import Policy
 from corevla.replay import TrajectoryDigest, package_versions
 from corevla.scenarios import ACTIONS
@@ -62,17 +65,17 @@ class EpisodeResult:
         }
 
 
-def scene(env) -> tuple[dict, list[dict]]:
-    """The ego state and every other road object, as the recorder wants them."""
+def scene(env) -> tuple[dict, CompactScene]:
+    """The ego state and every road object (the ego first), as the recorder takes them."""
     ego = env.vehicle
     ego_d = {"x": float(ego.position[0]), "y": float(ego.position[1]), "heading": float(ego.heading),
              "speed": float(ego.speed), "acceleration": float(ego.action.get("acceleration", 0.0)),
              "lane": int(ego.lane_index[2]), "crashed": bool(ego.crashed), "on_road": bool(ego.on_road)}
-    others = [{"id": str(o.uid), "kind": kind_of(o), "x": float(o.position[0]), "y": float(o.position[1]),
-               "heading": float(o.heading), "speed": float(o.speed), "length": float(o.LENGTH),
-               "width": float(o.WIDTH)} for o in env.road.vehicles + env.road.objects if o is not ego]
-    return ego_d, [{"id": str(ego.uid), "kind": "ego", **{k: ego_d[k] for k in ("x", "y", "heading", "speed")},
-                    "length": float(ego.LENGTH), "width": float(ego.WIDTH)}, *others]
+    objs = [ego, *(o for o in env.road.vehicles + env.road.objects if o is not ego)]
+    values = np.array([(o.position[0], o.position[1], o.heading, o.speed, o.LENGTH, o.WIDTH) for o in objs],
+                      dtype=np.float64)
+    return ego_d, CompactScene(ids=tuple(str(o.uid) for o in objs),
+                               kinds=("ego", *(kind_of(o) for o in objs[1:])), values=values)
 
 
 def situation(ctx: StepContext, detection: Detection) -> dict:
@@ -102,13 +105,14 @@ def key_header(family: ScenarioFamily, seed: int, config: dict, policy_version: 
 
 def run_episode(family: ScenarioFamily, seed: int, policy: Policy, detectors: DetectorsSection, *,
                 record_dir: Path | None = None, sender: str = "local", max_steps: int | None = None,
-                config_overrides: dict | None = None) -> EpisodeResult:
+                config_overrides: dict | None = None, writer: RecordingWriter | None = None) -> EpisodeResult:
     """Drive one episode of ``family`` on ``seed`` with ``policy`` and flag its failures.
 
     Args:
         record_dir: write ``<family>-<seed>-<episode id>.mcap`` there when given.
         sender: the actor id that goes into the failure report.
         max_steps: cap on decision steps (the family's duration applies otherwise).
+        writer: record through this writer process (off the loop) instead of in this process.
     """
     t0 = time.perf_counter()
     config = family.env_config(seed, config_overrides)
@@ -128,15 +132,15 @@ def run_episode(family: ScenarioFamily, seed: int, policy: Policy, detectors: De
     if record_dir is not None:
         record_dir.mkdir(parents=True, exist_ok=True)
         path = record_dir / f"{family.name}-{seed}-{int(time.time() * 1000)}.mcap"
-        recorder = EpisodeRecorder(path, header)
+        recorder = writer.open(path, header) if writer is not None else EpisodeRecorder(path, header)
     step, done, stopped = 0, False, False
     try:
         while not done:
             decision = policy.act(obs, env)
             if recorder is not None:
-                ego_d, vehicles = scene(env)
+                ego_d, objects = scene(env)
                 ego_d["digest"] = digest.steps[-1]
-                recorder.log_step(step, float(env.time), ego_d, vehicles, ACTIONS[decision.action],
+                recorder.log_scene(step, float(env.time), ego_d, objects, ACTIONS[decision.action],
                                   decision.action, None if decision.probs is None else [float(p) for p in decision.probs],
                                   policy.version)
             memory["prev_ego_speed"] = float(env.vehicle.speed)
@@ -175,9 +179,9 @@ def run_episode(family: ScenarioFamily, seed: int, policy: Policy, detectors: De
                                    replay_key=key, metrics=metrics, created_at=time.time(),
                                    situation=situations.get(top.step, {}))
         if recorder is not None:
-            ego_d, vehicles = scene(env)
+            ego_d, objects = scene(env)
             ego_d["digest"] = digest.steps[-1]
-            recorder.log_step(step, float(env.time), ego_d, vehicles, None, None, None, policy.version)
+            recorder.log_scene(step, float(env.time), ego_d, objects, None, None, None, policy.version)
             recorder.finish({"replay_key": key.model_dump(mode="json", by_alias=True), "success": success,
                              "failure_reason": reason.value if reason else None, "metrics": metrics})
     except BaseException:
