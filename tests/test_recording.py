@@ -204,18 +204,23 @@ time.sleep(60)
 '''
 
 
-def test_sigkill_after_flush_keeps_steps(tmp_path):
-    path = tmp_path / "killed.mcap"
+def _kill_when(script: str, path: Path, marker: str) -> None:
+    """Run ``script`` with ``path`` as argument; SIGKILL it once it printed ``marker``."""
     env = {**os.environ, "PYTHONPATH": str(REPO)}
-    child = subprocess.Popen([sys.executable, "-c", _CHILD, str(path)], cwd=REPO, env=env,
+    child = subprocess.Popen([sys.executable, "-c", script, str(path)], cwd=REPO, env=env,
                              stdout=subprocess.PIPE, text=True)
     try:
-        assert child.stdout.readline().strip() == "flushed"
+        assert child.stdout.readline().strip() == marker
         time.sleep(0.1)
     finally:
         os.kill(child.pid, signal.SIGKILL)
         child.wait(timeout=10)
     assert child.returncode == -signal.SIGKILL
+
+
+def test_sigkill_after_flush_keeps_steps(tmp_path):
+    path = tmp_path / "killed.mcap"
+    _kill_when(_CHILD, path, "flushed")
     ep = read_episode(path)
     assert not ep.complete and ep.problem
     assert ep.replay_key == {"seed": 1}
@@ -352,14 +357,7 @@ time.sleep(60)
 
 def test_writer_closes_the_file_when_its_actor_is_killed(tmp_path):
     path = tmp_path / "orphan.mcap"
-    env = {**os.environ, "PYTHONPATH": str(REPO)}
-    child = subprocess.Popen([sys.executable, "-c", _WRITER_CHILD, str(path)], cwd=REPO, env=env,
-                             stdout=subprocess.PIPE, text=True)
-    try:
-        assert child.stdout.readline().strip() == "sent"
-    finally:
-        os.kill(child.pid, signal.SIGKILL)
-        child.wait(timeout=10)
+    _kill_when(_WRITER_CHILD, path, "sent")
     deadline = time.time() + 30
     while True:  # the writer reads the rest of the pipe, then the end of it, and closes the file
         ep = read_episode(path) if path.exists() else None
