@@ -1,13 +1,14 @@
-"""Actor overhead and per-family throughput, one process.
+"""Actor overhead and per-family throughput.
 
 1. Overhead: on the same scenario and seeds, a bare loop (build the env, ``env.step(IDLE)``
-   until the episode ends) against the full actor step (``run_episode``: policy-network inference,
-   the five detectors, digest, MCAP recording through the writer process, as the actor service
-   records; and once more with recording in the actor's own process). So that the loops drive the *same*
-   trajectory, the actor's policy runs the real network forward pass on every observation
-   and records its probabilities and attention, but executes IDLE. Runs alternate
-   bare/actor per seed so that machine noise hits both alike; the median of the paired
-   per-episode ratios is reported beside the aggregate ratio, which one slow moment can skew.
+   until the episode ends) against the full actor step (``run_episode``: policy-network
+   inference, the five detectors, digest, MCAP recording through the writer process, as the
+   actor service records), and once more with recording in the actor's own process. So that
+   the loops drive the *same* trajectory, the actor's policy runs the real network forward
+   pass on every observation and records its probabilities and attention, but executes IDLE.
+   The variants run back to back on each seed, in an order that rotates, so that machine
+   noise hits them alike; the median of the paired per-episode ratios is reported beside the
+   aggregate ratio, which one slow moment can skew. The writer's CPU time is reported too.
 2. Throughput: decision steps per second per family, bare loop and full actor with the
    ``idm`` demonstrator.
 
@@ -90,17 +91,20 @@ def main() -> None:
         actor(fam, fam.seeds.gate[0], shadow, Path(tmp), writer)
         actor(fam, fam.seeds.gate[0], shadow, Path(tmp))
         cpu0 = writer.cpu_seconds()
-        for _ in range(args.rounds):
-            for seed in fam.seeds.gate[: args.seeds]:
-                b_steps, b_dt = bare(fam, seed)
-                tot["bare"][0] += b_steps
-                tot["bare"][1] += b_dt
-                for name, w in (("actor", writer), ("in_process", None)):
-                    a_steps, a_dt = actor(fam, seed, shadow, Path(tmp), w)
-                    assert a_steps == b_steps, f"seed {seed}: bare and actor drove different episodes"
-                    tot[name][0] += a_steps
-                    tot[name][1] += a_dt
-                    paired[name].append(b_dt / a_dt)
+        runs = {"bare": lambda seed: bare(fam, seed),
+                "actor": lambda seed: actor(fam, seed, shadow, Path(tmp), writer),
+                "in_process": lambda seed: actor(fam, seed, shadow, Path(tmp))}
+        order = list(runs)
+        for r in range(args.rounds):
+            for k, seed in enumerate(fam.seeds.gate[: args.seeds]):
+                shift = (r * args.seeds + k) % len(order)  # rotate the order: no variant always runs first
+                got = {name: runs[name](seed) for name in order[shift:] + order[:shift]}
+                for name, (steps, dt) in got.items():
+                    assert steps == got["bare"][0], f"seed {seed}: {name} drove a different episode"
+                    tot[name][0] += steps
+                    tot[name][1] += dt
+                    if name != "bare":
+                        paired[name].append(got["bare"][1] / dt)
         writer_ms = 1e3 * (writer.cpu_seconds() - cpu0) / tot["actor"][0]
         writer.close()
         rate = {k: v[0] / v[1] for k, v in tot.items()}
