@@ -24,11 +24,13 @@ def fsync_dir(path: str | os.PathLike[str]) -> None:
         os.close(fd)
 
 
-def write_file_atomic(target: str | os.PathLike[str], data: bytes) -> Path:
-    """Write ``data`` to a temporary file beside ``target``, fsync it, rename it over ``target``
-    and fsync the folder: readers see the old file or the whole new one, also after a crash."""
+def write_file_atomic(target: str | os.PathLike[str], data: bytes, tmp_dir: str | os.PathLike[str] | None = None) -> Path:
+    """Write ``data`` to a temporary file (beside ``target``, or in ``tmp_dir`` on the same file
+    system), fsync it, rename it over ``target`` and fsync the folder: readers see the old file
+    or the whole new one, also after a crash."""
     target = Path(target)
-    tmp = target.with_name(f".{target.name}.{os.getpid()}.{threading.get_ident()}.tmp")
+    name = f".{target.name}.{os.getpid()}.{threading.get_ident()}.tmp"
+    tmp = Path(tmp_dir) / name if tmp_dir is not None else target.with_name(name)
     with open(tmp, "wb") as fh:
         fh.write(data)
         fh.flush()

@@ -121,6 +121,11 @@ def replay_env(key: ReplayKey, steps: int | None = None, suite=None):
     return env, obs, digest
 
 
+def first_divergence(steps, recorded) -> int | None:
+    """The first step whose digest differs from the recorded one, over the steps both have."""
+    return next((i for i, (a, b) in enumerate(zip(steps, recorded)) if a != b), None)
+
+
 def verify(key: ReplayKey, suite=None) -> ReplayResult:
     """Re-simulate the whole key and compare every step digest with the recorded ones."""
     mismatch = version_mismatch(key)
@@ -128,7 +133,7 @@ def verify(key: ReplayKey, suite=None) -> ReplayResult:
         log.warning("replaying under other package versions: %s",
                     ", ".join(f"{k} {a} (recorded) vs {b} (here)" for k, (a, b) in mismatch.items()))
     env, _, digest = replay_env(key, suite=suite)
-    first = next((i for i, (a, b) in enumerate(zip(digest.steps, key.step_digests)) if a != b), None)
+    first = first_divergence(digest.steps, key.step_digests)
     partial = not key.digest  # rebuilt from a truncated recording: check the steps we have
     if first is None and not partial and len(digest.steps) != len(key.step_digests):
         first = min(len(digest.steps), len(key.step_digests))

@@ -58,6 +58,5 @@ def kl_to_reference(logp: torch.Tensor, ref_logp: torch.Tensor) -> torch.Tensor:
 
 
 def weighted_mean(x: torch.Tensor, w: torch.Tensor) -> torch.Tensor:
-    """Sum(w x) / sum(w); zero when every weight is zero."""
-    total = w.sum()
-    return (x * w).sum() / total.clamp_min(1e-12) if total > 0 else x.sum() * 0.0
+    """Sum(w x) / sum(w); zero when every weight is zero (no host sync: it stays on the device)."""
+    return (x * w).sum() / w.sum().clamp_min(1e-12)

@@ -24,6 +24,7 @@ Nothing from the simulator crosses a process boundary: worker processes replay t
 
 from __future__ import annotations
 
+import copy
 import hashlib
 import logging
 from dataclasses import dataclass, field
@@ -45,7 +46,7 @@ def record_sha256(record: TakeoverRecord) -> str:
 
 
 def _replay(record_json: str) -> dict:
-    from corevla.replay import replay_env
+    from corevla.replay import first_divergence, replay_env
 
     rec = TakeoverRecord.model_validate_json(record_json)
     key = rec.report.replay_key
@@ -56,28 +57,33 @@ def _replay(record_json: str) -> dict:
     except Exception as exc:  # a key that no longer replays: skip the takeover, say why
         return {**out, "error": f"replay failed: {exc}"}
     try:
-        n = min(len(digest.steps), len(key.step_digests))
-        first = next((i for i in range(n) if digest.steps[i] != key.step_digests[i]), None)
+        first = first_divergence(digest.steps, key.step_digests)
         if first is not None:
             return {**out, "error": f"replay diverges from the report at step {first} (other package versions?)"}
+        # the rejected side continues a copy of the same state (the planner's copies are exact)
+        branch, branch_digest = copy.deepcopy(env), copy.deepcopy(digest)
+        try:
+            rejected_obs, rejected_act = _drive(branch, obs, key.actions[start:], branch_digest)
+        finally:
+            branch.close()
+        first = first_divergence(branch_digest.steps, key.step_digests)
+        if first is not None:
+            return {**out, "error": f"the policy's own continuation diverges from the report at step {first}"}
         chosen_obs, chosen_act = _drive(env, obs, rec.takeover_actions)
-    finally:
-        env.close()
-    env, obs, _ = replay_env(key, start)
-    try:
-        rejected_obs, rejected_act = _drive(env, obs, key.actions[start:])
     finally:
         env.close()
     return {**out, "chosen_obs": chosen_obs, "chosen_actions": chosen_act,
             "rejected_obs": rejected_obs, "rejected_actions": rejected_act}
 
 
-def _drive(env, obs, actions: Sequence[int]) -> tuple[np.ndarray, np.ndarray]:
+def _drive(env, obs, actions: Sequence[int], digest=None) -> tuple[np.ndarray, np.ndarray]:
     observations, taken = [], []
     for a in actions:
         observations.append(np.asarray(obs, dtype=np.float32))
         taken.append(int(a))
         obs, _, terminated, truncated, _ = env.step(int(a))
+        if digest is not None:
+            digest.update(env)
         if terminated or truncated:
             break
     shape = env.observation_space.shape

@@ -47,6 +47,12 @@ def demos_dir(cfg: CorevlaConfig) -> Path:
     return Path(cfg.run.workdir) / "learner" / "demos"
 
 
+def save_demos(cfg: CorevlaConfig, demos: TensorDict, summaries: list[dict], families) -> None:
+    """Keep idm demonstrations on the nominal ``families``' collection seeds in :func:`demos_dir`."""
+    save_dataset(demos_dir(cfg), demos, {"kind": "demonstrations", "demonstrator": "idm", "episodes": summaries,
+                                         "families": [f.name for f in families], "seed_set": "collection"})
+
+
 def observation_spec(suite: ScenarioSuite) -> PolicySpec:
     """The policy spec that fits the suite's observation (every family must share it)."""
     configs = {}
@@ -143,10 +149,7 @@ def run_pretrain(cfg: CorevlaConfig, registry: Registry, *, episodes: int | None
     kinds = {f.name: f.kind.value for f in suite}
     nominal_rate = _pooled(table, [n for n, k in kinds.items() if k == "nominal"])
     longtail_rate = _pooled(table, [n for n, k in kinds.items() if k == "long-tail"])
-    save_dataset(demos_dir(cfg), TensorDict({k: demos[k] for k in ("observation", "action", "episode", "step")},
-                                            batch_size=demos.batch_size),
-                 {"kind": "demonstrations", "demonstrator": "idm", "episodes": summaries,
-                  "families": [f.name for f in nominal], "seed_set": "collection"})
+    save_demos(cfg, demos, summaries, nominal)
     metrics = {"holdout_loss_before": before.get("loss"), "holdout_loss": after.get("loss"),
                "holdout_accuracy": after.get("accuracy"), "nominal_success": nominal_rate,
                "longtail_success": longtail_rate,

@@ -42,7 +42,7 @@ from corevla.takeover import ItemState, QueueError, TakeoverRecord
 from learner.data import DataError, load_dataset, save_dataset
 from learner.demos import collect, nominal_tasks
 from learner.pairs import NoPairsError, PairSet, build_pairs, record_sha256
-from learner.pretrain import check_spec, demos_dir
+from learner.pretrain import check_spec, demos_dir, save_demos
 from learner.train import RoundParams, check_device, clone, dpo_round, drift, finite_metrics, fit_bc, pair_accuracy
 
 log = logging.getLogger(__name__)
@@ -135,8 +135,7 @@ def retention_set(cfg: CorevlaConfig, suite: ScenarioSuite, say: Say) -> TensorD
         say(f"no demonstrations in {where}: collecting {n} idm episodes on nominal collection seeds")
         demos, summaries = collect(nominal_tasks(nominal, n), processes=cfg.learner.processes,
                                    extra_families=cfg.scenarios.extra)
-        save_dataset(where, demos, {"kind": "demonstrations", "demonstrator": "idm", "episodes": summaries,
-                                    "families": [f.name for f in nominal], "seed_set": "collection"})
+        save_demos(cfg, demos, summaries, nominal)
     n = int(demos.batch_size[0])
     if n > RETENTION_STATES:
         g = torch.Generator().manual_seed(cfg.learner.seed)

@@ -98,7 +98,7 @@ def fit_bc(net, data: TensorDict, *, epochs: int, lr: float, batch_size: int, se
     rb = replay_buffer(data, batch_size)
     history = []
     for epoch in range(1, epochs + 1):
-        t0, total, correct, n = time.perf_counter(), 0.0, 0, 0
+        t0, total, correct, n = time.perf_counter(), torch.zeros((), device=dev), torch.zeros((), device=dev), 0
         for b, batch in enumerate(rb):
             batch = batch.to(dev)
             logits = net(batch["observation"])
@@ -109,10 +109,11 @@ def fit_bc(net, data: TensorDict, *, epochs: int, lr: float, batch_size: int, se
             opt.zero_grad()
             loss.backward()
             opt.step()
-            total += loss.item() * len(ce)
-            correct += int((logits.argmax(-1) == batch["action"]).sum())
+            total += loss.detach() * len(ce)
+            correct += (logits.detach().argmax(-1) == batch["action"]).sum()
             n += len(ce)
-        row = {"epoch": epoch, "loss": total / n, "accuracy": correct / n, "wall_s": time.perf_counter() - t0}
+        row = {"epoch": epoch, "loss": total.item() / n, "accuracy": correct.item() / n,
+               "wall_s": time.perf_counter() - t0}
         if holdout is not None and holdout.batch_size[0] > 0:
             row.update({f"holdout_{k}": v for k, v in bc_eval(net, holdout, device).items()})
         history.append(row)
@@ -128,8 +129,9 @@ def bc_eval(net, data: TensorDict, device: str = "cpu") -> dict:
     was = net.training
     net.eval()
     total, correct, n = 0.0, 0, 0
+    dev = check_device(device)
     for i in range(0, int(data.batch_size[0]), 1024):
-        b = data[i:i + 1024].to(check_device(device))
+        b = data[i:i + 1024].to(dev)
         logits = net(b["observation"])
         total += F.cross_entropy(logits, b["action"], reduction="sum").item()
         correct += int((logits.argmax(-1) == b["action"]).sum())
@@ -158,7 +160,6 @@ def _with_reference(reference, pairs, retention: TensorDict | None, device) -> t
         for side in ("chosen", "rejected"):
             obs = traj[f"{side}_observation"].reshape(q * t, *traj[f"{side}_observation"].shape[2:])
             traj[f"ref_{side}"] = gather_logp(logp(obs), traj[f"{side}_action"].reshape(-1)).reshape(q, t)
-        traj = TensorDict({k: traj[k] for k in traj.keys()}, batch_size=[q, t])
     ret = None
     if retention is not None and retention.batch_size[0] > 0:
         ret = TensorDict({"observation": retention["observation"], "ref_logp": logp(retention["observation"])},
@@ -197,7 +198,7 @@ def dpo_round(policy, reference, pairs, retention: TensorDict | None, hp: RoundP
     steps = max(math.ceil(n_state / min(hp.batch_size, n_state)), hp.min_steps_per_epoch)
     for epoch in range(1, hp.epochs + 1):
         t0 = time.perf_counter()
-        sums: dict[str, float] = {}
+        sums: dict[str, torch.Tensor] = {}
         n_batches = 0
         for b in range(steps):
             batch = _batch(rb_state, dev)
@@ -208,13 +209,13 @@ def dpo_round(policy, reference, pairs, retention: TensorDict | None, hp: RoundP
             w = batch["weight"]
             pref = weighted_mean(terms.losses, w)
             loss = pref
-            row = {"loss/preference": pref.item(),
-                   "rewards/chosen": weighted_mean(terms.chosen_rewards, w).item(),
-                   "rewards/rejected": weighted_mean(terms.rejected_rewards, w).item(),
-                   "rewards/accuracies": weighted_mean((terms.chosen_rewards > terms.rejected_rewards).float(), w).item(),
-                   "rewards/margins": weighted_mean(terms.chosen_rewards - terms.rejected_rewards, w).item(),
-                   "logps/chosen": weighted_mean(pi_c.detach(), w).item(),
-                   "logps/rejected": weighted_mean(pi_r.detach(), w).item()}
+            # metrics stay tensors (detached) until the end of the epoch: no host sync per value
+            row = {"loss/preference": pref,
+                   "rewards/chosen": weighted_mean(terms.chosen_rewards, w),
+                   "rewards/rejected": weighted_mean(terms.rejected_rewards, w),
+                   "rewards/accuracies": weighted_mean((terms.chosen_rewards > terms.rejected_rewards).float(), w),
+                   "rewards/margins": weighted_mean(terms.chosen_rewards - terms.rejected_rewards, w),
+                   "logps/chosen": weighted_mean(pi_c.detach(), w), "logps/rejected": weighted_mean(pi_r.detach(), w)}
             if rb_traj is not None:
                 tb = _batch(rb_traj, dev)
                 sc = (_traj_logp(policy, tb, "chosen") * tb["chosen_weight"]).sum(1)
@@ -223,30 +224,31 @@ def dpo_round(policy, reference, pairs, retention: TensorDict | None, hp: RoundP
                 rr = (tb["ref_rejected"] * tb["rejected_weight"]).sum(1)
                 tt = preference_loss(sc, sr, rc, rr, beta=hp.beta, kind=hp.loss, label_smoothing=hp.label_smoothing)
                 loss = loss + tt.losses.mean()
-                row["loss/trajectory"] = tt.losses.mean().item()
-                row["trajectory/accuracies"] = (tt.chosen_rewards > tt.rejected_rewards).float().mean().item()
-                row["trajectory/margins"] = (tt.chosen_rewards - tt.rejected_rewards).mean().item()
+                row["loss/trajectory"] = tt.losses.mean()
+                row["trajectory/accuracies"] = (tt.chosen_rewards > tt.rejected_rewards).float().mean()
+                row["trajectory/margins"] = (tt.chosen_rewards - tt.rejected_rewards).mean()
             if rb_anchor is not None:
                 ab = _batch(rb_anchor, dev)
                 nll = weighted_mean(-gather_logp(torch.log_softmax(policy(ab["observation"]), -1), ab["action"]),
                                     ab["weight"])
                 loss = loss + hp.anchor * nll
-                row["nll"] = nll.item()
+                row["nll"] = nll
             if rb_ret is not None:
                 rtb = _batch(rb_ret, dev)
                 kl = kl_to_reference(torch.log_softmax(policy(rtb["observation"]), -1), rtb["ref_logp"]).mean()
                 loss = loss + hp.kl * kl
-                row["kl"] = kl.item()
+                row["kl"] = kl
             _check_finite(loss, "round", epoch, b, batch["takeover"])
             opt.zero_grad()
             loss.backward()
             torch.nn.utils.clip_grad_norm_(policy.parameters(), hp.max_grad_norm)
             opt.step()
-            row["loss"] = loss.item()
+            row["loss"] = loss
             for k, v in row.items():
-                sums[k] = sums.get(k, 0.0) + v
+                v = v.detach()
+                sums[k] = sums[k] + v if k in sums else v
             n_batches += 1
-        out = {"epoch": epoch, **{k: v / n_batches for k, v in sums.items()}, "wall_s": time.perf_counter() - t0}
+        out = {"epoch": epoch, **{k: (v / n_batches).item() for k, v in sums.items()}, "wall_s": time.perf_counter() - t0}
         history.append(out)
         if on_epoch:
             on_epoch(out)

@@ -73,7 +73,7 @@ def open_queue(cfg: CorevlaConfig, connect: list[str] | None) -> Iterator:
             session.close()
         return
     from corevla.scenarios.suite import ScenarioSuite
-    from takeover.queue_store import QueueStore
+    from orchestrator.queue_cli import queue_store
     from takeover.service import serve
 
     db = cfg.queue.db_path(cfg.run.workdir)
@@ -81,8 +81,7 @@ def open_queue(cfg: CorevlaConfig, connect: list[str] | None) -> Iterator:
         raise CorevlaError(f"--from-queue: no queue database at {db} (run `corevla run` first, or give --connect "
                            "ENDPOINT of a running queue service)")
     q = cfg.queue
-    store = QueueStore(db, lease_s=q.lease_s, max_attempts=q.max_attempts,
-                       budgets={"human": q.budget_human, "oracle": q.budget_oracle})
+    store = queue_store(cfg)
     eps = concrete_endpoints(["tcp/127.0.0.1:0"])
     router = open_session("router", listen=eps, scouting=False)
     stop, ready = threading.Event(), threading.Event()

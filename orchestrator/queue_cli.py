@@ -31,6 +31,15 @@ def _client(cfg: CorevlaConfig, connect: list[str] | None):
     return session, QueueClient(session, Keys(cfg.zenoh.prefix, cfg.run.name), timeout=cfg.queue.timeout)
 
 
+def queue_store(cfg: CorevlaConfig):
+    """The workdir's queue database, opened as the config says (its owner: one service at a time)."""
+    from takeover.queue_store import QueueStore
+
+    q = cfg.queue
+    return QueueStore(q.db_path(cfg.run.workdir), lease_s=q.lease_s, max_attempts=q.max_attempts,
+                      budgets={"human": q.budget_human, "oracle": q.budget_oracle})
+
+
 def _when(t: float | None) -> str:
     return "-" if t is None else dt.datetime.fromtimestamp(t).astimezone().isoformat(timespec="seconds")
 
@@ -42,14 +51,12 @@ def serve(listen: Annotated[Optional[list[str]], typer.Option(help="Listen on th
     """Serve the takeover queue over zenoh until interrupted (the queue database's single owner)."""
     from corevla.scenarios.suite import ScenarioSuite
     from corevla.transport import Keys
-    from takeover.queue_store import QueueStore
     from takeover.service import serve as run_service
 
     cfg = load_config(config, set_ or [], workdir)
     session, where, how = service_session(cfg, listen, connect)
     q = cfg.queue
-    store = QueueStore(q.db_path(cfg.run.workdir), lease_s=q.lease_s, max_attempts=q.max_attempts,
-                       budgets={"human": q.budget_human, "oracle": q.budget_oracle})
+    store = queue_store(cfg)
     stop = stop_on_signals()
     keys = Keys(cfg.zenoh.prefix, cfg.run.name)
 

@@ -30,7 +30,7 @@ from typing import Any, Iterator
 
 import pydantic
 
-from corevla.durable import fsync_dir, write_transaction
+from corevla.durable import fsync_dir, write_file_atomic, write_transaction
 from corevla.registry_api import (
     DEFAULT_MODEL,
     PROTECTED_ALIASES,
@@ -127,13 +127,7 @@ class BlobStore:
             return sha
         self.tmp.mkdir(parents=True, exist_ok=True)
         target.parent.mkdir(parents=True, exist_ok=True)
-        tmp = self.tmp / f"{sha}.{os.getpid()}.{threading.get_ident()}.part"
-        with open(tmp, "wb") as fh:
-            fh.write(data)
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.replace(tmp, target)
-        fsync_dir(target.parent)
+        write_file_atomic(target, data, tmp_dir=self.tmp)
         return sha
 
     def adopt(self, staged: Path, sha: str) -> None:

@@ -14,6 +14,7 @@ import numpy as np
 from corevla.config import DetectorsSection
 from corevla.episode.rollout import EpisodeResult, run_episode
 from corevla.policy.builtin import IDLE, Decision
+from corevla.replay import first_divergence
 from corevla.scenarios import ACTIONS
 from corevla.scenarios.geometry import kind_of, objects_ahead
 from corevla.schemas import FailureReport, ReplayKey
@@ -106,8 +107,9 @@ def verify_record(record: TakeoverRecord, report: FailureReport, suite, detector
     res = run_takeover(report, record.start_step, ScriptedPolicy(record.takeover_actions), suite, detectors)
     prefix = record.start_step + 1
     if res.replay_key.step_digests[:prefix] != key.step_digests[:prefix]:
-        first = next((i for i, (a, b) in enumerate(zip(res.replay_key.step_digests, key.step_digests)) if a != b),
-                     min(len(res.replay_key.step_digests), len(key.step_digests)))
+        first = first_divergence(res.replay_key.step_digests, key.step_digests)
+        if first is None:
+            first = min(len(res.replay_key.step_digests), len(key.step_digests))
         raise AnswerRejected(f"the record does not replay to the claimed episode: states differ from step {first} "
                              f"(the takeover starts at step {record.start_step})")
     if res.replay_key.actions[record.start_step:record.start_step + len(record.takeover_actions)] != \
