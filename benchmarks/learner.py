@@ -41,6 +41,7 @@ from learner.pairs import PairSet  # noqa: E402
 from learner.pretrain import demos_dir, run_pretrain  # noqa: E402
 from learner.rounds import round_params, run_round  # noqa: E402
 from learner.train import RoundParams, clone, dpo_round  # noqa: E402
+from orchestrator.wiring import open_registry_store  # noqa: E402
 
 RESULTS = Path(__file__).parent / "results"
 
@@ -60,7 +61,8 @@ def _takeover(task: tuple[str, int]) -> dict:
                   attempts=1, report=res.failure_report, takeover_before_s=3.0)
     rec = oracle_answer(claim, w["suite"], w["detectors"], worker_id="oracle-bench")
     return {"seed": seed, "failed": True, "reason": res.failure_reason.value if res.failure_reason else None,
-            "recovered": rec.outcome == TakeoverOutcome.RECOVERED, "record": rec.model_dump_json(by_alias=True)}
+            "recovered": rec.outcome == TakeoverOutcome.RECOVERED, "report": res.failure_report.model_dump_json(),
+            "record": rec.model_dump_json(by_alias=True)}
 
 
 def throughput(cfg, reference, demos: TensorDict) -> dict:
@@ -115,14 +117,12 @@ def main() -> None:
     args = ap.parse_args()
     wd = Path(args.workdir or tempfile.mkdtemp(prefix="corevla-learner-bench-"))
     cfg = load_config(None, [f"run.workdir={wd}", f"learner.eval_seeds={args.eval_seeds}", *args.set])
-    from registry.store import RegistryStore
-
-    store = RegistryStore(cfg.registry.store_root(wd))
+    store = open_registry_store(cfg)
     say = lambda m: print(m, flush=True)  # noqa: E731
     doc: dict = {"config": cfg.learner.model_dump(mode="json"), "workdir": str(wd)}
 
     say("== pre-stage")
-    pre = run_pretrain(cfg, store, say=say)
+    pre = run_pretrain(cfg, store, say=say).to_json()
     doc["pretrain"] = {k: pre[k] for k in ("version", "metrics", "success", "dagger", "states", "timings")}
     say(json.dumps({k: v for k, v in pre["metrics"].items()}, indent=1))
 
@@ -140,10 +140,13 @@ def main() -> None:
     tasks = [(fam.name, int(s)) for s in list(fam.seeds.collection)[:args.collection_seeds]]
     runs = run_pool(_takeover, tasks, policy=ref, processes=cfg.learner.processes,
                     detectors=cfg.detectors.model_dump(mode="json"))
-    from corevla.takeover import TakeoverRecord
+    from corevla.schemas import FailureReport
+    from corevla.takeover import AnsweredTakeover, TakeoverRecord
 
     failed = [r for r in runs if r["failed"]]
-    records = [TakeoverRecord.model_validate_json(r["record"]) for r in failed if r["recovered"]][:args.takeovers]
+    records = [AnsweredTakeover(report=FailureReport.model_validate_json(r["report"]),
+                                record=TakeoverRecord.model_validate_json(r["record"]))
+               for r in failed if r["recovered"]][:args.takeovers]
     collect_s = time.perf_counter() - t0
     say(f"{len(failed)} failures in {len(runs)} collection episodes, {sum(r['recovered'] for r in failed)} recovered "
         f"by the oracle; using {len(records)} ({collect_s:.0f} s)")
@@ -164,8 +167,8 @@ def main() -> None:
     say(f"{v1.label}: {demo['policies'][v1.label]}")
     for method in ("dpo", "bc", "dpo-no-anchor"):
         res = run_round(cfg, store, records, base=v1.label, method=method, say=say)
-        net, rec = load_policy(store, res["version"])
-        row = {"method": method, "round_s": res["wall_s"], "metrics": {k: res["metrics"].get(k) for k in (
+        net, rec = load_policy(store, res.version)
+        row = {"method": method, "round_s": res.wall_s, "metrics": {k: res.metrics.get(k) for k in (
             "data/state_pairs", "data/trajectory_pairs", "pairs/chosen_greedy", "retention/agreement", "retention/kl")}}
         row.update(measure(PolicyRef.of_network(net, rec.label)))
         demo["policies"][rec.label] = row

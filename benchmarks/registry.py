@@ -33,7 +33,8 @@ from corevla.policy.network import PolicySpec, build_policy  # noqa: E402
 from corevla.registry_api import VersionDraft, load_policy  # noqa: E402
 from corevla.registry_client import RemoteRegistry  # noqa: E402
 from corevla.transport import Keys, free_port, open_session  # noqa: E402
-from registry.service import RegistryService  # noqa: E402
+from corevla.config import load_config  # noqa: E402
+from orchestrator.wiring import build_registry_service, open_registry_store  # noqa: E402
 from registry.store import RegistryStore  # noqa: E402
 
 PUBLISHER = """
@@ -104,9 +105,10 @@ def main() -> None:
 
     tmp = Path(tempfile.mkdtemp(prefix="corevla-registry-bench-"))
     endpoint, keys = f"tcp/127.0.0.1:{free_port()}", Keys("corevla", "bench")
-    store = RegistryStore(tmp / "served")
+    cfg = load_config(None, ["run.name=bench", f"registry.root={tmp / 'served'}"], tmp)
+    store = open_registry_store(cfg)
     server = open_session("router", listen=[endpoint])
-    svc = RegistryService(store, server, keys)
+    svc = build_registry_service(cfg, server, store)
     session = open_session("client", connect=[endpoint])
     client = RemoteRegistry(session, keys)
     for _ in range(200):

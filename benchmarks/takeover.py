@@ -133,7 +133,7 @@ def main() -> None:
         list(pool.map(submit, reports[50:]))
     wall = time.perf_counter() - t0
     n = len(reports) - 50
-    stored = client.stats()["depth"]["pending"]
+    stored = client.stats().depth["pending"]
     assert stored == len(reports), (stored, len(reports))
     submits = {"n": n, "threads": args.threads, "per_s": round(n / wall, 1), "p50_ms": round(pct(lat, 0.5), 2),
                "p99_ms": round(pct(lat, 0.99), 2), "max_ms": round(max(lat), 2), "target_per_s": 1000,
@@ -186,8 +186,9 @@ def main() -> None:
     per = [r.timings["wall_s"] for r in records]
     recovered = [r for r in records if r.outcome.value == "recovered"]
     by_family: dict[str, list[int]] = {}
+    family_of = {c.item_id: c.report.replay_key.family for c in claims}
     for r in records:
-        row = by_family.setdefault(r.report.replay_key.family, [0, 0])
+        row = by_family.setdefault(family_of[r.episode_id], [0, 0])
         row[0] += 1
         row[1] += r.outcome.value == "recovered"
     oracle = {"failures": len(failures), "answered": len(records), "refused": refused,

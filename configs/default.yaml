@@ -3,6 +3,7 @@ run:
   name: default
   workdir: corevla-work
   seed: 0
+  serial: false
 zenoh:
   prefix: corevla
   listen:

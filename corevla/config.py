@@ -13,6 +13,7 @@ Example:
 
 from __future__ import annotations
 
+import enum
 from pathlib import Path
 from typing import Any, Literal
 
@@ -23,6 +24,22 @@ from pydantic import BaseModel, ConfigDict, Field
 from corevla.errors import ConfigError, CorevlaError
 
 
+class Method(enum.StrEnum):
+    """How a refinement round learns from takeovers (see :mod:`learner.rounds`)."""
+
+    DPO = "dpo"  # preference loss + behaviour-cloning anchor + KL to the reference
+    BC = "bc"  # HG-DAgger: supervised on the takeover actions, aggregated with the demonstrations
+    DPO_NO_ANCHOR = "dpo-no-anchor"  # the preference loss alone (the ablation)
+
+
+class PreferenceLoss(enum.StrEnum):
+    """The preference term of a round (see :mod:`learner.losses`)."""
+
+    SIGMOID = "sigmoid"  # DPO
+    IPO = "ipo"
+    HINGE = "hinge"  # SLiC
+
+
 class _Frozen(BaseModel):
     model_config = ConfigDict(frozen=True, extra="forbid")
 
@@ -31,6 +48,7 @@ class RunSection(_Frozen):
     name: str = Field("default", pattern=r"^[a-z0-9][a-z0-9_-]{0,62}$", description="run name: the zenoh key prefix is <zenoh.prefix>/<name>")
     workdir: Path = Field(Path("corevla-work"), description="where everything the run writes goes")
     seed: int = Field(0, ge=0, description="master seed (episode seeds come from the families' seed sets)")
+    serial: bool = Field(False, description="corevla run: every role in one process, no zenoh (debugging, fast tests)")
 
 
 class ZenohSection(_Frozen):
@@ -140,9 +158,9 @@ class LearnerSection(_Frozen):
     holdout: float = Field(0.1, ge=0, lt=1, description="share of demonstration episodes held out to measure the loss")
     eval_seeds: int = Field(20, ge=0, description="gate seeds per family on which the pre-stage reports success (0: skip)")
     # refinement rounds
-    method: Literal["dpo", "bc", "dpo-no-anchor"] = Field("dpo", description="what the learner worker runs: dpo, bc (HG-DAgger) or dpo-no-anchor")
+    method: Method = Field(Method.DPO, description="what the learner worker runs: dpo, bc (HG-DAgger) or dpo-no-anchor")
     base: str = Field("@champion", description="the reference version a worker's round starts from")
-    loss: Literal["sigmoid", "ipo", "hinge"] = Field("sigmoid", description="preference loss: DPO (sigmoid), IPO or hinge (SLiC)")
+    loss: PreferenceLoss = Field(PreferenceLoss.SIGMOID, description="preference loss: DPO (sigmoid), IPO or hinge (SLiC)")
     beta: float = Field(0.5, gt=0, description="DPO temperature on the log-ratio")
     label_smoothing: float = Field(0.0, ge=0, lt=0.5, description="conservative DPO: assumed share of flipped preferences")
     anchor: float = Field(1.0, ge=0, description="alpha: weight of the NLL of the takeover actions (behaviour-cloning anchor)")
@@ -241,11 +259,11 @@ def semantic_problems(scenarios: ScenariosSection | None, policy: str | None) ->
         if scenarios.mix and sum(scenarios.mix.values()) <= 0:
             problems.append(f"scenarios.mix: weights sum to {sum(scenarios.mix.values())}; expected > 0")
     if policy is not None and policy.startswith(REGISTRY_PREFIX):
-        from corevla.registry_api import RegistryError, parse_ref
+        from corevla.registry_api import parse_ref
 
         try:
             parse_ref(policy[len(REGISTRY_PREFIX):])
-        except RegistryError as exc:
+        except CorevlaError as exc:
             problems.append(f"actor.policy: {exc}")
     elif policy is not None and policy not in BUILTIN_POLICIES and not Path(policy).exists():
         problems.append(f"actor.policy: {policy!r} is neither one of {', '.join(BUILTIN_POLICIES)}, an existing "
@@ -304,4 +322,4 @@ def dump_config(cfg: CorevlaConfig) -> str:
     return yaml.safe_dump(cfg.model_dump(mode="json"), sort_keys=False)
 
 
-__all__ = ["ConfigError", "CorevlaConfig", "CorevlaError", "dump_config", "load_config"]
+__all__ = ["ConfigError", "CorevlaConfig", "CorevlaError", "Method", "PreferenceLoss", "dump_config", "load_config"]

@@ -14,23 +14,33 @@ import queue
 import threading
 import time
 from pathlib import Path
-from typing import Any
 
 import zenoh
 
 from corevla.durable import write_file_atomic
-from corevla.errors import CorevlaError
-from corevla.rpc import RequestError, RpcClient, ServiceUnavailable
-from corevla.schemas import FailureReport, WireError, decode
+from corevla.errors import CorevlaError, ServiceUnavailable, WireError
+from corevla.retry import Stopped, retry
+from corevla.rpc import RpcClient
+from corevla.schemas import FailureReport, decode
 from corevla.takeover import (
+    AnsweredRequest,
+    AnswerRequest,
     Claim,
+    ClaimRequest,
+    ConsumeRequest,
+    ConsumeResult,
     ItemState,
+    LeaseRequest,
+    LsRequest,
     QueueItem,
-    QueueUnavailable,
+    QueueStats,
+    ShowRequest,
+    StatsRequest,
     SubmitAck,
+    SubmitRequest,
+    TakeoverPage,
     TakeoverRecord,
     WorkerKind,
-    queue_error_from_wire,
 )
 from corevla.transport import Keys
 
@@ -38,72 +48,72 @@ log = logging.getLogger(__name__)
 
 
 class QueueClient:
-    """The queue service's API over zenoh (see :mod:`takeover.service` for the ops)."""
+    """The :class:`~corevla.takeover.TakeoverQueue` over zenoh: a client of the queue service
+    (see :mod:`takeover.service` for the ops).
+
+    Args:
+        session: an open zenoh session that reaches the service.
+        keys: the run's key expressions.
+        timeout: per-request timeout [s].
+    """
 
     def __init__(self, session: zenoh.Session, keys: Keys, *, timeout: float = 10.0) -> None:
-        self.rpc = RpcClient(session, f"{keys.root}/queue", timeout=timeout, service="takeover queue service",
-                             error_from_wire=queue_error_from_wire, unavailable=QueueUnavailable)
+        self.rpc = RpcClient(session, keys.queue, timeout=timeout, service="takeover queue service")
 
     def ping(self) -> dict:
         return self.rpc.call("ping")
 
     def wait_ready(self, timeout: float = 30.0) -> None:
-        deadline = time.monotonic() + timeout
-        while True:
-            try:
-                self.ping()
-                return
-            except ServiceUnavailable:
-                if time.monotonic() > deadline:
-                    raise
-                time.sleep(0.1)
+        """Wait until the service answers (up to ``timeout`` s, else :class:`ServiceUnavailable`)."""
+        retry(self.ping, on=(ServiceUnavailable,), max_wait_s=timeout, cap_s=1.0, what="the queue service")
 
     def submit(self, report: FailureReport) -> SubmitAck:
-        payload = b'{"report":' + report.model_dump_json(by_alias=True).encode() + b"}"
-        return SubmitAck.model_validate(self.rpc.call_raw("submit", payload))
+        return SubmitAck.model_validate(self.rpc.call("submit", SubmitRequest(report=report)))
 
     def submit_until_acked(self, report: FailureReport, *, max_wait: float | None = None,
                            stop: threading.Event | None = None) -> SubmitAck | None:
-        """Retry with exponential backoff (0.1 s … 5 s) until acknowledged; None if ``max_wait`` passed."""
-        delay, deadline = 0.1, None if max_wait is None else time.monotonic() + max_wait
-        while True:
-            try:
-                return self.submit(report)
-            except ServiceUnavailable as exc:
-                if (deadline is not None and time.monotonic() > deadline) or (stop is not None and stop.is_set()):
-                    log.warning("report %s not acknowledged yet: %s", report.episode_id, exc)
-                    return None
-                time.sleep(delay)
-                delay = min(delay * 2, 5.0)
+        """Retry with jittered exponential backoff (up to 5 s apart) until acknowledged; None if
+        ``max_wait`` passed or ``stop`` was set first."""
+        try:
+            return retry(lambda: self.submit(report), on=(ServiceUnavailable,), max_wait_s=max_wait, stop=stop,
+                         what=f"submitting {report.episode_id}")
+        except (ServiceUnavailable, Stopped) as exc:
+            log.warning("report %s not acknowledged yet: %s", report.episode_id, exc)
+            return None
 
     def claim(self, worker_id: str, kind: WorkerKind, takeover_before_s: float | None = None) -> Claim | None:
-        doc = self.rpc.call("claim", worker_id=worker_id, kind=kind.value, takeover_before_s=takeover_before_s)
+        doc = self.rpc.call("claim", ClaimRequest(worker_id=worker_id, kind=kind, takeover_before_s=takeover_before_s))
         return Claim.model_validate(doc) if doc else None
 
     def extend(self, lease_id: str) -> float:
-        return float(self.rpc.call("extend", lease_id=lease_id))
+        return float(self.rpc.call("extend", LeaseRequest(lease_id=lease_id)))
 
     def release(self, lease_id: str, reason: str = "released") -> QueueItem:
-        return QueueItem.model_validate(self.rpc.call("release", lease_id=lease_id, reason=reason))
+        return QueueItem.model_validate(self.rpc.call("release", LeaseRequest(lease_id=lease_id, reason=reason)))
 
     def reject(self, lease_id: str, reason: str) -> QueueItem:
-        return QueueItem.model_validate(self.rpc.call("reject", lease_id=lease_id, reason=reason))
+        return QueueItem.model_validate(self.rpc.call("reject", LeaseRequest(lease_id=lease_id, reason=reason)))
 
     def answer(self, record: TakeoverRecord) -> QueueItem:
-        return QueueItem.model_validate(self.rpc.call("answer", record=record.model_dump(mode="json", by_alias=True)))
+        return QueueItem.model_validate(self.rpc.call("answer", AnswerRequest(record=record)))
 
-    def consume(self, ids: list[str], round_: int) -> list[str]:
-        return list(self.rpc.call("consume", ids=ids, round=round_))
+    def answered(self, limit: int = 100, after: str | None = None) -> TakeoverPage:
+        return TakeoverPage.model_validate(self.rpc.call("answered", AnsweredRequest(limit=limit, after=after)))
 
-    def stats(self) -> dict[str, Any]:
-        return self.rpc.call("stats")
+    def consume(self, ids: list[str], round_: int) -> ConsumeResult:
+        return ConsumeResult.model_validate(self.rpc.call("consume", ConsumeRequest(ids=list(ids), round=round_)))
+
+    def stats(self, window_s: float = 600.0) -> QueueStats:
+        return QueueStats.model_validate(self.rpc.call("stats", StatsRequest(window_s=window_s)))
 
     def ls(self, state: ItemState | None = None, limit: int = 100) -> list[QueueItem]:
-        return [QueueItem.model_validate(d) for d in self.rpc.call("ls", state=state.value if state else None,
-                                                                      limit=limit)]
+        return [QueueItem.model_validate(d) for d in self.rpc.call("ls", LsRequest(state=state, limit=limit))]
 
     def show(self, item_id: str) -> QueueItem:
-        return QueueItem.model_validate(self.rpc.call("show", id=item_id))
+        return QueueItem.model_validate(self.rpc.call("show", ShowRequest(id=item_id)))
+
+    def close(self) -> None:
+        """Nothing to release: the session belongs to whoever opened it."""
 
 
 class Spool:
@@ -165,7 +175,7 @@ class SpoolingSubmitter:
                 continue
             try:
                 ack = self.client.submit_until_acked(report, stop=self._stop)
-            except RequestError as exc:  # the queue refuses this report for good: keep it aside, go on
+            except WireError as exc:  # the queue refuses this report for good: keep it aside, go on
                 log.error("the queue refused report %s (%s); kept as %s.bad", report.episode_id, exc,
                           report.episode_id)
                 self.spool.set_aside(report.episode_id)

@@ -19,7 +19,7 @@ References (:func:`parse_ref`), for model ``policy`` unless named:
 
 from __future__ import annotations
 
-import difflib
+import enum
 import re
 import subprocess
 from dataclasses import dataclass
@@ -28,8 +28,8 @@ from typing import Any, Literal, Protocol
 
 from pydantic import BaseModel, ConfigDict, Field
 
-from corevla.errors import CorevlaError
-from corevla.rpc import RequestError, ServiceUnavailable
+from corevla.errors import BadInputError, CorevlaError, ExitCode, NotFoundError
+from corevla.rpc import Request
 
 DEFAULT_MODEL = "policy"
 CHAMPION = "champion"
@@ -40,49 +40,10 @@ _NAME_RE = re.compile(NAME_PATTERN)
 
 
 # -- errors ---------------------------------------------------------------------------------
-class RegistryError(CorevlaError):
-    """A registry operation that cannot be carried out (bad store, bad request)."""
-
-    exit_code = 1
-    kind = "registry"
-
-    def to_wire(self) -> dict[str, Any]:
-        return {"type": self.kind, "message": str(self), "exit_code": self.exit_code, **self.wire_extra()}
-
-    def wire_extra(self) -> dict[str, Any]:
-        return {}
-
-
-class UnknownReferenceError(RegistryError, KeyError):
-    """A reference that resolves to nothing; names the closest known references."""
-
-    exit_code = 2
-    kind = "unknown_reference"
-
-    def __init__(self, ref: str, known: list[str] | tuple[str, ...] = (), why: str = "") -> None:
-        self.ref, self.known = ref, list(known)
-        close = difflib.get_close_matches(ref, self.known, n=5, cutoff=0.4)
-        hint = f"; closest: {', '.join(close)}" if close else (f"; known: {', '.join(self.known[:10])}" if self.known else "")
-        super().__init__(f"unknown reference {ref!r}{f' ({why})' if why else ''}{hint}")
-
-    def __str__(self) -> str:
-        return self.args[0]
-
-    def wire_extra(self) -> dict[str, Any]:
-        return {"ref": self.ref, "known": self.known[:50]}
-
-
-class BadReferenceError(RegistryError):
-    """A string that is not a reference at all."""
-
-    exit_code = 2
-    kind = "bad_reference"
-
-
-class AliasConflictError(RegistryError):
+class AliasConflictError(CorevlaError):
     """A compare-and-set alias move whose ``expect`` did not match the current target."""
 
-    exit_code = 4
+    exit_code = ExitCode.ALIAS_CONFLICT
     kind = "alias_conflict"
 
     def __init__(self, message: str, alias: str = "", current: str | None = None) -> None:
@@ -92,68 +53,21 @@ class AliasConflictError(RegistryError):
     def wire_extra(self) -> dict[str, Any]:
         return {"alias": self.alias, "current": self.current}
 
+    @classmethod
+    def from_wire(cls, message: str, doc: dict[str, Any]) -> AliasConflictError:
+        return cls(message, str(doc.get("alias", "")), doc.get("current"))
 
-class ProtectedAliasError(RegistryError):
+
+class ProtectedAliasError(CorevlaError):
     """A move of a protected alias (``champion``) outside the promotion path and without force."""
 
-    exit_code = 6
+    exit_code = ExitCode.PROTECTED_ALIAS
     kind = "protected_alias"
 
 
-class IntegrityError(RegistryError):
-    """A blob whose bytes do not hash to what the registry recorded, or that is missing."""
-
-    exit_code = 5
-    kind = "integrity"
-
-    def __init__(self, message: str, version: str = "", expected: str = "", found: str = "") -> None:
-        self.version, self.expected, self.found = version, expected, found
-        super().__init__(message)
-
-    def wire_extra(self) -> dict[str, Any]:
-        return {"version": self.version, "expected": self.expected, "found": self.found}
-
-
-class StoreError(RegistryError):
-    """The store's files are unusable: a truncated or foreign database, missing directories."""
-
-    exit_code = 2
-    kind = "store"
-
-
-class BadRequestError(RegistryError, RequestError):
-    """A request to the registry service that is malformed (bad JSON, missing or mistyped arguments)."""
-
-    exit_code = 2
-    kind = "bad_request"
-
-
-class ServiceError(RegistryError, ServiceUnavailable):
-    """The registry service did not answer, or answered with something that is not a reply."""
-
-    exit_code = 1
-    kind = "service"
-
-
-_ERRORS: dict[str, type[RegistryError]] = {
-    cls.kind: cls for cls in (RegistryError, UnknownReferenceError, BadReferenceError, AliasConflictError,
-                              ProtectedAliasError, IntegrityError, StoreError, BadRequestError, ServiceError)
-}
-
-
-def error_from_wire(doc: dict[str, Any]) -> RegistryError:
-    """Rebuild the exception a service reported (unknown kinds become :class:`RegistryError`)."""
-    kind, message = str(doc.get("type", "registry")), str(doc.get("message", "registry error"))
-    if kind == "unknown_reference":
-        exc: RegistryError = UnknownReferenceError.__new__(UnknownReferenceError)
-        exc.ref, exc.known = doc.get("ref", ""), list(doc.get("known", []))
-        Exception.__init__(exc, message)
-        return exc
-    if kind == "alias_conflict":
-        return AliasConflictError(message, doc.get("alias", ""), doc.get("current"))
-    if kind == "integrity":
-        return IntegrityError(message, doc.get("version", ""), doc.get("expected", ""), doc.get("found", ""))
-    return _ERRORS.get(kind, RegistryError)(message)
+def unknown_reference(ref: str, known: list[str] | tuple[str, ...] = (), why: str = "") -> NotFoundError:
+    """The error of a reference that resolves to nothing; names the closest known references."""
+    return NotFoundError("reference", ref, known, why=why)
 
 
 # -- records --------------------------------------------------------------------------------
@@ -161,10 +75,18 @@ class _Record(BaseModel):
     model_config = ConfigDict(frozen=True, extra="forbid", populate_by_name=True)
 
 
+class GateVerdict(enum.StrEnum):
+    """What the regression gate decided about a candidate (only ``promote`` may move ``champion``)."""
+
+    PROMOTE = "promote"  # no worse than the champion anywhere (the evidence says so)
+    REJECT = "reject"  # worse on at least one family and metric
+    INCONCLUSIVE = "inconclusive"  # the budget ran out before the evidence was clear: never promoted
+
+
 class GateAnnotation(_Record):
     """The regression gate's verdict on a version, attached once it was gated."""
 
-    verdict: str  # e.g. "promote", "reject", "inconclusive"
+    verdict: GateVerdict
     report: str  # where the gate report lives (path or URL)
     at: float  # unix time [s]
     detail: dict[str, Any] = {}
@@ -263,12 +185,12 @@ METRIC_CONDITION = re.compile(r"^\s*([A-Za-z0-9_.:/-]+)\s*(>=|<=|==|=|>|<)\s*(-?
 def parse_metric_condition(text: str) -> tuple[str, str, float]:
     m = METRIC_CONDITION.match(text)
     if not m:
-        raise RegistryError(f"metric condition {text!r}: expected NAME OP NUMBER, e.g. success_rate>=0.9 "
+        raise BadInputError(f"metric condition {text!r}: expected NAME OP NUMBER, e.g. success_rate>=0.9 "
                             "(OP one of >=, <=, >, <, =)")
     try:
         value = float(m.group(3))
     except ValueError as exc:
-        raise RegistryError(f"metric condition {text!r}: {m.group(3)!r} is not a number") from exc
+        raise BadInputError(f"metric condition {text!r}: {m.group(3)!r} is not a number") from exc
     op = "=" if m.group(2) == "==" else m.group(2)
     return m.group(1), op, value
 
@@ -288,6 +210,64 @@ class GcReport(_Record):
     blobs_removed: list[str]
     bytes_freed: int
     rule: str
+
+
+# -- the typed requests of the registry service (see registry.service) ------------------------
+class RefRequest(Request):
+    ref: str
+
+
+class NameRequest(Request):
+    name: str | None = None
+
+
+class DiffRequest(Request):
+    a: str
+    b: str
+
+
+class SetAliasRequest(Request):
+    alias: str
+    ref: str
+    expect: str | None = None
+    force: bool = False
+    via_promotion: bool = False
+    by: str = ""
+    why: str = ""
+
+
+class AliasHistoryRequest(Request):
+    alias: str
+    name: str = DEFAULT_MODEL
+
+
+class AliasAtRequest(Request):
+    alias: str
+    at: float  # unix time [s]
+    name: str = DEFAULT_MODEL
+
+
+class AnnotateRequest(Request):
+    ref: str
+    gate: GateAnnotation
+
+
+class BlobRequest(Request):
+    sha256: str = Field(pattern=r"^[0-9a-f]{64}$")
+
+
+class PublishRequest(Request):
+    """Publish an uploaded blob (``upload`` first) as the next version."""
+
+    sha256: str = Field(pattern=r"^[0-9a-f]{64}$")
+    size: int = Field(ge=0)
+    spec: dict[str, Any]
+    draft: VersionDraft
+
+
+class GcRequest(Request):
+    dry_run: bool = True
+    keep_days: float | None = Field(None, ge=0)
 
 
 # -- references -----------------------------------------------------------------------------
@@ -310,38 +290,38 @@ def version_label(name: str, number: int) -> str:
 
 
 def parse_ref(text: str, default_name: str = DEFAULT_MODEL) -> Ref:
-    """Parse a reference string (see the module docstring); a malformed one is a :class:`BadReferenceError`."""
+    """Parse a reference string (see the module docstring); a malformed one is a :class:`BadInputError`."""
     raw = str(text).strip()
     if not raw:
-        raise BadReferenceError("empty reference; expected e.g. 7, v7, @champion, policy@v7 or sha256:<prefix>")
+        raise BadInputError("empty reference; expected e.g. 7, v7, @champion, policy@v7 or sha256:<prefix>")
     if raw.startswith("sha256:"):
         prefix = raw[7:].lower()
         if not re.fullmatch(r"[0-9a-f]{4,64}", prefix):
-            raise BadReferenceError(f"reference {raw!r}: a sha256 prefix has 4 to 64 hex digits")
+            raise BadInputError(f"reference {raw!r}: a sha256 prefix has 4 to 64 hex digits")
         return Ref(default_name, sha_prefix=prefix, text=raw)
     name, sep, rest = raw.partition("@")
     if not sep:
         m = _VERSION_RE.match(raw)
         if not m:
-            raise BadReferenceError(f"reference {raw!r}: expected a version (7, v7), an alias (@champion), "
+            raise BadInputError(f"reference {raw!r}: expected a version (7, v7), an alias (@champion), "
                                     "name@alias, name@v7 or sha256:<prefix>")
         return Ref(default_name, number=int(m.group(1)), text=raw)
     name = name or default_name
     if not _NAME_RE.match(name):
-        raise BadReferenceError(f"reference {raw!r}: model name {name!r} must match {NAME_PATTERN}")
+        raise BadInputError(f"reference {raw!r}: model name {name!r} must match {NAME_PATTERN}")
     if not rest:
-        raise BadReferenceError(f"reference {raw!r}: nothing after '@'; expected an alias or a version")
+        raise BadInputError(f"reference {raw!r}: nothing after '@'; expected an alias or a version")
     m = _VERSION_RE.match(rest)
     if m:
         return Ref(name, number=int(m.group(1)), text=raw)
     if not _NAME_RE.match(rest):
-        raise BadReferenceError(f"reference {raw!r}: alias {rest!r} must match {NAME_PATTERN}")
+        raise BadInputError(f"reference {raw!r}: alias {rest!r} must match {NAME_PATTERN}")
     return Ref(name, alias=rest, text=raw)
 
 
 def check_alias_name(alias: str) -> str:
     if not _NAME_RE.match(alias) or _VERSION_RE.match(alias):
-        raise RegistryError(f"alias name {alias!r}: expected lower-case letters, digits, '_', '-' or '.', "
+        raise BadInputError(f"alias name {alias!r}: expected lower-case letters, digits, '_', '-' or '.', "
                             "not a version number")
     return alias
 
@@ -449,15 +429,12 @@ def load_policy(registry: Registry, ref: str):
 
     Returns (network in eval mode, its :class:`VersionRecord`).
     """
-    from corevla.policy.checkpoint import CheckpointError, net_from_bytes
+    from corevla.policy.checkpoint import net_from_bytes
     from corevla.policy.network import PolicySpec
 
     record = registry.resolve(ref)
     if record.pruned_at is not None:
-        raise RegistryError(f"{record.label} was garbage-collected; its weights are gone")
+        raise CorevlaError(f"{record.label} was garbage-collected; its weights are gone")
     data = registry.blob(record.weights_sha256)
-    try:
-        net = net_from_bytes(PolicySpec.model_validate(record.spec), data, record.weights_sha256, where=record.label)
-    except CheckpointError as exc:
-        raise IntegrityError(str(exc), record.label, record.weights_sha256) from exc
+    net = net_from_bytes(PolicySpec.model_validate(record.spec), data, record.weights_sha256, where=record.label)
     return net, record

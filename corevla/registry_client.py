@@ -16,22 +16,30 @@ from typing import Any, Callable
 
 import zenoh
 
+from corevla.errors import IntegrityError
 from corevla.registry_api import (
     DEFAULT_MODEL,
+    AliasAtRequest,
+    AliasHistoryRequest,
     AliasMove,
+    AnnotateRequest,
+    BlobRequest,
+    DiffRequest,
     GateAnnotation,
     GcReport,
-    IntegrityError,
+    GcRequest,
     Lineage,
+    NameRequest,
+    PublishRequest,
+    RefRequest,
     SearchQuery,
-    ServiceError,
+    SetAliasRequest,
     VerifyReport,
     VersionDraft,
     VersionRecord,
-    error_from_wire,
     whoami,
 )
-from corevla.rpc import RpcClient
+from corevla.rpc import Request, RpcClient
 from corevla.transport import Keys
 
 log = logging.getLogger(__name__)
@@ -54,59 +62,59 @@ class RemoteRegistry:
                  chunk_bytes: int = DEFAULT_CHUNK, window: int = 8) -> None:
         self.session, self.keys, self.timeout = session, keys, timeout
         self.chunk_bytes, self.window = chunk_bytes, window
-        self.rpc = RpcClient(session, f"{keys.root}/registry", timeout=timeout, service="registry service",
-                             error_from_wire=error_from_wire, unavailable=ServiceError)
+        self.rpc = RpcClient(session, keys.registry, timeout=timeout, service="registry service")
         self._subs: list = []
 
-    def call(self, op: str, **args: Any) -> Any:
-        """One RPC: the ``result`` of ``P/registry/rpc/<op>`` with ``args`` as the JSON payload."""
-        return self.rpc.call(op, **args)
+    def call(self, op: str, request: Request | None = None) -> Any:
+        """One request: the ``result`` of ``P/registry/rpc/<op>``."""
+        return self.rpc.call(op, request)
 
     # -- the Registry API ------------------------------------------------------------------
     def ping(self) -> dict[str, Any]:
         return self.call("ping")
 
     def resolve(self, ref: str) -> VersionRecord:
-        return VersionRecord.model_validate(self.call("resolve", ref=ref))
+        return VersionRecord.model_validate(self.call("resolve", RefRequest(ref=ref)))
 
     def versions(self, name: str | None = None) -> list[VersionRecord]:
-        return [VersionRecord.model_validate(d) for d in self.call("versions", name=name)]
+        return [VersionRecord.model_validate(d) for d in self.call("versions", NameRequest(name=name))]
 
     def lineage(self, ref: str) -> Lineage:
-        return Lineage.model_validate(self.call("lineage", ref=ref))
+        return Lineage.model_validate(self.call("lineage", RefRequest(ref=ref)))
 
     def search(self, query: SearchQuery) -> list[VersionRecord]:
-        return [VersionRecord.model_validate(d) for d in self.call("search", **query.model_dump(mode="json"))]
+        return [VersionRecord.model_validate(d) for d in self.call("search", query)]
 
     def diff(self, a: str, b: str) -> dict[str, Any]:
-        return self.call("diff", a=a, b=b)
+        return self.call("diff", DiffRequest(a=a, b=b))
 
     def aliases(self, name: str | None = None) -> dict[str, str]:
-        return self.call("aliases", name=name)
+        return self.call("aliases", NameRequest(name=name))
 
     def set_alias(self, alias: str, ref: str, *, expect: str | None = None, force: bool = False,
                   via_promotion: bool = False, by: str = "", why: str = "") -> AliasMove:
-        return AliasMove.model_validate(self.call("set_alias", alias=alias, ref=ref, expect=expect, force=force,
-                                                  via_promotion=via_promotion, by=by or whoami(), why=why))
+        return AliasMove.model_validate(self.call("set_alias", SetAliasRequest(
+            alias=alias, ref=ref, expect=expect, force=force, via_promotion=via_promotion, by=by or whoami(), why=why)))
 
     def alias_history(self, alias: str, name: str = DEFAULT_MODEL) -> list[AliasMove]:
-        return [AliasMove.model_validate(d) for d in self.call("alias_history", alias=alias, name=name)]
+        return [AliasMove.model_validate(d) for d in self.call("alias_history", AliasHistoryRequest(alias=alias,
+                                                                                                    name=name))]
 
     def alias_at(self, alias: str, at: float, name: str = DEFAULT_MODEL) -> VersionRecord | None:
-        doc = self.call("alias_at", alias=alias, at=at, name=name)
+        doc = self.call("alias_at", AliasAtRequest(alias=alias, at=at, name=name))
         return VersionRecord.model_validate(doc) if doc else None
 
     def annotate_gate(self, ref: str, gate: GateAnnotation) -> VersionRecord:
-        return VersionRecord.model_validate(self.call("annotate_gate", ref=ref, gate=gate.model_dump(mode="json")))
+        return VersionRecord.model_validate(self.call("annotate_gate", AnnotateRequest(ref=ref, gate=gate)))
 
     def verify(self) -> VerifyReport:
         return VerifyReport.model_validate(self.call("verify"))
 
     def gc(self, *, dry_run: bool = True, keep_days: float | None = None) -> GcReport:
-        return GcReport.model_validate(self.call("gc", dry_run=dry_run, keep_days=keep_days))
+        return GcReport.model_validate(self.call("gc", GcRequest(dry_run=dry_run, keep_days=keep_days)))
 
     def has_blob(self, sha256: str) -> bool:
-        return bool(self.call("has_blob", sha256=sha256))
+        return bool(self.call("has_blob", BlobRequest(sha256=sha256)))
 
     def blob(self, sha256: str) -> bytes:
         """Download a blob in chunks (``window`` requests in flight) and check its SHA-256."""
@@ -146,8 +154,8 @@ class RemoteRegistry:
         if draft.code_version is None:
             draft = draft.model_copy(update={"code_version": code_version()})
         sha = self.upload(weights)
-        return VersionRecord.model_validate(self.call("publish", sha256=sha, size=len(weights), spec=spec,
-                                                      draft=draft.model_dump(mode="json")))
+        return VersionRecord.model_validate(self.call("publish", PublishRequest(sha256=sha, size=len(weights), spec=spec,
+                                                                                draft=draft)))
 
     def load(self, ref: str):
         """(network, record) of a version, hash-verified before deserialising."""

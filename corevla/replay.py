@@ -99,7 +99,7 @@ def _family(key: ReplayKey, suite):
         return suite.get(key.family)
     if key.family_source:
         return load_user_family(key.family_source)
-    return suite.get(key.family)  # raises UnknownScenarioError listing the known ones
+    return suite.get(key.family)  # raises NotFoundError listing the known ones
 
 
 def replay_env(key: ReplayKey, steps: int | None = None, suite=None):

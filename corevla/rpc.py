@@ -1,9 +1,18 @@
-"""Request/reply over zenoh queryables, shared by the services (registry, takeover queue).
+"""Request/reply over zenoh queryables, shared by the services (registry, takeover queue, learner).
 
-A service declares ``<base>/<kind>/*`` queryables; zenoh's callback only enqueues the query
-and a pool of worker threads answers (never block inside a zenoh callback). ``rpc`` queries
-carry a JSON object of arguments and get ``{"result": ...}``; every failure is an error
-reply ``{"type", "message", "exit_code", ...}`` and the service keeps serving.
+A service declares its queryables under :class:`~corevla.transport.ServiceKeys`; zenoh's
+callback only enqueues the query and a pool of worker threads answers (never block inside a
+zenoh callback). Each op has a typed request model (a frozen pydantic :class:`Request`): the
+payload is parsed and validated into it before the handler runs, so a handler never unpacks
+a dict by hand. A reply is ``{"result": ...}``; every failure is an error reply
+(:meth:`~corevla.errors.CorevlaError.to_wire`) and the service keeps serving.
+
+Example:
+    >>> class Echo(Request):
+    ...     text: str
+    >>> server = RpcServer(session, keys.queue, {"echo": op(Echo, lambda r: r.text)})   # doctest: +SKIP
+    >>> RpcClient(session, keys.queue).call("echo", Echo(text="hi"))                      # doctest: +SKIP
+    'hi'
 """
 
 from __future__ import annotations
@@ -12,34 +21,44 @@ import json
 import logging
 import queue
 import threading
-from typing import Any, Callable
+from dataclasses import dataclass
+from typing import Any, Callable, Generic, TypeVar
 
 import pydantic
 import zenoh
+from pydantic import BaseModel, ConfigDict
 
-from corevla.errors import CorevlaError
+from corevla.errors import CorevlaError, ServiceUnavailable, WireError, error_from_wire
+from corevla.transport import ServiceKeys
 
 log = logging.getLogger(__name__)
 
-
-class RequestError(CorevlaError):
-    """A request that is malformed: bad JSON, missing or mistyped arguments, unknown op."""
-
-    exit_code = 2
-    kind = "bad_request"
+MAX_REQUEST_BYTES = 4 << 20  # a request larger than this is refused before it is parsed
 
 
-class ServiceUnavailable(CorevlaError):
-    """A service that did not answer, or answered with something that is not a reply."""
+class Request(BaseModel):
+    """Base of every op's request model: frozen, no unknown fields."""
 
-    exit_code = 1
-    kind = "service"
+    model_config = ConfigDict(frozen=True, extra="forbid", populate_by_name=True)
 
 
-def error_to_wire(exc: BaseException) -> dict[str, Any]:
-    extra = exc.wire_extra() if hasattr(exc, "wire_extra") else {}
-    return {"type": getattr(exc, "kind", "error"), "message": str(exc),
-            "exit_code": getattr(exc, "exit_code", 1), **extra}
+class Empty(Request):
+    """The request of an op that takes no arguments."""
+
+
+R = TypeVar("R", bound=Request)
+
+
+@dataclass(frozen=True)
+class Op(Generic[R]):
+    """One op of a service: its request model and its handler."""
+
+    request: type[R]
+    handler: Callable[[R], Any]
+
+
+def op(request: type[R], handler: Callable[[R], Any]) -> Op[R]:
+    return Op(request, handler)
 
 
 def to_json(obj: Any) -> Any:
@@ -53,20 +72,19 @@ def to_json(obj: Any) -> Any:
     return obj
 
 
-def str_arg(args: dict, key: str) -> str:
-    v = args.get(key)
-    if not isinstance(v, str):
-        raise RequestError(f"argument {key!r} must be a string, got {v!r}")
-    return v
+def validation_problems(exc: pydantic.ValidationError, limit: int = 10) -> str:
+    """The problems of a validation error, one ``where: what`` each."""
+    return "; ".join(f"{'.'.join(str(p) for p in e['loc']) or '<root>'}: {e['msg']}" for e in exc.errors()[:limit])
 
 
 def int_params(q: zenoh.Query) -> dict[str, int]:
+    """The integer selector parameters of a raw query (``?offset=0;length=10``)."""
     outd = {}
     for k, v in q.parameters:
         try:
             outd[k] = int(v)
         except ValueError:
-            raise RequestError(f"parameter {k}={v!r} is not an integer") from None
+            raise WireError(f"parameter {k}={v!r} is not an integer") from None
     return outd
 
 
@@ -74,26 +92,26 @@ RawHandler = Callable[[str, zenoh.Query], tuple[bytes, bytes | None]]
 
 
 class RpcServer:
-    """Answer ``<base>/rpc/<op>`` with ``ops[op](args)`` and ``<base>/<kind>/<name>`` with ``raw[kind]``.
+    """Answer ``keys.rpc(<op>)`` with ``ops[op]`` and ``keys.endpoint(<kind>, <name>)`` with ``raw[kind]``.
 
     Args:
         session: an open zenoh session.
-        base: the service's key prefix, e.g. ``corevla/default/registry``.
-        ops: op name → function of the JSON arguments returning a JSON-able result.
+        keys: the service's key expressions (e.g. ``Keys(...).registry``).
+        ops: op name → :class:`Op` (request model, handler returning a JSON-able result).
         raw: kind → function (last key chunk, query) returning (payload, attachment).
         workers: answering threads.
     """
 
-    def __init__(self, session: zenoh.Session, base: str, ops: dict[str, Callable[[dict], Any]], *,
+    def __init__(self, session: zenoh.Session, keys: ServiceKeys, ops: dict[str, Op], *,
                  raw: dict[str, RawHandler] | None = None, workers: int = 4, name: str = "rpc") -> None:
-        self.base, self.ops, self.raw = base, ops, dict(raw or {})
+        self.keys, self.ops, self.raw = keys, dict(ops), dict(raw or {})
         self.inbox: queue.Queue = queue.Queue()
         self.served = 0
         self._threads = [threading.Thread(target=self._work, name=f"{name}-worker-{i}", daemon=True)
                          for i in range(workers)]
         for t in self._threads:
             t.start()
-        self._queryables = [session.declare_queryable(f"{base}/{kind}/*", self.inbox.put)
+        self._queryables = [session.declare_queryable(keys.endpoint(kind), self.inbox.put)
                             for kind in ("rpc", *self.raw)]
 
     def _work(self) -> None:
@@ -110,7 +128,7 @@ class RpcServer:
 
     def _answer(self, q: zenoh.Query) -> None:
         key = str(q.key_expr)
-        kind, _, last = key[len(self.base) + 1:].partition("/")
+        kind, last = self.keys.parse(key)
         self.served += 1
         try:
             if kind == "rpc":
@@ -120,27 +138,29 @@ class RpcServer:
                 payload, attachment = self.raw[kind](last, q)
                 q.reply(q.key_expr, payload, attachment=attachment)
             else:
-                raise RequestError(f"unknown endpoint {key!r}")
+                raise WireError(f"unknown endpoint {key!r}")
         except CorevlaError as exc:
-            q.reply_err(json.dumps(error_to_wire(exc)).encode())
+            q.reply_err(json.dumps(exc.to_wire()).encode())
         except (pydantic.ValidationError, ValueError, TypeError, KeyError) as exc:
-            q.reply_err(json.dumps(error_to_wire(RequestError(f"malformed request to {key}: {exc}"))).encode())
+            q.reply_err(json.dumps(WireError(f"malformed request to {key}: {exc}").to_wire()).encode())
         except OSError as exc:
-            q.reply_err(json.dumps({"type": "storage", "message": f"{key}: storage error: {exc}",
-                                    "exit_code": 1}).encode())
+            q.reply_err(json.dumps(CorevlaError(f"{key}: storage error: {exc}").to_wire()).encode())
 
-    def _rpc(self, op: str, q: zenoh.Query) -> Any:
-        fn = self.ops.get(op)
-        if fn is None:
-            raise RequestError(f"unknown op {op!r}; known: {', '.join(sorted(self.ops))}")
-        raw = q.payload.to_bytes() if q.payload is not None else b"{}"
+    def _rpc(self, name: str, q: zenoh.Query) -> Any:
+        entry = self.ops.get(name)
+        if entry is None:
+            raise WireError(f"unknown op {name!r}; known: {', '.join(sorted(self.ops))}")
+        raw = q.payload.to_bytes() if q.payload is not None else b""
+        if len(raw) > MAX_REQUEST_BYTES:
+            raise WireError(f"op {name}: request of {len(raw)} bytes is over the {MAX_REQUEST_BYTES}-byte limit")
         try:
-            args = json.loads(raw or b"{}")
-        except (ValueError, UnicodeDecodeError) as exc:
-            raise RequestError(f"op {op}: payload is not JSON ({exc})") from exc
-        if not isinstance(args, dict):
-            raise RequestError(f"op {op}: payload must be a JSON object of arguments, got {type(args).__name__}")
-        return fn(args)
+            request = entry.request.model_validate_json(raw or b"{}")
+        except pydantic.ValidationError as exc:
+            if exc.errors() and exc.errors()[0]["type"] in ("json_invalid", "model_type", "model_attributes_type"):
+                raise WireError(f"op {name}: the payload must be a JSON object of arguments "
+                                f"({validation_problems(exc, 1)})") from None
+            raise WireError(f"op {name}: {validation_problems(exc)}") from None
+        return entry.handler(request)
 
     def close(self) -> None:
         for qa in self._queryables:
@@ -152,14 +172,11 @@ class RpcServer:
 
 
 class RpcClient:
-    """Calls of an :class:`RpcServer`; error replies become exceptions via ``error_from_wire``."""
+    """Calls of an :class:`RpcServer`; an error reply becomes the exception it stands for."""
 
-    def __init__(self, session: zenoh.Session, base: str, *, timeout: float = 10.0, service: str = "service",
-                 error_from_wire: Callable[[dict], Exception] | None = None,
-                 unavailable: type[Exception] = ServiceUnavailable) -> None:
-        self.session, self.base, self.timeout, self.service = session, base, timeout, service
-        self.error_from_wire = error_from_wire or (lambda d: CorevlaError(d.get("message", "service error")))
-        self.unavailable = unavailable
+    def __init__(self, session: zenoh.Session, keys: ServiceKeys, *, timeout: float = 10.0,
+                 service: str = "service") -> None:
+        self.session, self.keys, self.timeout, self.service = session, keys, timeout, service
 
     def one(self, replies, what: str):
         """The single reply of a query, or the exception its error reply stands for."""
@@ -168,30 +185,29 @@ class RpcClient:
             if got is None:
                 got = reply
         if got is None:
-            raise self.unavailable(
-                f"the {self.service} did not answer {what} (timeout {self.timeout:g} s, key {self.base}/…); "
+            raise ServiceUnavailable(
+                f"the {self.service} did not answer {what} (timeout {self.timeout:g} s, key {self.keys.base}/…); "
                 "is it running and reachable on this zenoh endpoint?")
         if got.ok is None:
             raw = got.err.payload.to_bytes()
             try:
                 doc = json.loads(raw)
             except ValueError:
-                raise self.unavailable(f"the {self.service} answered {what} with an unreadable error: {raw[:200]!r}") from None
-            raise self.error_from_wire(doc if isinstance(doc, dict) else {"message": str(doc)})
+                raise ServiceUnavailable(f"the {self.service} answered {what} with an unreadable error: "
+                                         f"{raw[:200]!r}") from None
+            raise error_from_wire(doc)
         return got.ok
 
     def get(self, kind: str, name: str, params: str = "", payload: bytes | None = None):
         """Start a raw query ``<base>/<kind>/<name>?<params>`` (iterate the result for the reply)."""
-        sel = f"{self.base}/{kind}/{name}" + (f"?{params}" if params else "")
+        sel = self.keys.endpoint(kind, name) + (f"?{params}" if params else "")
         return self.session.get(sel, payload=payload, timeout=self.timeout)
 
-    def call(self, op: str, **args: Any) -> Any:
-        return self.call_raw(op, json.dumps({k: v for k, v in args.items() if v is not None}).encode())
-
-    def call_raw(self, op: str, payload: bytes) -> Any:
-        """One RPC with an already encoded JSON object of arguments (skips re-encoding large models)."""
-        sample = self.one(self.get("rpc", op, payload=payload), f"op {op}")
+    def call(self, name: str, request: Request | None = None) -> Any:
+        """One request: the ``result`` of ``op`` (``request`` None: an :class:`Empty` one)."""
+        payload = (request or Empty()).model_dump_json(by_alias=True).encode()
+        sample = self.one(self.get("rpc", name, payload=payload), f"op {name}")
         try:
             return json.loads(sample.payload.to_bytes())["result"]
         except (ValueError, KeyError, TypeError) as exc:
-            raise self.unavailable(f"the {self.service}'s reply to {op} is not a result object ({exc})") from exc
+            raise ServiceUnavailable(f"the {self.service}'s reply to {name} is not a result object ({exc})") from exc

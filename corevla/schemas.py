@@ -16,18 +16,12 @@ from typing import Any, Literal, TypeVar
 import pydantic
 from pydantic import BaseModel, ConfigDict, Field
 
-from corevla.errors import CorevlaError
+from corevla.errors import WireError
 
 MAX_MESSAGE_BYTES = 512 * 1024
 
 
-class WireError(CorevlaError):
-    """A message that is malformed, of the wrong schema, or too large."""
-
-    exit_code = 2
-
-
-class FailureReason(str, enum.Enum):
+class FailureReason(enum.StrEnum):
     """Why an episode was flagged."""
 
     COLLISION = "collision"
@@ -120,6 +114,7 @@ class EpisodeSummary(_Message):
     policy_version: str
     success: bool
     failure_reason: FailureReason | None
+    flagged: bool = False  # a failure report was made (sent to the takeover queue, or on the failure key)
     steps: int
     digest: str
     metrics: dict[str, Any]
@@ -148,5 +143,6 @@ def decode(data: bytes | str, model: type[M]) -> M:
     try:
         return model.model_validate_json(data)
     except pydantic.ValidationError as exc:
-        problems = "; ".join(f"{'.'.join(str(p) for p in e['loc']) or '<root>'}: {e['msg']}" for e in exc.errors()[:10])
-        raise WireError(f"malformed {model.__name__}: {problems}") from exc
+        from corevla.rpc import validation_problems
+
+        raise WireError(f"malformed {model.__name__}: {validation_problems(exc)}") from exc

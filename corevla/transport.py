@@ -5,17 +5,20 @@ Every role talks to the others only over zenoh, under one key prefix per run
 multicast scouting off and points every role at it; a multi-machine run points the same
 roles at a router of ``deploy/``.
 
-Key expressions (``P`` = ``<zenoh.prefix>/<run.name>``):
+Every key expression is built here, by :class:`Keys` (``P`` = ``<zenoh.prefix>/<run.name>``):
 
 ==========================================  =============================================
 ``P/actors/<id>/episode``                    :class:`~corevla.schemas.EpisodeSummary` JSON
-``P/actors/<id>/failure``                    :class:`~corevla.schemas.FailureReport` JSON
+``P/actors/<id>/failure``                    :class:`~corevla.schemas.FailureReport` JSON (only
+                                             when the actor does not submit to the queue)
 ``P/heartbeat/<role>/<id>``                  ``{"role", "id", "seq", "time", "progress"}``
 ``P/alive/<role>/<id>``                      liveliness token, held while the role runs
-``P/registry/rpc/<op>``                      registry queries (see :mod:`registry.service`)
+``P/queue/rpc/<op>``                         takeover-queue requests (see :mod:`takeover.service`)
+``P/registry/rpc/<op>``                      registry requests (see :mod:`registry.service`)
 ``P/registry/blob/<sha256>``                 registry blob download, in chunks
 ``P/registry/upload/<sha256>``               registry blob upload, in chunks
 ``P/registry/events/<model>/<alias>``        :class:`~corevla.registry_api.AliasMove` on every alias move
+``P/learner/rpc/<op>``                       learner worker requests (see :mod:`learner.worker`)
 ==========================================  =============================================
 """
 
@@ -29,6 +32,25 @@ from dataclasses import dataclass
 import zenoh
 
 from corevla.errors import ConfigError
+
+
+@dataclass(frozen=True)
+class ServiceKeys:
+    """The key expressions of one request/reply service under ``base`` (``P/<service>``)."""
+
+    base: str
+
+    def rpc(self, op: str = "*") -> str:
+        return f"{self.base}/rpc/{op}"
+
+    def endpoint(self, kind: str, name: str = "*") -> str:
+        """A raw endpoint of the service, e.g. ``P/registry/blob/<sha256>``."""
+        return f"{self.base}/{kind}/{name}"
+
+    def parse(self, key: str) -> tuple[str, str]:
+        """(kind, last chunk) of a key expression under this service."""
+        kind, _, last = str(key)[len(self.base) + 1:].partition("/")
+        return kind, last
 
 
 @dataclass(frozen=True)
@@ -54,14 +76,17 @@ class Keys:
     def alive(self, role: str = "*", ident: str = "*") -> str:
         return f"{self.root}/alive/{role}/{ident}"
 
-    def registry_rpc(self, op: str = "*") -> str:
-        return f"{self.root}/registry/rpc/{op}"
+    @property
+    def queue(self) -> ServiceKeys:
+        return ServiceKeys(f"{self.root}/queue")
 
-    def registry_blob(self, sha: str = "*") -> str:
-        return f"{self.root}/registry/blob/{sha}"
+    @property
+    def registry(self) -> ServiceKeys:
+        return ServiceKeys(f"{self.root}/registry")
 
-    def registry_upload(self, sha: str = "*") -> str:
-        return f"{self.root}/registry/upload/{sha}"
+    @property
+    def learner(self) -> ServiceKeys:
+        return ServiceKeys(f"{self.root}/learner")
 
     def registry_event(self, model: str = "*", alias: str = "*") -> str:
         return f"{self.root}/registry/events/{model}/{alias}"
@@ -114,14 +139,10 @@ def open_session(mode: str, listen: list[str] = (), connect: list[str] = (), sco
 
 def open_client(connect: list[str], timeout: float = 60.0, scouting: bool = False) -> zenoh.Session:
     """A client session, retrying while the router at ``connect`` is still starting (up to ``timeout`` s)."""
-    deadline = time.monotonic() + timeout
-    while True:
-        try:
-            return open_session("client", connect=connect, scouting=scouting)
-        except ConfigError:
-            if time.monotonic() > deadline:
-                raise
-            time.sleep(0.2)
+    from corevla.retry import retry
+
+    return retry(lambda: open_session("client", connect=connect, scouting=scouting), on=(ConfigError,),
+                 max_wait_s=timeout, base_s=0.1, cap_s=1.0, what=f"connecting to {', '.join(connect)}")
 
 
 def put_reliable(session: zenoh.Session, key: str, payload: bytes) -> None:

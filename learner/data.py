@@ -10,8 +10,6 @@ from __future__ import annotations
 
 import json
 import logging
-import os
-import shutil
 import time
 from pathlib import Path
 from typing import Any
@@ -19,54 +17,37 @@ from typing import Any
 import torch
 from tensordict import TensorDict
 
-from corevla.durable import fsync_dir
-from corevla.errors import CorevlaError
+from corevla.durable import write_dir_atomic
+from corevla.errors import IntegrityError
 
 MANIFEST = "manifest.json"
 
 
-class DataError(CorevlaError):
-    """A dataset folder that is missing, partial or does not hold what it should."""
-
-    exit_code = 2
-
-
 def save_dataset(directory: Path, data: TensorDict, manifest: dict[str, Any]) -> Path:
     """Write ``data`` (memory-mapped) and ``manifest`` to ``directory`` atomically; replaces it."""
-    directory = Path(directory)
-    directory.parent.mkdir(parents=True, exist_ok=True)
-    tmp = directory.with_name(f".{directory.name}.tmp-{os.getpid()}")
-    shutil.rmtree(tmp, ignore_errors=True)
-    tmp.mkdir()
-    data.memmap_(str(tmp / "td"))
-    doc = {**manifest, "size": int(data.batch_size[0]) if data.batch_dims else 0, "written_at": time.time()}
-    (tmp / MANIFEST).write_text(json.dumps(doc, indent=1))
-    for f in tmp.rglob("*"):
-        if f.is_file():
-            with open(f, "rb+") as fh:
-                os.fsync(fh.fileno())
-    old = directory.with_name(f".{directory.name}.old-{os.getpid()}")
-    if directory.exists():
-        directory.rename(old)
-    tmp.rename(directory)
-    fsync_dir(directory.parent)
-    shutil.rmtree(old, ignore_errors=True)
-    return directory
+
+    def fill(tmp: Path) -> None:
+        data.memmap_(str(tmp / "td"))
+        doc = {**manifest, "size": int(data.batch_size[0]) if data.batch_dims else 0, "written_at": time.time()}
+        (tmp / MANIFEST).write_text(json.dumps(doc, indent=1))
+
+    return write_dir_atomic(directory, fill, replace=True)
 
 
 def load_dataset(directory: Path) -> tuple[TensorDict, dict[str, Any]]:
-    """The TensorDict (in memory) and the manifest of a dataset folder."""
+    """The TensorDict (in memory) and the manifest of a dataset folder; an :class:`IntegrityError`
+    when it is missing, partial or unreadable."""
     directory = Path(directory)
     mpath = directory / MANIFEST
     if not mpath.is_file():
-        raise DataError(f"{directory}: not a dataset folder (no {MANIFEST})")
+        raise IntegrityError(f"{directory}: not a dataset folder (no {MANIFEST})")
     try:
         manifest = json.loads(mpath.read_text())
         data = TensorDict.load_memmap(str(directory / "td")).to_tensordict()
     except (OSError, ValueError, RuntimeError, KeyError) as exc:
-        raise DataError(f"{directory}: unreadable dataset ({exc})") from exc
+        raise IntegrityError(f"{directory}: unreadable dataset ({exc})") from exc
     if manifest.get("size") is not None and data.batch_dims and int(data.batch_size[0]) != int(manifest["size"]):
-        raise DataError(f"{directory}: manifest says {manifest['size']} rows, the tensors hold {data.batch_size[0]}")
+        raise IntegrityError(f"{directory}: manifest says {manifest['size']} rows, the tensors hold {data.batch_size[0]}")
     return data, manifest
 
 

@@ -35,23 +35,24 @@ import torch
 from tensordict import TensorDict
 
 from corevla.episode.evaluate import Progress, run_pool
-from corevla.takeover import TakeoverOutcome, TakeoverRecord
+from corevla.errors import BadInputError
+from corevla.takeover import AnsweredTakeover, TakeoverOutcome, TakeoverRecord
 
 log = logging.getLogger(__name__)
 
 
 def record_sha256(record: TakeoverRecord) -> str:
-    """The content hash a data manifest names a takeover by."""
+    """The content hash a data manifest names a takeover by (the record names its report by hash too)."""
     return hashlib.sha256(record.model_dump_json(by_alias=True).encode()).hexdigest()
 
 
-def _replay(record_json: str) -> dict:
+def _replay(takeover_json: str) -> dict:
     from corevla.replay import first_divergence, replay_env
 
-    rec = TakeoverRecord.model_validate_json(record_json)
-    key = rec.report.replay_key
+    t = AnsweredTakeover.model_validate_json(takeover_json)
+    rec, key = t.record, t.report.replay_key
     start = rec.start_step
-    out: dict = {"id": rec.episode_id, "start": start, "fail_step": rec.report.step}
+    out: dict = {"id": rec.episode_id, "start": start, "fail_step": t.report.step}
     try:
         env, obs, digest = replay_env(key, start)
     except Exception as exc:  # a key that no longer replays: skip the takeover, say why
@@ -101,7 +102,7 @@ class PairSet:
     manifest: dict = field(default_factory=dict)
 
 
-class NoPairsError(ValueError):
+class NoPairsError(BadInputError):
     """The takeovers give nothing to learn from (none usable, or every action agrees)."""
 
 
@@ -112,30 +113,32 @@ def _weights(start: int, n: int, fail_step: int, window: int, weight: float) -> 
     return w
 
 
-def build_pairs(records: Sequence[TakeoverRecord], reference, *, failure_window: int = 2,
+def build_pairs(takeovers: Sequence[AnsweredTakeover], reference, *, failure_window: int = 2,
                 failure_window_weight: float = 0.0, trajectory_pairs: bool = True, processes: int = 1,
                 extra_families: Iterable[str] = (), progress: Progress | None = None) -> PairSet:
-    """Pairs from ``records`` against ``reference`` (an :class:`EgoAttentionPolicy`).
+    """Pairs from answered ``takeovers`` against ``reference`` (an :class:`EgoAttentionPolicy`).
 
     Raises:
-        NoPairsError: no record is usable, or none yields a disagreeing state.
+        NoPairsError: no takeover is usable, or none yields a disagreeing state.
     """
     usable, skipped = [], []
-    for rec in records:
+    for t in takeovers:
+        rec = t.record
         if rec.outcome != TakeoverOutcome.RECOVERED:
             skipped.append({"id": rec.episode_id, "why": f"outcome {rec.outcome.value}: {rec.outcome_reason or ''}".strip()})
         elif not rec.takeover_actions:
             skipped.append({"id": rec.episode_id, "why": "no takeover actions"})
         else:
-            usable.append(rec)
+            usable.append(t)
     if not usable:
-        raise NoPairsError(f"no usable takeovers among {len(records)}: " + (
+        raise NoPairsError(f"no usable takeovers among {len(takeovers)}: " + (
             "; ".join(f"{s['id']}: {s['why']}" for s in skipped[:5]) if skipped else "the set is empty"))
-    runs = run_pool(_replay, [r.model_dump_json(by_alias=True) for r in usable], policy=None,
+    runs = run_pool(_replay, [t.model_dump_json(by_alias=True) for t in usable], policy=None,
                     processes=processes, extra_families=extra_families, progress=progress)
     spec_shape = tuple(reference.spec.obs_shape)
     state_rows, anchor_rows, traj_rows, entries = [], [], [], []
-    for i, (rec, run) in enumerate(zip(usable, runs)):
+    for t, run in zip(usable, runs):
+        rec, report = t.record, t.report
         if "error" in run:
             skipped.append({"id": rec.episode_id, "why": run["error"]})
             continue
@@ -148,8 +151,8 @@ def build_pairs(records: Sequence[TakeoverRecord], reference, *, failure_window:
         w = _weights(run["start"], len(c_act), run["fail_step"], failure_window, failure_window_weight)
         disagree = (ref_act != c_act) & (w > 0)
         k = len(entries)
-        entries.append({"id": rec.episode_id, "sha256": record_sha256(rec), "family": rec.report.replay_key.family,
-                        "seed": rec.report.replay_key.seed, "worker_kind": rec.worker_kind.value,
+        entries.append({"id": rec.episode_id, "sha256": record_sha256(rec), "family": report.replay_key.family,
+                        "seed": report.replay_key.seed, "worker_kind": rec.worker_kind.value,
                         "start_step": run["start"], "fail_step": run["fail_step"], "states": int(len(c_act)),
                         "pairs": int(disagree.sum()), "agree": int(((ref_act == c_act) & (w > 0)).sum())})
         anchor_rows.append((c_obs, c_act, w, k))

@@ -11,6 +11,12 @@ rounds, published as the first version (the paper's SFT stage).
 4. The loss on held-out demonstration episodes and the success per family on gate seeds are
    measured; the version is published with lineage (producer ``pretrain``, the data
    manifest) and becomes ``champion`` when the registry has none.
+
+:func:`run_pretrain` runs the steps in order, each a function with a typed result:
+:func:`plan_pretrain` (:class:`PretrainPlan`), :func:`collect_demonstrations`
+(:class:`Demonstrations`), :func:`fit_pretrain` (:class:`PretrainFit`), :func:`measure_pretrain`
+(:class:`PretrainMeasure`) and :func:`publish_pretrain` (:class:`PretrainPublication`); it returns
+a :class:`PretrainResult`.
 """
 
 from __future__ import annotations
@@ -18,6 +24,7 @@ from __future__ import annotations
 import logging
 import math
 import time
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable
 
@@ -26,12 +33,12 @@ from tensordict import TensorDict
 
 from corevla.config import CorevlaConfig
 from corevla.episode.evaluate import PolicyRef, evaluate, gate_tasks, success_table
-from corevla.errors import CorevlaError
+from corevla.errors import BadInputError, CorevlaError
 from corevla.policy.checkpoint import weights_bytes
 from corevla.policy.network import PolicySpec, build_policy
 from corevla.registry_api import AliasConflictError, Registry, VersionDraft, code_version
 from corevla.scenarios import ScenarioSuite
-from corevla.scenarios.suite import FamilyKind
+from corevla.scenarios.suite import FamilyKind, ScenarioFamily
 from learner.data import save_dataset
 from learner.demos import collect, nominal_tasks
 from learner.train import bc_eval, check_device, fit_bc
@@ -77,47 +84,149 @@ def check_spec(spec: PolicySpec, suite: ScenarioSuite) -> None:
     if spec.observation and spec.observation != want.observation:
         problems.append(f"observation config {spec.observation}, the scenarios use {want.observation}")
     if problems:
-        raise CorevlaError("the policy spec does not match the observation config: " + "; ".join(problems))
+        raise BadInputError("the policy spec does not match the observation config: " + "; ".join(problems))
 
 
-def run_pretrain(cfg: CorevlaConfig, registry: Registry, *, episodes: int | None = None, device: str | None = None,
-                 say: Say | None = None, progress: ProgressFn | None = None) -> dict[str, Any]:
-    """Collect, clone, DAgger, measure, publish. Returns the summary ``corevla pretrain`` prints."""
-    say = say or log.info
+@dataclass(frozen=True)
+class PretrainPlan:
+    """What the pre-stage will do, checked before any collection (:func:`plan_pretrain`)."""
+
+    suite: ScenarioSuite
+    nominal: list[ScenarioFamily]  # the families the demonstrator drives
+    spec: PolicySpec  # the clone's network, fitted to the suite's observation
+    tasks: list[tuple[str, int]]  # (family, collection seed) of each demonstration episode
+    episodes: int
+    held_out: int  # the last this many episodes are held out to measure the loss
+    device: str  # torch device of the fits
+
+
+@dataclass(frozen=True)
+class Demonstrations:
+    """The idm demonstrations (:func:`collect_demonstrations`), split by episode."""
+
+    demos: TensorDict  # every labelled state (what :func:`save_demos` keeps)
+    summaries: list[dict]  # one per episode
+    train: TensorDict  # the states of the first ``episodes - held_out`` episodes
+    holdout: TensorDict  # the rest
+    collect_s: float  # [s] wall time of the collection
+
+    @property
+    def states(self) -> int:
+        return int(self.demos.batch_size[0])
+
+
+@dataclass(frozen=True)
+class PretrainFit:
+    """The clone after behaviour cloning and the DAgger rounds (:func:`fit_pretrain`)."""
+
+    net: torch.nn.Module  # on the CPU, in eval mode
+    holdout_before: dict[str, float]  # bc_eval of the initial weights on the held-out states ({} when none)
+    history: list[dict]  # one row per epoch, every fit in order
+    dagger: list[dict]  # per DAgger round: round, beta, episodes, states, clone_success
+    fit_s: float  # [s] wall time of the fits and the DAgger collections
+
+
+@dataclass(frozen=True)
+class PretrainMeasure:
+    """The clone measured (:func:`measure_pretrain`): held-out loss and success on gate seeds."""
+
+    holdout: dict[str, float]  # bc_eval on the held-out states after training ({} when none)
+    success: dict  # family -> success_table row ({} when eval_seeds is 0)
+    metrics: dict[str, float]  # what the version is published with
+    eval_s: float  # [s] wall time of the evaluation
+
+
+@dataclass(frozen=True)
+class PretrainPublication:
+    """The published version (:func:`publish_pretrain`)."""
+
+    version: str  # its label, e.g. policy@v1
+    champion: str | None  # the champion alias after publishing (this version when it had none)
+
+
+@dataclass(frozen=True)
+class PretrainResult:
+    """What ``corevla pretrain`` reports (:func:`run_pretrain`); :meth:`to_json` is the printed summary."""
+
+    version: str
+    champion: str | None
+    metrics: dict[str, float]
+    success: dict
+    dagger: list[dict]
+    history: dict  # the last epoch's row ({} when none)
+    states: int  # labelled states: demonstrations + DAgger
+    collect_s: float  # [s]
+    fit_s: float  # [s]
+    eval_s: float  # [s]
+    total_s: float  # [s]
+
+    def to_json(self) -> dict[str, Any]:
+        return {"version": self.version, "champion": self.champion, "metrics": self.metrics, "success": self.success,
+                "dagger": self.dagger, "history": self.history, "states": self.states,
+                "timings": {"collect_s": self.collect_s, "fit_s": self.fit_s, "eval_s": self.eval_s,
+                            "total_s": self.total_s}}
+
+
+def _phase(progress: ProgressFn | None, name: str):
+    return (lambda d, t: progress(name, d, t)) if progress else None
+
+
+def plan_pretrain(cfg: CorevlaConfig, *, episodes: int | None = None, device: str | None = None) -> PretrainPlan:
+    """Check the device and the episode count, and lay out the demonstration episodes.
+
+    Raises:
+        BadInputError: no such torch device on this machine (before anything is collected).
+        CorevlaError: fewer than 2 episodes, no nominal family, or families that observe differently.
+    """
     lc = cfg.learner
     device = device or lc.device
     check_device(device)  # before any collection
     episodes = int(episodes if episodes is not None else lc.demo_episodes)
     if episodes < 2:
-        raise CorevlaError(f"--episodes {episodes}: the pre-stage needs at least 2 demonstration episodes")
+        raise BadInputError(f"--episodes {episodes}: the pre-stage needs at least 2 demonstration episodes")
     suite = ScenarioSuite.default(cfg.scenarios.extra)
     nominal = suite.by_kind(FamilyKind.NOMINAL)
     if not nominal:
         raise CorevlaError("the scenario suite has no nominal family to demonstrate on")
     spec = observation_spec(suite)
-    t_start = time.perf_counter()
-
-    def phase(name):
-        return (lambda d, t: progress(name, d, t)) if progress else None
-
     tasks = nominal_tasks(nominal, episodes)
     n_hold = max(1, math.ceil(lc.holdout * episodes)) if lc.holdout > 0 else 0
-    say(f"collecting {episodes} idm demonstrations on {', '.join(f.name for f in nominal)} "
-        f"({lc.processes} processes; {n_hold} held out)")
+    return PretrainPlan(suite=suite, nominal=nominal, spec=spec, tasks=tasks, episodes=episodes, held_out=n_hold,
+                        device=device)
+
+
+def collect_demonstrations(cfg: CorevlaConfig, plan: PretrainPlan, *, say: Say,
+                           progress: ProgressFn | None = None) -> Demonstrations:
+    """The idm demonstrator drives the plan's episodes (in ``learner.processes`` processes)."""
+    lc = cfg.learner
+    say(f"collecting {plan.episodes} idm demonstrations on {', '.join(f.name for f in plan.nominal)} "
+        f"({lc.processes} processes; {plan.held_out} held out)")
     t0 = time.perf_counter()
-    demos, summaries = collect(tasks, processes=lc.processes, extra_families=cfg.scenarios.extra,
-                               progress=phase("demonstrations"))
+    demos, summaries = collect(plan.tasks, processes=lc.processes, extra_families=cfg.scenarios.extra,
+                               progress=_phase(progress, "demonstrations"))
     collect_s = time.perf_counter() - t0
-    hold_mask = demos["episode"] >= episodes - n_hold
-    train, holdout = demos[~hold_mask], demos[hold_mask]
-    say(f"{demos.batch_size[0]} demonstration states in {collect_s:.0f} s; fitting the clone")
-    net = build_policy(spec, seed=lc.seed)
+    hold_mask = demos["episode"] >= plan.episodes - plan.held_out
+    return Demonstrations(demos=demos, summaries=summaries, train=demos[~hold_mask], holdout=demos[hold_mask],
+                          collect_s=collect_s)
+
+
+def fit_pretrain(cfg: CorevlaConfig, plan: PretrainPlan, demos: Demonstrations, *, say: Say,
+                 progress: ProgressFn | None = None) -> PretrainFit:
+    """Behaviour cloning on the demonstrations, then ``learner.dagger_rounds`` DAgger rounds: the
+    clone drives fresh collection seeds, idm labels the states (its own action executed at rate
+    0.5^round), and the fit continues on the aggregate."""
+    lc = cfg.learner
+    device, n_hold, nominal = plan.device, plan.held_out, plan.nominal
+    holdout = demos.holdout
+    say(f"{demos.states} demonstration states in {demos.collect_s:.0f} s; fitting the clone")
+    net = build_policy(plan.spec, seed=lc.seed)
     before = bc_eval(net, holdout, device) if n_hold else {}
     t0 = time.perf_counter()
+    train = demos.train
     history = fit_bc(net, train, epochs=lc.pretrain_epochs, lr=lc.pretrain_lr, batch_size=lc.batch_size,
                      seed=lc.seed, device=device, holdout=holdout if n_hold else None)
     dagger = []
-    offset = math.ceil(episodes / len(nominal))
+    offset = math.ceil(plan.episodes / len(nominal))
     for r in range(1, lc.dagger_rounds + 1):
         beta = 0.5 ** r
         say(f"DAgger round {r}/{lc.dagger_rounds}: the clone drives {lc.dagger_episodes} episodes, idm labels "
@@ -126,7 +235,7 @@ def run_pretrain(cfg: CorevlaConfig, registry: Registry, *, episodes: int | None
         d_tasks = nominal_tasks(nominal, lc.dagger_episodes, offset=offset)
         offset += math.ceil(lc.dagger_episodes / len(nominal))
         td, d_sum = collect(d_tasks, driver=driver, beta=beta, coin_seed=lc.seed + r, processes=lc.processes,
-                            extra_families=cfg.scenarios.extra, progress=phase(f"dagger {r}"))
+                            extra_families=cfg.scenarios.extra, progress=_phase(progress, f"dagger {r}"))
         td["episode"] = td["episode"] + 10_000 * r
         train = torch.cat([train, td])
         history += fit_bc(net, train, epochs=lc.pretrain_epochs, lr=lc.pretrain_lr, batch_size=lc.batch_size,
@@ -134,8 +243,16 @@ def run_pretrain(cfg: CorevlaConfig, registry: Registry, *, episodes: int | None
         dagger.append({"round": r, "beta": beta, "episodes": len(d_tasks), "states": int(td.batch_size[0]),
                        "clone_success": sum(s["success"] for s in d_sum) / len(d_sum)})
     fit_s = time.perf_counter() - t0
-    net = net.cpu().eval()
-    after = bc_eval(net, holdout) if n_hold else {}
+    return PretrainFit(net=net.cpu().eval(), holdout_before=before, history=history, dagger=dagger, fit_s=fit_s)
+
+
+def measure_pretrain(cfg: CorevlaConfig, plan: PretrainPlan, demos: Demonstrations, fit: PretrainFit, *, say: Say,
+                     progress: ProgressFn | None = None) -> PretrainMeasure:
+    """The held-out loss after training and the success per family on ``learner.eval_seeds`` gate
+    seeds (pooled into nominal and long-tail rates)."""
+    lc = cfg.learner
+    suite, net = plan.suite, fit.net
+    after = bc_eval(net, demos.holdout) if plan.held_out else {}
     table: dict = {}
     eval_s = 0.0
     if lc.eval_seeds > 0:
@@ -143,29 +260,38 @@ def run_pretrain(cfg: CorevlaConfig, registry: Registry, *, episodes: int | None
         t0 = time.perf_counter()
         results = evaluate(PolicyRef.of_network(net, "pretrain-candidate"), gate_tasks(suite, lc.eval_seeds),
                            processes=lc.processes, extra_families=cfg.scenarios.extra,
-                           detectors=cfg.detectors.model_dump(mode="json"), progress=phase("evaluation"))
+                           detectors=cfg.detectors.model_dump(mode="json"), progress=_phase(progress, "evaluation"))
         eval_s = time.perf_counter() - t0
         table = success_table(results)
     kinds = {f.name: f.kind.value for f in suite}
     nominal_rate = _pooled(table, [n for n, k in kinds.items() if k == "nominal"])
     longtail_rate = _pooled(table, [n for n, k in kinds.items() if k == "long-tail"])
-    save_demos(cfg, demos, summaries, nominal)
+    before = fit.holdout_before
     metrics = {"holdout_loss_before": before.get("loss"), "holdout_loss": after.get("loss"),
                "holdout_accuracy": after.get("accuracy"), "nominal_success": nominal_rate,
                "longtail_success": longtail_rate,
                **{f"success/{k}": v["rate"] for k, v in table.items()}}
     metrics = {k: v for k, v in metrics.items() if v is not None}
+    return PretrainMeasure(holdout=after, success=table, metrics=metrics, eval_s=eval_s)
+
+
+def publish_pretrain(cfg: CorevlaConfig, registry: Registry, plan: PretrainPlan, demos: Demonstrations,
+                     fit: PretrainFit, measure: PretrainMeasure) -> PretrainPublication:
+    """Keep the demonstrations (:func:`save_demos`), publish the clone with lineage (producer
+    ``pretrain``, the data manifest) and make it ``champion`` when the registry has none."""
+    lc = cfg.learner
+    save_demos(cfg, demos.demos, demos.summaries, plan.nominal)
     hyper = {"epochs": lc.pretrain_epochs, "lr": lc.pretrain_lr, "batch_size": lc.batch_size, "seed": lc.seed,
-             "dagger_rounds": lc.dagger_rounds, "dagger_episodes": lc.dagger_episodes, "device": device,
+             "dagger_rounds": lc.dagger_rounds, "dagger_episodes": lc.dagger_episodes, "device": plan.device,
              "fine_tuning": "full"}
-    manifest = {"demonstrations": {"demonstrator": "idm", "episodes": episodes, "held_out": n_hold,
-                                   "states": int(demos.batch_size[0]), "families": [f.name for f in nominal],
-                                   "seed_set": "collection", "tasks": [list(t) for t in tasks]},
-                "dagger": dagger}
+    manifest = {"demonstrations": {"demonstrator": "idm", "episodes": plan.episodes, "held_out": plan.held_out,
+                                   "states": demos.states, "families": [f.name for f in plan.nominal],
+                                   "seed_set": "collection", "tasks": [list(t) for t in plan.tasks]},
+                "dagger": fit.dagger}
     draft = VersionDraft(name=cfg.registry.model, producer="pretrain", data_manifest=manifest, hyperparams=hyper,
-                         metrics=metrics, config={"learner": lc.model_dump(mode="json")}, code_version=code_version(),
-                         tags={"stage": "pretrain"})
-    record = registry.publish(weights_bytes(net), spec.model_dump(mode="json"), draft)
+                         metrics=measure.metrics, config={"learner": lc.model_dump(mode="json")},
+                         code_version=code_version(), tags={"stage": "pretrain"})
+    record = registry.publish(weights_bytes(fit.net), plan.spec.model_dump(mode="json"), draft)
     champion = None
     key = f"{cfg.registry.model}@champion"
     if key not in registry.aliases(cfg.registry.model):
@@ -175,11 +301,28 @@ def run_pretrain(cfg: CorevlaConfig, registry: Registry, *, episodes: int | None
             champion = record.label
         except AliasConflictError:  # someone set it meanwhile: leave theirs
             pass
-    return {"version": record.label, "champion": champion or registry.aliases(cfg.registry.model).get(key),
-            "metrics": metrics, "success": table, "dagger": dagger, "history": history[-1] if history else {},
-            "states": int(demos.batch_size[0]) + sum(d["states"] for d in dagger),
-            "timings": {"collect_s": collect_s, "fit_s": fit_s, "eval_s": eval_s,
-                        "total_s": time.perf_counter() - t_start}}
+    return PretrainPublication(version=record.label,
+                               champion=champion or registry.aliases(cfg.registry.model).get(key))
+
+
+def run_pretrain(cfg: CorevlaConfig, registry: Registry, *, episodes: int | None = None, device: str | None = None,
+                 say: Say | None = None, progress: ProgressFn | None = None) -> PretrainResult:
+    """Plan, collect, clone + DAgger, measure, publish. Returns what ``corevla pretrain`` prints
+    (:meth:`PretrainResult.to_json`).
+
+    Deterministic for a config: the same demonstrations, weights and success table on every machine.
+    """
+    say = say or log.info
+    plan = plan_pretrain(cfg, episodes=episodes, device=device)
+    t_start = time.perf_counter()
+    demos = collect_demonstrations(cfg, plan, say=say, progress=progress)
+    fit = fit_pretrain(cfg, plan, demos, say=say, progress=progress)
+    measure = measure_pretrain(cfg, plan, demos, fit, say=say, progress=progress)
+    pub = publish_pretrain(cfg, registry, plan, demos, fit, measure)
+    return PretrainResult(version=pub.version, champion=pub.champion, metrics=measure.metrics,
+                          success=measure.success, dagger=fit.dagger, history=fit.history[-1] if fit.history else {},
+                          states=demos.states + sum(d["states"] for d in fit.dagger), collect_s=demos.collect_s,
+                          fit_s=fit.fit_s, eval_s=measure.eval_s, total_s=time.perf_counter() - t_start)
 
 
 def _pooled(table: dict, names: list[str]) -> float | None:

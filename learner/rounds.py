@@ -2,14 +2,20 @@
 
 A round is identified by its **data manifest**: the base version, the method, the
 hyper-parameters and the takeovers (id and content hash). Before any training the manifest and
-the takeover records are written to ``<workdir>/learner/rounds/<round id>/``; the candidate is
-published with the tag ``round_id`` and only then are the takeovers marked consumed in the
-queue and the round marked done. So a crash at any point leaves either nothing published (the
-round reruns from its manifest: :func:`pending_rounds`, ``corevla learn --resume``, the learner
-worker at start) or the published candidate, which a rerun finds by its tag instead of
-publishing twice. The registry publishes atomically: there is never a half-written checkpoint.
+the answered takeovers (report and record) are written to
+``<workdir>/learner/rounds/<round id>/``; the candidate is published with the tag ``round_id``
+and only then are the takeovers marked consumed in the queue and the round marked done. So a
+crash at any point leaves either nothing published (the round reruns from its manifest:
+:func:`pending_rounds`, ``corevla learn --resume``, the learner worker at start) or the
+published candidate, which a rerun finds by its tag instead of publishing twice. The registry
+publishes atomically: there is never a half-written checkpoint.
 
-Methods (same data, same learner):
+:func:`run_round` runs the steps in order, each a plain function returning a typed result:
+:func:`prepare_round` (base, hyper-parameters, round id, manifest) → :func:`round_data` (pairs
+by replay, the retention set) → :func:`train_round` → :func:`measure_round` →
+:func:`publish_round` → :func:`finish_round` (consume the takeovers, mark the round done).
+
+Methods (same data, same learner; :class:`corevla.config.Method`):
 
 - ``dpo``: preference loss + ``anchor`` x NLL of the takeover actions + ``kl`` x KL(pi || ref)
   on nominal retention states;
@@ -24,22 +30,22 @@ import hashlib
 import json
 import logging
 import time
-from dataclasses import replace
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable, Sequence
 
 import torch
 from tensordict import TensorDict
 
-from corevla.config import CorevlaConfig
+from corevla.config import CorevlaConfig, Method
 from corevla.durable import write_file_atomic
-from corevla.errors import CorevlaError
+from corevla.errors import BadInputError, IntegrityError
 from corevla.policy.checkpoint import weights_bytes
-from corevla.registry_api import Registry, SearchQuery, VersionDraft, code_version, load_policy
+from corevla.registry_api import Registry, SearchQuery, VersionDraft, VersionRecord, code_version, load_policy
 from corevla.scenarios import ScenarioSuite
 from corevla.scenarios.suite import FamilyKind
-from corevla.takeover import ItemState, QueueError, TakeoverRecord
-from learner.data import DataError, load_dataset, save_dataset
+from corevla.takeover import AnsweredTakeover, QueueItem, TakeoverQueue, all_answered
+from learner.data import load_dataset, save_dataset
 from learner.demos import collect, nominal_tasks
 from learner.pairs import NoPairsError, PairSet, build_pairs, record_sha256
 from learner.pretrain import check_spec, demos_dir, save_demos
@@ -47,42 +53,29 @@ from learner.train import RoundParams, check_device, clone, dpo_round, drift, fi
 
 log = logging.getLogger(__name__)
 
-METHODS = ("dpo", "bc", "dpo-no-anchor")
 RETENTION_STATES = 4096  # at most this many nominal states in the retention set
+TAKEOVERS_FILE = "takeovers.jsonl"
 Say = Callable[[str], None]
 
 
-class RoundError(CorevlaError):
-    """A round that cannot run: no data to learn from, a bad base, a spec that does not fit."""
-
-    exit_code = 2
-
-
-def round_params(cfg: CorevlaConfig, method: str) -> RoundParams:
+def round_params(cfg: CorevlaConfig, method: Method | str) -> RoundParams:
     """The hyper-parameters of ``method`` from the ``learner`` config section."""
-    if method not in METHODS:
-        raise RoundError(f"--method {method!r}: expected one of {', '.join(METHODS)}")
-    lc = cfg.learner
-    hp = RoundParams(method=method, loss=lc.loss, beta=lc.beta, label_smoothing=lc.label_smoothing,
-                     anchor=lc.anchor, kl=lc.kl, epochs=lc.epochs, lr=lc.lr, batch_size=lc.batch_size,
-                     max_grad_norm=lc.max_grad_norm, seed=lc.seed)
-    if method == "dpo-no-anchor":
-        hp = replace(hp, anchor=0.0, kl=0.0)
-    return hp
+    return RoundParams.from_config(cfg, method)
 
 
 def rounds_dir(cfg: CorevlaConfig) -> Path:
     return Path(cfg.run.workdir) / "learner" / "rounds"
 
 
-def read_takeovers(path: Path) -> list[TakeoverRecord]:
-    """Takeover records from a JSONL file (one record per line), a JSON list, ``corevla queue show
-    --json`` output (its ``record``), or a round folder (its ``takeovers.jsonl``)."""
+def read_takeovers(path: Path) -> list[AnsweredTakeover]:
+    """Answered takeovers from a JSONL file (one per line), a JSON list, ``corevla queue show
+    --json`` output (a queue item with its report and record), or a round folder (its
+    ``takeovers.jsonl``)."""
     path = Path(path)
     if path.is_dir():
-        path = path / "takeovers.jsonl"
+        path = path / TAKEOVERS_FILE
     if not path.is_file():
-        raise RoundError(f"--takeovers {path}: no such file")
+        raise BadInputError(f"--takeovers {path}: no such file")
     text = path.read_text()
     docs: list = []
     try:
@@ -94,32 +87,30 @@ def read_takeovers(path: Path) -> list[TakeoverRecord]:
                 try:
                     docs.append(json.loads(line))
                 except ValueError as exc:
-                    raise RoundError(f"{path}:{n}: not JSON ({exc})") from None
+                    raise BadInputError(f"{path}:{n}: not JSON ({exc})") from None
     out = []
     for n, doc in enumerate(docs, 1):
-        if isinstance(doc, dict) and "record" in doc and "takeover_actions" not in doc:
-            doc = doc["record"]  # a queue item
         try:
-            out.append(TakeoverRecord.model_validate(doc))
-        except Exception as exc:
-            raise RoundError(f"{path}: entry {n} is not a takeover record: {str(exc).splitlines()[0]}") from None
+            if isinstance(doc, dict) and "state" in doc and "record" in doc:  # a queue item
+                item = QueueItem.model_validate(doc)
+                if item.record is None or item.report is None:
+                    raise ValueError(f"queue item {item.id} is {item.state.value}, not answered")
+                doc = {"report": item.report, "record": item.record}
+            out.append(AnsweredTakeover.model_validate(doc))
+        except ValueError as exc:
+            raise BadInputError(f"{path}: entry {n} is not an answered takeover (report and record): "
+                                f"{str(exc).splitlines()[0]}") from None
     return out
 
 
-def records_from_queue(queue, limit: int | None = None) -> list[TakeoverRecord]:
-    """The answered takeovers waiting in the queue (highest priority first)."""
-    items = queue.ls(ItemState.ANSWERED, limit=limit or 10000)
-    records = []
-    for it in items:
-        full = queue.show(it.id)
-        if full.record is not None:
-            records.append(full.record)
-    return records
+def takeovers_from_queue(queue: TakeoverQueue, limit: int | None = None) -> list[AnsweredTakeover]:
+    """The answered takeovers waiting in the queue (highest priority first), read a page at a time."""
+    return all_answered(queue, limit)
 
 
-def round_id(base: str, method: str, hp: RoundParams, records: Sequence[TakeoverRecord]) -> str:
-    doc = {"base": base, "method": method, "hyperparams": hp.as_dict(),
-           "takeovers": sorted((r.episode_id, record_sha256(r)) for r in records)}
+def round_id(base: str, method: Method, hp: RoundParams, takeovers: Sequence[AnsweredTakeover]) -> str:
+    doc = {"base": base, "method": Method(method).value, "hyperparams": hp.as_dict(),
+           "takeovers": sorted((t.episode_id, record_sha256(t.record)) for t in takeovers)}
     return hashlib.sha256(json.dumps(doc, sort_keys=True).encode()).hexdigest()[:16]
 
 
@@ -129,7 +120,7 @@ def retention_set(cfg: CorevlaConfig, suite: ScenarioSuite, say: Say) -> TensorD
     where = demos_dir(cfg)
     try:
         demos, _ = load_dataset(where)
-    except DataError:
+    except IntegrityError:
         nominal = suite.by_kind(FamilyKind.NOMINAL)
         n = cfg.learner.retention_episodes
         say(f"no demonstrations in {where}: collecting {n} idm episodes on nominal collection seeds")
@@ -151,127 +142,242 @@ def pending_rounds(cfg: CorevlaConfig) -> list[Path]:
     return sorted(d for d in root.iterdir() if (d / "manifest.json").is_file() and not (d / "done.json").is_file())
 
 
-def resume_round(cfg: CorevlaConfig, registry: Registry, directory: Path, *, queue=None, device: str | None = None,
-                 say: Say | None = None) -> dict[str, Any]:
-    """Rerun an unfinished round from its manifest (same base, method, hyper-parameters, takeovers)."""
-    manifest = json.loads((Path(directory) / "manifest.json").read_text())
-    hp = RoundParams(**manifest["hyperparams"])
-    return run_round(cfg, registry, read_takeovers(directory), base=manifest["base"], method=manifest["method"],
-                     queue=queue, device=device, say=say, hp=hp, source=manifest.get("source", "resume"))
+def round_source(directory: Path) -> str:
+    """Where a round folder's takeovers came from (``queue``, a file, ``resume``)."""
+    try:
+        return str(json.loads((Path(directory) / "manifest.json").read_text()).get("source", ""))
+    except (OSError, ValueError):
+        return ""
 
 
-def run_round(cfg: CorevlaConfig, registry: Registry, records: Sequence[TakeoverRecord], *, base: str = "@champion",
-              method: str = "dpo", queue=None, device: str | None = None, say: Say | None = None,
-              hp: RoundParams | None = None, source: str = "file", on_epoch=None) -> dict[str, Any]:
-    """Run one round on ``records`` against ``base``; publish the candidate; consume the takeovers
-    in ``queue`` (a :class:`~corevla.queue_client.QueueClient`) when given.
+# -- the steps ------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class PreparedRound:
+    """A round about to run: what it starts from, with which data and parameters, and where it lives."""
+
+    round_id: str
+    directory: Path
+    base: VersionRecord
+    reference: Any  # the frozen reference network (the base's weights)
+    method: Method
+    hp: RoundParams
+    number: int  # the learner round (the base's round + 1)
+    device: str
+    source: str
+    takeovers: tuple[AnsweredTakeover, ...]
+    published: VersionRecord | None = None  # a rerun of a round that was already published
+
+
+@dataclass(frozen=True)
+class RoundData:
+    pairs: PairSet
+    retention: TensorDict
+
+
+@dataclass(frozen=True)
+class TrainedRound:
+    policy: Any  # the trained candidate network (CPU, eval mode)
+    history: list[dict]  # one log row per epoch
+    train_s: float
+
+
+@dataclass(frozen=True)
+class RoundResult:
+    """What a round did: the version it published and what it consumed."""
+
+    version: str
+    parent: str
+    round: int
+    round_id: str
+    method: Method
+    metrics: dict[str, Any]
+    consumed: list[str]
+    round_dir: str
+    resumed: bool = False
+    takeovers: list[str] = field(default_factory=list)
+    skipped: list[dict] = field(default_factory=list)
+    history: list[dict] = field(default_factory=list)
+    wall_s: float = 0.0
+
+    def to_json(self, history: bool = True) -> dict[str, Any]:
+        doc = {"version": self.version, "parent": self.parent, "round": self.round, "round_id": self.round_id,
+               "method": self.method.value, "metrics": self.metrics, "consumed": self.consumed,
+               "round_dir": self.round_dir, "resumed": self.resumed, "takeovers": self.takeovers,
+               "skipped": self.skipped, "wall_s": self.wall_s}
+        return doc | ({"history": self.history} if history else {})
+
+
+def prepare_round(cfg: CorevlaConfig, registry: Registry, takeovers: Sequence[AnsweredTakeover], *,
+                  base: str = "@champion", method: Method | str = Method.DPO, device: str | None = None,
+                  hp: RoundParams | None = None, source: str = "file") -> PreparedRound:
+    """Resolve the base, fix the hyper-parameters and the round id, write the manifest and the
+    takeovers before anything trains; find an earlier publish of the same round by its tag.
 
     Raises:
-        RoundError: no takeovers, no usable pairs, a bad base, or a spec that does not fit; nothing
-            is published.
-        TrainingDiverged: a non-finite loss; nothing is published.
+        BadInputError: no takeovers, a bad base or method, or a spec that does not fit.
     """
-    say = say or log.info
-    t_start = time.perf_counter()
     device = device or cfg.learner.device
     check_device(device)
+    method = Method(method)
     hp = hp or round_params(cfg, method)
-    if not records:
-        raise RoundError("no takeovers to learn from: the set is empty (answer some first: corevla takeover, "
-                         "or give --takeovers FILE); nothing published")
+    if not takeovers:
+        raise BadInputError("no takeovers to learn from: the set is empty (answer some first: corevla takeover, "
+                            "or give --takeovers FILE); nothing published")
     suite = ScenarioSuite.default(cfg.scenarios.extra)
-    base_record = registry.resolve(base)  # UnknownReferenceError names the known versions
+    base_record = registry.resolve(base)  # a NotFoundError names the known versions
     reference, base_record = load_policy(registry, base_record.label)
     check_spec(reference.spec, suite)
-    rid = round_id(base_record.label, method, hp, records)
+    rid = round_id(base_record.label, method, hp, takeovers)
     rdir = rounds_dir(cfg) / rid
-    round_no = (base_record.round or 0) + 1
+    number = (base_record.round or 0) + 1
     if not (rdir / "manifest.json").is_file():
         rdir.mkdir(parents=True, exist_ok=True)
-        write_file_atomic(rdir / "takeovers.jsonl",
-                          "".join(r.model_dump_json(by_alias=True) + "\n" for r in records).encode())
+        write_file_atomic(rdir / TAKEOVERS_FILE,
+                          "".join(t.model_dump_json(by_alias=True) + "\n" for t in takeovers).encode())
         write_file_atomic(rdir / "manifest.json", json.dumps({
-            "round_id": rid, "base": base_record.label, "method": method, "round": round_no, "source": source,
+            "round_id": rid, "base": base_record.label, "method": method.value, "round": number, "source": source,
             "hyperparams": hp.as_dict(), "device": device, "created_at": time.time(),
-            "takeovers": [{"id": r.episode_id, "sha256": record_sha256(r)} for r in records]}, indent=1).encode())
+            "takeovers": [{"id": t.episode_id, "sha256": record_sha256(t.record)} for t in takeovers]},
+            indent=1).encode())
     existing = registry.search(SearchQuery(name=base_record.name, tags={"round_id": rid}, limit=1))
-    if existing:
-        say(f"round {rid} was already published as {existing[0].label}; finishing it")
-        return _finish(cfg, rdir, existing[0], records, round_no, queue, say, resumed=True,
-                       summary={"version": existing[0].label, "metrics": existing[0].metrics})
-    say(f"round {rid}: {method} on {len(records)} takeovers against {base_record.label}; replaying them")
+    return PreparedRound(round_id=rid, directory=rdir, base=base_record, reference=reference, method=method, hp=hp,
+                         number=number, device=device, source=source, takeovers=tuple(takeovers),
+                         published=existing[0] if existing else None)
+
+
+def round_data(cfg: CorevlaConfig, prep: PreparedRound, say: Say) -> RoundData:
+    """Preference pairs regenerated by replaying the takeovers, and the nominal retention set.
+
+    Raises:
+        BadInputError: the takeovers give no pairs (the round is marked done, nothing published).
+    """
     try:
-        pairs = build_pairs(records, reference, failure_window=cfg.learner.failure_window,
+        pairs = build_pairs(prep.takeovers, prep.reference, failure_window=cfg.learner.failure_window,
                             failure_window_weight=cfg.learner.failure_window_weight,
-                            trajectory_pairs=cfg.learner.trajectory_pairs and method != "bc",
+                            trajectory_pairs=cfg.learner.trajectory_pairs and prep.method != Method.BC,
                             processes=cfg.learner.processes, extra_families=cfg.scenarios.extra)
     except NoPairsError as exc:
-        write_file_atomic(rdir / "done.json", json.dumps({"published": None, "why": str(exc)}).encode())
-        raise RoundError(f"{exc}; nothing published") from None
-    _save_pairs(rdir / "pairs", pairs)
-    retention = retention_set(cfg, suite, say)
-    m = pairs.manifest
-    say(f"{m['state_pairs']} per-state pairs, {m['trajectory_pairs']} trajectory pairs, {m['anchor_states']} "
-        f"anchor states, {retention.batch_size[0]} retention states; training ({device})")
-    policy = clone(reference)
+        write_file_atomic(prep.directory / "done.json", json.dumps({"published": None, "why": str(exc)}).encode())
+        raise BadInputError(f"{exc}; nothing published") from None
+    _save_pairs(prep.directory / "pairs", pairs)
+    retention = retention_set(cfg, ScenarioSuite.default(cfg.scenarios.extra), say)
+    return RoundData(pairs=pairs, retention=retention)
+
+
+def train_round(prep: PreparedRound, data: RoundData, on_epoch=None) -> TrainedRound:
+    """Train a copy of the reference on the round's data (``bc``: supervised; else DPO)."""
+    hp, pairs, retention = prep.hp, data.pairs, data.retention
+    policy = clone(prep.reference)
     t0 = time.perf_counter()
-    if method == "bc":
+    if prep.method == Method.BC:
         agg = torch.cat([TensorDict({"observation": pairs.anchor["observation"], "action": pairs.anchor["action"],
                                      "weight": pairs.anchor["weight"]}, batch_size=pairs.anchor.batch_size),
                          TensorDict({"observation": retention["observation"], "action": retention["action"],
                                      "weight": torch.ones(retention.batch_size[0])}, batch_size=retention.batch_size)])
         history = fit_bc(policy, agg, epochs=hp.epochs, lr=hp.lr, batch_size=hp.batch_size, seed=hp.seed,
-                         device=device, on_epoch=on_epoch)
+                         device=prep.device, on_epoch=on_epoch)
     else:
-        history = dpo_round(policy, reference, pairs, retention, hp, device=device, on_epoch=on_epoch)
+        history = dpo_round(policy, prep.reference, pairs, retention, hp, device=prep.device, on_epoch=on_epoch)
     train_s = time.perf_counter() - t0
-    policy = policy.cpu().eval()
-    reference = reference.cpu()
-    last = {k: v for k, v in history[-1].items() if k not in ("epoch", "wall_s")}
-    metrics = finite_metrics({**{f"train/{k}": v for k, v in last.items()},
-                              **{f"retention/{k}": v for k, v in drift(policy, reference, retention).items()},
-                              **{f"pairs/{k}": v for k, v in pair_accuracy(policy, pairs).items()},
-                              "data/state_pairs": m["state_pairs"], "data/trajectory_pairs": m["trajectory_pairs"],
-                              "data/anchor_states": m["anchor_states"], "data/takeovers": len(m["takeovers"]),
-                              "data/skipped": len(m["skipped"]), "time/train_s": train_s,
-                              "time/pairs_per_s": m["state_pairs"] * hp.epochs / max(train_s, 1e-9)})
+    prep.reference.cpu()
+    return TrainedRound(policy=policy.cpu().eval(), history=history, train_s=train_s)
+
+
+def measure_round(prep: PreparedRound, data: RoundData, trained: TrainedRound) -> dict[str, Any]:
+    """The candidate's metrics: the last epoch's losses, drift from the reference on the
+    retention states, agreement with the chosen actions, the data's size, the timings."""
+    m, hp = data.pairs.manifest, prep.hp
+    last = {k: v for k, v in trained.history[-1].items() if k not in ("epoch", "wall_s")}
+    return finite_metrics({
+        **{f"train/{k}": v for k, v in last.items()},
+        **{f"retention/{k}": v for k, v in drift(trained.policy, prep.reference, data.retention).items()},
+        **{f"pairs/{k}": v for k, v in pair_accuracy(trained.policy, data.pairs).items()},
+        "data/state_pairs": m["state_pairs"], "data/trajectory_pairs": m["trajectory_pairs"],
+        "data/anchor_states": m["anchor_states"], "data/takeovers": len(m["takeovers"]),
+        "data/skipped": len(m["skipped"]), "time/train_s": trained.train_s,
+        "time/pairs_per_s": m["state_pairs"] * hp.epochs / max(trained.train_s, 1e-9)})
+
+
+def publish_round(cfg: CorevlaConfig, registry: Registry, prep: PreparedRound, data: RoundData,
+                  trained: TrainedRound, metrics: dict[str, Any]) -> VersionRecord:
+    """Publish the candidate with its lineage: parent, takeovers, hyper-parameters, metrics, tags."""
+    m = data.pairs.manifest
     draft = VersionDraft(
-        name=base_record.name, parents=[base_record.label], producer="learner", round=round_no,
-        data_manifest={"round_id": rid, "source": source, "method": method,
+        name=prep.base.name, parents=[prep.base.label], producer="learner", round=prep.number,
+        data_manifest={"round_id": prep.round_id, "source": prep.source, "method": prep.method.value,
                        "takeovers": [{"id": e["id"], "sha256": e["sha256"], "family": e["family"],
                                       "pairs": e["pairs"], "states": e["states"]} for e in m["takeovers"]],
                        "skipped": m["skipped"],
                        "pairs": {k: m[k] for k in ("state_pairs", "trajectory_pairs", "anchor_states",
                                                    "failure_window", "failure_window_weight")},
-                       "retention_states": int(retention.batch_size[0])},
-        hyperparams={**hp.as_dict(), "device": device}, metrics=metrics,
+                       "retention_states": int(data.retention.batch_size[0])},
+        hyperparams={**prep.hp.as_dict(), "device": prep.device}, metrics=metrics,
         config={"learner": cfg.learner.model_dump(mode="json")}, code_version=code_version(),
-        tags={"round_id": rid, "method": method, "stage": "refine"})
-    record = registry.publish(weights_bytes(policy), reference.spec.model_dump(mode="json"), draft)
-    say(f"published {record.label} (parent {base_record.label}, round {round_no})")
-    summary = {"version": record.label, "parent": base_record.label, "round": round_no, "round_id": rid,
-               "method": method, "metrics": metrics, "history": history,
-               "takeovers": [e["id"] for e in m["takeovers"]], "skipped": m["skipped"],
-               "wall_s": time.perf_counter() - t_start}
-    return _finish(cfg, rdir, record, records, round_no, queue, say, resumed=False, summary=summary)
+        tags={"round_id": prep.round_id, "method": prep.method.value, "stage": "refine"})
+    return registry.publish(weights_bytes(trained.policy), prep.reference.spec.model_dump(mode="json"), draft)
 
 
-def _finish(cfg, rdir: Path, record, records, round_no: int, queue, say: Say, *, resumed: bool, summary: dict) -> dict:
+def finish_round(prep: PreparedRound, record: VersionRecord, queue: TakeoverQueue | None, say: Say) -> list[str]:
+    """Mark the round's takeovers consumed in ``queue`` (one call) and the round done; returns the ids consumed."""
     consumed: list[str] = []
     if queue is not None:
-        waiting = []
-        for r in records:
-            try:
-                if queue.show(r.episode_id).state == ItemState.ANSWERED:
-                    waiting.append(r.episode_id)
-            except QueueError as exc:  # not in this queue (a file-fed round): nothing to mark
-                say(f"takeover {r.episode_id} not marked consumed: {exc}")
-        if waiting:
-            consumed = queue.consume(waiting, round_no)
-            say(f"marked {len(consumed)} takeovers consumed by round {round_no} in the queue")
-    write_file_atomic(rdir / "done.json", json.dumps({"published": record.label, "consumed": consumed,
-                                                      "at": time.time()}).encode())
-    return {**summary, "version": record.label, "consumed": consumed, "resumed": resumed, "round_dir": str(rdir)}
+        res = queue.consume([t.episode_id for t in prep.takeovers], prep.number)
+        consumed = res.consumed
+        for item_id, why in res.skipped.items():  # not in this queue (a file-fed round), or consumed before
+            say(f"takeover {item_id} not marked consumed: {why}")
+        if consumed:
+            say(f"marked {len(consumed)} takeovers consumed by round {prep.number} in the queue")
+    write_file_atomic(prep.directory / "done.json", json.dumps({"published": record.label, "consumed": consumed,
+                                                                "at": time.time()}).encode())
+    return consumed
+
+
+def run_round(cfg: CorevlaConfig, registry: Registry, takeovers: Sequence[AnsweredTakeover], *,
+              base: str = "@champion", method: Method | str = Method.DPO, queue: TakeoverQueue | None = None,
+              device: str | None = None, say: Say | None = None, hp: RoundParams | None = None,
+              source: str = "file", on_epoch=None) -> RoundResult:
+    """Run one round on ``takeovers`` against ``base``; publish the candidate; consume the
+    takeovers in ``queue`` when given.
+
+    Raises:
+        BadInputError: no takeovers, no usable pairs, a bad base, or a spec that does not fit;
+            nothing is published.
+        TrainingDiverged: a non-finite loss; nothing is published.
+    """
+    say = say or log.info
+    t_start = time.perf_counter()
+    prep = prepare_round(cfg, registry, takeovers, base=base, method=method, device=device, hp=hp, source=source)
+    if prep.published is not None:
+        rec = prep.published
+        say(f"round {prep.round_id} was already published as {rec.label}; finishing it")
+        consumed = finish_round(prep, rec, queue, say)
+        return RoundResult(version=rec.label, parent=prep.base.label, round=prep.number, round_id=prep.round_id,
+                           method=prep.method, metrics=rec.metrics, consumed=consumed, round_dir=str(prep.directory),
+                           resumed=True, wall_s=time.perf_counter() - t_start)
+    say(f"round {prep.round_id}: {prep.method.value} on {len(takeovers)} takeovers against {prep.base.label}; "
+        "replaying them")
+    data = round_data(cfg, prep, say)
+    m = data.pairs.manifest
+    say(f"{m['state_pairs']} per-state pairs, {m['trajectory_pairs']} trajectory pairs, {m['anchor_states']} "
+        f"anchor states, {data.retention.batch_size[0]} retention states; training ({prep.device})")
+    trained = train_round(prep, data, on_epoch=on_epoch)
+    metrics = measure_round(prep, data, trained)
+    record = publish_round(cfg, registry, prep, data, trained, metrics)
+    say(f"published {record.label} (parent {prep.base.label}, round {prep.number})")
+    consumed = finish_round(prep, record, queue, say)
+    return RoundResult(version=record.label, parent=prep.base.label, round=prep.number, round_id=prep.round_id,
+                       method=prep.method, metrics=metrics, consumed=consumed, round_dir=str(prep.directory),
+                       takeovers=[e["id"] for e in m["takeovers"]], skipped=m["skipped"], history=trained.history,
+                       wall_s=time.perf_counter() - t_start)
+
+
+def resume_round(cfg: CorevlaConfig, registry: Registry, directory: Path, *, queue: TakeoverQueue | None = None,
+                 device: str | None = None, say: Say | None = None) -> RoundResult:
+    """Rerun an unfinished round from its manifest (same base, method, hyper-parameters, takeovers)."""
+    manifest = json.loads((Path(directory) / "manifest.json").read_text())
+    hp = RoundParams(**manifest["hyperparams"])
+    return run_round(cfg, registry, read_takeovers(directory), base=manifest["base"], method=manifest["method"],
+                     queue=queue, device=device, say=say, hp=hp, source=manifest.get("source", "resume"))
 
 
 def _save_pairs(directory: Path, pairs: PairSet) -> None:

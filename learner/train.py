@@ -9,19 +9,21 @@ stops training with :class:`TrainingDiverged`, naming the batch that produced it
 from __future__ import annotations
 
 import copy
+import enum
 import logging
 import math
 import time
-from dataclasses import dataclass
-from typing import Callable
+from dataclasses import dataclass, fields
+from typing import Any, Callable
 
 import torch
 import torch.nn.functional as F
 from tensordict import TensorDict
 
-from corevla.errors import CorevlaError
+from corevla.config import CorevlaConfig, Method, PreferenceLoss
+from corevla.errors import BadInputError, CorevlaError, ExitCode
 from learner.data import replay_buffer, seeded
-from learner.losses import gather_logp, kl_to_reference, preference_loss, weighted_mean
+from learner.losses import gather_logp, kl_to_reference, refinement_loss, weighted_mean
 
 log = logging.getLogger(__name__)
 
@@ -31,15 +33,36 @@ EpochLog = Callable[[dict], None]
 class TrainingDiverged(CorevlaError):
     """A loss became NaN or infinite; the round stops and publishes nothing."""
 
-    exit_code = 3
+    exit_code = ExitCode.TRAINING_DIVERGED
+    kind = "training_diverged"
+
+
+def _member(enum_cls: type[enum.Enum], value: Any, field: str) -> Any:
+    """``value`` as a member of ``enum_cls`` (round manifests on disk hold the plain strings)."""
+    try:
+        return enum_cls(value)
+    except ValueError:
+        allowed = ", ".join(m.value for m in enum_cls)
+        raise ValueError(f"{field} {value!r}: expected one of {allowed}") from None
 
 
 @dataclass(frozen=True)
 class RoundParams:
-    """The hyper-parameters of one refinement round (recorded in the candidate's lineage)."""
+    """The hyper-parameters of one refinement round (recorded in the candidate's lineage).
 
-    method: str = "dpo"  # dpo | dpo-no-anchor | bc
-    loss: str = "sigmoid"
+    ``method`` and ``loss`` may be given as the enums or their string values (a round manifest
+    read back from disk holds strings); they are stored as the enums. :meth:`as_dict` gives the
+    plain JSON values (the round id is a hash of it).
+
+    Example:
+        >>> RoundParams(method="dpo-no-anchor", anchor=0.0, kl=0.0).method
+        <Method.DPO_NO_ANCHOR: 'dpo-no-anchor'>
+        >>> RoundParams().as_dict()["loss"]
+        'sigmoid'
+    """
+
+    method: Method = Method.DPO  # dpo | dpo-no-anchor | bc
+    loss: PreferenceLoss = PreferenceLoss.SIGMOID
     beta: float = 0.5
     label_smoothing: float = 0.0
     anchor: float = 1.0  # alpha
@@ -52,12 +75,32 @@ class RoundParams:
     max_grad_norm: float = 1.0
     seed: int = 0
 
-    def as_dict(self) -> dict:
-        return dict(self.__dict__)
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "method", _member(Method, self.method, "method"))
+        object.__setattr__(self, "loss", _member(PreferenceLoss, self.loss, "loss"))
 
+    @classmethod
+    def from_config(cls, cfg: CorevlaConfig, method: Method | str) -> RoundParams:
+        """The hyper-parameters of ``method`` from ``cfg.learner``; ``dpo-no-anchor`` is the
+        ablation, so its anchor and KL weights are 0 whatever the config says.
 
-class DeviceError(CorevlaError):
-    exit_code = 2
+        Raises:
+            ValueError: an unknown ``method`` (the message names the allowed ones).
+        """
+        method = _member(Method, method, "method")
+        lc = cfg.learner
+        anchor, kl = (0.0, 0.0) if method is Method.DPO_NO_ANCHOR else (lc.anchor, lc.kl)
+        return cls(method=method, loss=lc.loss, beta=lc.beta, label_smoothing=lc.label_smoothing, anchor=anchor,
+                   kl=kl, epochs=lc.epochs, lr=lc.lr, batch_size=lc.batch_size, max_grad_norm=lc.max_grad_norm,
+                   seed=lc.seed)
+
+    def as_dict(self) -> dict[str, Any]:
+        """The fields as plain JSON values (the enums as their strings), in field order."""
+        out = {}
+        for f in fields(self):
+            v = getattr(self, f.name)
+            out[f.name] = v.value if isinstance(v, enum.Enum) else v
+        return out
 
 
 def check_device(name: str) -> torch.device:
@@ -65,12 +108,12 @@ def check_device(name: str) -> torch.device:
     try:
         dev = torch.device(name)
     except RuntimeError as exc:
-        raise DeviceError(f"device {name!r}: not a torch device ({exc}); expected cpu, cuda or cuda:N") from None
+        raise BadInputError(f"device {name!r}: not a torch device ({exc}); expected cpu, cuda or cuda:N") from None
     if dev.type == "cuda":
         if not torch.cuda.is_available():
-            raise DeviceError(f"device {name!r}: CUDA is not available on this machine; use --device cpu")
+            raise BadInputError(f"device {name!r}: CUDA is not available on this machine; use --device cpu")
         if dev.index is not None and dev.index >= torch.cuda.device_count():
-            raise DeviceError(f"device {name!r}: this machine has {torch.cuda.device_count()} CUDA device(s)")
+            raise BadInputError(f"device {name!r}: this machine has {torch.cuda.device_count()} CUDA device(s)")
     return dev
 
 
@@ -167,22 +210,17 @@ def _with_reference(reference, pairs, retention: TensorDict | None, device) -> t
     return state, traj, ret
 
 
-def _traj_logp(net, td: TensorDict, side: str) -> torch.Tensor:
-    q, t = td.batch_size
-    obs = td[f"{side}_observation"].reshape(q * t, *td[f"{side}_observation"].shape[2:])
-    lp = gather_logp(torch.log_softmax(net(obs), -1), td[f"{side}_action"].reshape(-1)).reshape(q, t)
-    return lp
-
-
 def dpo_round(policy, reference, pairs, retention: TensorDict | None, hp: RoundParams, *, device: str = "cpu",
               on_epoch: EpochLog | None = None) -> list[dict]:
     """One refinement round on ``pairs`` (a :class:`learner.pairs.PairSet`); trains ``policy`` in place.
 
     An epoch is one pass over the per-state pairs, at least ``min_steps_per_epoch`` batches.
 
-    Loss per step = preference loss on a batch of per-state pairs (weighted), + the same on a
-    few trajectory pairs (summed log-likelihoods), + ``anchor`` x NLL of the takeover actions on
-    a batch of anchor states, + ``kl`` x KL(pi || pi_ref) on a batch of retention states.
+    Loss per step (:func:`learner.losses.refinement_loss`) = preference loss on a batch of
+    per-state pairs (weighted), + the same on a few trajectory pairs (summed log-likelihoods), +
+    ``anchor`` x NLL of the takeover actions on a batch of anchor states, + ``kl`` x KL(pi || pi_ref)
+    on a batch of retention states. The batches are drawn in that order (state, trajectory,
+    anchor, retention); each epoch's row holds the means of :meth:`RefinementLoss.metrics`.
     """
     dev = check_device(device)
     seeded(hp.seed)
@@ -201,51 +239,21 @@ def dpo_round(policy, reference, pairs, retention: TensorDict | None, hp: RoundP
         sums: dict[str, torch.Tensor] = {}
         n_batches = 0
         for b in range(steps):
+            # sampled in this order (each draw advances the global RNG): state, trajectory, anchor, retention
             batch = _batch(rb_state, dev)
-            logp = torch.log_softmax(policy(batch["observation"]), -1)
-            pi_c, pi_r = gather_logp(logp, batch["chosen"]), gather_logp(logp, batch["rejected"])
-            terms = preference_loss(pi_c, pi_r, batch["ref_chosen"], batch["ref_rejected"], beta=hp.beta,
-                                    kind=hp.loss, label_smoothing=hp.label_smoothing)
-            w = batch["weight"]
-            pref = weighted_mean(terms.losses, w)
-            loss = pref
-            # metrics stay tensors (detached) until the end of the epoch: no host sync per value
-            row = {"loss/preference": pref,
-                   "rewards/chosen": weighted_mean(terms.chosen_rewards, w),
-                   "rewards/rejected": weighted_mean(terms.rejected_rewards, w),
-                   "rewards/accuracies": weighted_mean((terms.chosen_rewards > terms.rejected_rewards).float(), w),
-                   "rewards/margins": weighted_mean(terms.chosen_rewards - terms.rejected_rewards, w),
-                   "logps/chosen": weighted_mean(pi_c.detach(), w), "logps/rejected": weighted_mean(pi_r.detach(), w)}
-            if rb_traj is not None:
-                tb = _batch(rb_traj, dev)
-                sc = (_traj_logp(policy, tb, "chosen") * tb["chosen_weight"]).sum(1)
-                sr = (_traj_logp(policy, tb, "rejected") * tb["rejected_weight"]).sum(1)
-                rc = (tb["ref_chosen"] * tb["chosen_weight"]).sum(1)
-                rr = (tb["ref_rejected"] * tb["rejected_weight"]).sum(1)
-                tt = preference_loss(sc, sr, rc, rr, beta=hp.beta, kind=hp.loss, label_smoothing=hp.label_smoothing)
-                loss = loss + tt.losses.mean()
-                row["loss/trajectory"] = tt.losses.mean()
-                row["trajectory/accuracies"] = (tt.chosen_rewards > tt.rejected_rewards).float().mean()
-                row["trajectory/margins"] = (tt.chosen_rewards - tt.rejected_rewards).mean()
-            if rb_anchor is not None:
-                ab = _batch(rb_anchor, dev)
-                nll = weighted_mean(-gather_logp(torch.log_softmax(policy(ab["observation"]), -1), ab["action"]),
-                                    ab["weight"])
-                loss = loss + hp.anchor * nll
-                row["nll"] = nll
-            if rb_ret is not None:
-                rtb = _batch(rb_ret, dev)
-                kl = kl_to_reference(torch.log_softmax(policy(rtb["observation"]), -1), rtb["ref_logp"]).mean()
-                loss = loss + hp.kl * kl
-                row["kl"] = kl
+            tb = _batch(rb_traj, dev) if rb_traj is not None else None
+            ab = _batch(rb_anchor, dev) if rb_anchor is not None else None
+            rtb = _batch(rb_ret, dev) if rb_ret is not None else None
+            parts = refinement_loss(policy, batch, tb, ab, rtb, beta=hp.beta, kind=hp.loss,
+                                    label_smoothing=hp.label_smoothing, anchor=hp.anchor, kl=hp.kl)
+            loss = parts.loss
             _check_finite(loss, "round", epoch, b, batch["takeover"])
             opt.zero_grad()
             loss.backward()
             torch.nn.utils.clip_grad_norm_(policy.parameters(), hp.max_grad_norm)
             opt.step()
-            row["loss"] = loss
-            for k, v in row.items():
-                v = v.detach()
+            # metrics stay tensors (detached) until the end of the epoch: no host sync per value
+            for k, v in parts.metrics().items():
                 sums[k] = sums[k] + v if k in sums else v
             n_batches += 1
         out = {"epoch": epoch, **{k: (v / n_batches).item() for k, v in sums.items()}, "wall_s": time.perf_counter() - t0}

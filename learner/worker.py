@@ -1,15 +1,19 @@
-"""The learner worker: a process that speaks only zenoh.
+"""The learner worker: rounds on demand and on a takeover count.
 
 It watches the takeover queue; when ``learner.trigger_takeovers`` answered takeovers wait, or
-when asked over ``<run>/learner/rpc/round``, it runs one round (:func:`learner.rounds.run_round`)
-against ``learner.base`` and publishes the candidate to the registry service. At start it
-first reruns any round of its workdir that did not finish (a crash mid-round): the round's
-manifest and takeover records are on disk, and the registry is asked for the round's tag
-before anything is published again.
+when asked over ``P/learner/rpc/round``, it runs one round (:func:`learner.rounds.run_round`)
+against ``learner.base`` and publishes the candidate to the registry. At start it first
+reruns any round of its workdir that did not finish (a crash mid-round): the round's manifest
+and takeovers are on disk, and the registry is asked for the round's tag before anything is
+published again.
 
-RPC ops on ``<prefix>/<run>/learner/rpc/<op>``: ``ping {}``, ``status {}`` (the last rounds,
-the one running), ``round {method?, base?}`` (queue a round now; answered at once, the round
-runs in the background).
+:class:`LearnerWorker` takes a :class:`~corevla.takeover.TakeoverQueue` and a
+:class:`~corevla.registry_api.Registry` (zenoh clients in a deployment; the wiring builds them,
+:mod:`orchestrator.wiring`); :meth:`LearnerWorker.serve` adds its zenoh face.
+
+RPC ops on ``P/learner/rpc/<op>``: ``ping {}``, ``status {}`` (the last rounds, the one
+running), ``round RoundRequest {method?, base?}`` (queue a round now; answered at once, the
+round runs in the background).
 """
 
 from __future__ import annotations
@@ -22,54 +26,52 @@ import time
 import traceback
 from typing import Any, Callable
 
-from corevla.config import CorevlaConfig
-from corevla.errors import CorevlaError
-from corevla.queue_client import QueueClient
-from corevla.registry_client import RemoteRegistry
-from corevla.rpc import RpcServer, ServiceUnavailable
-from corevla.transport import Heartbeat, Keys, open_client
-from learner.rounds import METHODS, pending_rounds, records_from_queue, resume_round, run_round
+from corevla.config import CorevlaConfig, Method
+from corevla.errors import CorevlaError, ServiceUnavailable
+from corevla.registry_api import Registry
+from corevla.rpc import Empty, Request, RpcServer, op
+from corevla.takeover import TakeoverQueue
+from corevla.transport import Heartbeat, Keys
+from learner.rounds import pending_rounds, resume_round, run_round, takeovers_from_queue
 
 log = logging.getLogger(__name__)
 
 
-def learner_base(keys: Keys) -> str:
-    return f"{keys.root}/learner"
+class RoundRequest(Request):
+    method: Method | None = None
+    base: str | None = None
 
 
 class LearnerWorker:
     """Rounds on demand and on a takeover count; see the module docstring."""
 
-    def __init__(self, cfg: CorevlaConfig, session, keys: Keys, *, method: str | None = None,
-                 say: Callable[[str], None] | None = None) -> None:
-        self.cfg, self.keys = cfg, keys
-        self.method = method or cfg.learner.method
-        if self.method not in METHODS:
-            raise CorevlaError(f"learner method {self.method!r}: expected one of {', '.join(METHODS)}")
+    def __init__(self, cfg: CorevlaConfig, queue: TakeoverQueue, registry: Registry, *,
+                 method: Method | str | None = None, say: Callable[[str], None] | None = None) -> None:
+        self.cfg, self.queue, self.registry = cfg, queue, registry
+        self.method = Method(method or cfg.learner.method)
         self.say = say or log.info
-        self.queue = QueueClient(session, keys, timeout=cfg.queue.timeout)
-        self.registry = RemoteRegistry(session, keys, timeout=cfg.registry.timeout,
-                                       chunk_bytes=cfg.registry.chunk_kib * 1024)
         self.requests: queue_mod.Queue = queue_mod.Queue()
         self.history: list[dict[str, Any]] = []
         self.running: dict[str, Any] | None = None
         self.ident = f"learner-{os.getpid()}"
         self._refused: frozenset[str] | None = None  # the takeover set the last triggered round could not use
+        self.heartbeat: Heartbeat | None = None
+        self.rpc: RpcServer | None = None
+
+    def serve(self, session, keys: Keys) -> None:
+        """Answer ``P/learner/rpc/*`` and beat a heartbeat on ``session``."""
         self.heartbeat = Heartbeat(session, keys, "learner", self.ident)
-        self.rpc = RpcServer(session, learner_base(keys), {
-            "ping": lambda a: {"id": self.ident, "method": self.method},
-            "status": lambda a: {"running": self.running, "rounds": self.history[-20:],
-                                 "requests": self.requests.qsize()},
-            "round": self._request,
+        self.rpc = RpcServer(session, keys.learner, {
+            "ping": op(Empty, lambda r: {"id": self.ident, "method": self.method.value}),
+            "status": op(Empty, lambda r: {"running": self.running, "rounds": self.history[-20:],
+                                           "requests": self.requests.qsize()}),
+            "round": op(RoundRequest, self._request),
         }, workers=2, name="learner-rpc")
 
-    def _request(self, args: dict) -> dict:
-        method = str(args.get("method") or self.method)
-        if method not in METHODS:
-            raise ValueError(f"method {method!r}: expected one of {', '.join(METHODS)}")
-        base = str(args.get("base") or self.cfg.learner.base)
-        self.requests.put({"method": method, "base": base, "at": time.time()})
-        return {"queued": True, "method": method, "base": base, "position": self.requests.qsize()}
+    def _request(self, r: RoundRequest) -> dict:
+        method, base = r.method or self.method, r.base or self.cfg.learner.base
+        self.requests.put({"method": method.value, "base": base, "at": time.time()})
+        return {"queued": True, "method": method.value, "base": base, "position": self.requests.qsize()}
 
     def resume(self) -> None:
         """Rerun the unfinished rounds of this workdir."""
@@ -86,32 +88,32 @@ class LearnerWorker:
             req = None
         if req is None:
             try:
-                waiting = self.queue.stats()["depth"].get("answered", 0)
+                waiting = self.queue.stats().depth.get("answered", 0)
             except ServiceUnavailable as exc:
                 self.say(f"queue unavailable: {exc}")
                 return False
             if waiting < self.cfg.learner.trigger_takeovers:
                 return False
-            req = {"method": self.method, "base": self.cfg.learner.base, "trigger": f"{waiting} answered"}
-        records = records_from_queue(self.queue)
-        ids = frozenset(r.episode_id for r in records)
+            req = {"method": self.method.value, "base": self.cfg.learner.base, "trigger": f"{waiting} answered"}
+        takeovers = takeovers_from_queue(self.queue)
+        ids = frozenset(t.episode_id for t in takeovers)
         if "trigger" in req and ids == self._refused:
             return False  # nothing new since that set gave no round
-        self.say(f"round requested ({req.get('trigger', 'asked')}): {req['method']} on {len(records)} takeovers "
+        self.say(f"round requested ({req.get('trigger', 'asked')}): {req['method']} on {len(takeovers)} takeovers "
                  f"against {req['base']}")
-        ok = self._run(lambda: run_round(self.cfg, self.registry, records, base=req["base"], method=req["method"],
+        ok = self._run(lambda: run_round(self.cfg, self.registry, takeovers, base=req["base"], method=req["method"],
                                          queue=self.queue, say=self.say, source="queue"), req)
         self._refused = None if ok else ids
         return True
 
     def _run(self, fn, what: dict) -> bool:
         self.running = {**what, "started_at": time.time()}
-        self.heartbeat.beat(state="round", **{k: v for k, v in what.items() if isinstance(v, (str, int, float))})
+        self._beat(state="round", **{k: v for k, v in what.items() if isinstance(v, (str, int, float))})
         try:
             res = fn()
-            entry = {**what, "ok": True, "version": res["version"], "round": res.get("round"),
-                     "consumed": len(res.get("consumed", [])), "finished_at": time.time()}
-            self.say(f"round done: {res['version']}")
+            entry = {**what, "ok": True, "version": res.version, "round": res.round, "consumed": len(res.consumed),
+                     "finished_at": time.time()}
+            self.say(f"round done: {res.version}")
         except CorevlaError as exc:  # no data, bad base, divergence: reported, the worker goes on
             entry = {**what, "ok": False, "error": str(exc), "finished_at": time.time()}
             self.say(f"round not published: {exc}")
@@ -122,37 +124,25 @@ class LearnerWorker:
         self.running = None
         return entry["ok"]
 
-    def close(self) -> None:
-        self.rpc.close()
-        self.heartbeat.close()
+    def _beat(self, **progress) -> None:
+        if self.heartbeat is not None:
+            self.heartbeat.beat(**progress)
 
-
-def run_learner(cfg: CorevlaConfig, connect: list[str], *, method: str | None = None, once: bool = False,
-                stop: threading.Event | None = None, say: Callable[[str], None] | None = None) -> list[dict]:
-    """Serve until ``stop`` (or SIGINT/SIGTERM); with ``once``, until one round ran. Returns the rounds."""
-    say = say or log.info
-    if stop is None:
-        import signal
-
-        stop = threading.Event()
-        for sig in (signal.SIGINT, signal.SIGTERM):
-            signal.signal(sig, lambda *_: stop.set())
-    keys = Keys(cfg.zenoh.prefix, cfg.run.name)
-    session = open_client(connect, scouting=cfg.zenoh.scouting)
-    worker = LearnerWorker(cfg, session, keys, method=method, say=say)
-    try:
-        worker.queue.wait_ready(60)
-        say(f"learner worker {worker.ident}: method {worker.method}, base {cfg.learner.base}, a round at "
-            f"{cfg.learner.trigger_takeovers} answered takeovers; keys {learner_base(keys)}/rpc/*; ready")
-        worker.resume()
+    def run(self, *, once: bool = False, stop: threading.Event | None = None) -> list[dict]:
+        """Resume unfinished rounds, then run rounds until ``stop`` (with ``once``: until one ran)."""
+        stop = stop or threading.Event()
+        self.resume()
         while not stop.is_set():
-            ran = worker.step()
+            ran = self.step()
             if ran and once:
                 break
             if not ran:
-                worker.heartbeat.beat(state="idle", rounds=len(worker.history))
-                stop.wait(cfg.learner.poll_s)
-        return worker.history
-    finally:
-        worker.close()
-        session.close()
+                self._beat(state="idle", rounds=len(self.history))
+                stop.wait(self.cfg.learner.poll_s)
+        return self.history
+
+    def close(self) -> None:
+        if self.rpc is not None:
+            self.rpc.close()
+        if self.heartbeat is not None:
+            self.heartbeat.close()

@@ -1,42 +1,56 @@
-"""The embedded launcher: every role on one machine, wired over a loopback zenoh router.
+"""The embedded launcher: every role on one machine, from the builders of :mod:`orchestrator.wiring`.
 
-One code path, two wirings: here the launcher opens a router-mode session on loopback and
-starts each role as a child process pointed at it (``corevla actor --connect ...``); on many
-machines the same role commands are started by ``deploy/`` against a standalone router.
+Two modes, one set of builders:
+
+- **processes** (the default): a zenoh router on loopback (or a client of ``zenoh.connect``),
+  and each role in a process of its own, started from the same function ``corevla <role>``
+  runs (the queue service, its oracle workers, the registry service when actors follow a
+  registry version, N actors); everything between them goes over zenoh.
+- **serial** (``run.serial`` / ``corevla run --serial``, after Sample Factory's serial mode):
+  every role in this process, no zenoh: the actors drive their episodes one after another
+  into the queue's store, then an oracle worker answers what they flagged. Handy for
+  debugging (one process, one stack) and for fast tests; an actor's episodes have the same
+  digests in both modes (each actor's plan depends only on the run seed and its index).
 """
 
 from __future__ import annotations
 
 import json
 import logging
+import multiprocessing as mp
 import os
 import queue
-import subprocess
 import sys
 import time
 from collections import Counter, defaultdict
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Callable
 
 from corevla.config import CorevlaConfig, dump_config
-from corevla.errors import CorevlaError
+from corevla.durable import write_file_atomic
+from corevla.errors import CorevlaError, ServiceUnavailable
+from corevla.retry import retry
 from corevla.schemas import EpisodeSummary, FailureReport, WireError, decode
-from corevla.transport import Keys, concrete_endpoints, open_session
+from corevla.takeover import ItemState, QueueStats, TakeoverQueue, WorkerKind
+from orchestrator import wiring
 
 log = logging.getLogger(__name__)
+
+Say = Callable[[str], None]
 
 
 @dataclass
 class RunReport:
-    """What an embedded run collected over zenoh."""
+    """What an embedded run collected."""
 
     run_dir: Path
-    endpoint: str
+    endpoint: str  # the zenoh endpoint of the run, or "serial"
     episodes: list[EpisodeSummary] = field(default_factory=list)
     failures: list[FailureReport] = field(default_factory=list)
     rejected: int = 0  # malformed messages seen (logged, not fatal)
     actor_errors: dict[str, str] = field(default_factory=dict)
-    queue_stats: dict | None = None  # the takeover queue's stats at the end (None: no queue in this run)
+    queue_stats: QueueStats | None = None  # the takeover queue's stats at the end (None: no queue in this run)
 
     def by_family(self) -> dict[str, dict]:
         table: dict[str, dict] = defaultdict(lambda: {"episodes": 0, "success": 0, "reasons": Counter()})
@@ -52,38 +66,153 @@ class RunReport:
         return {"run_dir": str(self.run_dir), "endpoint": self.endpoint, "episodes": len(self.episodes),
                 "successes": sum(e.success for e in self.episodes), "flagged": len(self.failures),
                 "rejected_messages": self.rejected, "actor_errors": self.actor_errors,
-                "queue": self.queue_stats,
+                "queue": self.queue_stats.model_dump(mode="json") if self.queue_stats else None,
                 "by_family": {k: {**v, "reasons": dict(v["reasons"])} for k, v in self.by_family().items()}}
 
 
-def actor_command(config_path: Path, endpoint: str, actor_id: str, index: int, episodes: int) -> list[str]:
-    """The command line that starts one actor role (the same one ``deploy/`` uses)."""
-    return [sys.executable, "-m", "orchestrator.cli", "actor", "--config", str(config_path), "--connect", endpoint,
-            "--id", actor_id, "--index", str(index), "--episodes", str(episodes)]
-
-
-def role_command(config_path: Path, endpoint: str, *role: str) -> list[str]:
-    """The command line of a service or worker role (``corevla queue serve``, ``corevla takeover``)."""
-    return [sys.executable, "-m", "orchestrator.cli", *role, "--config", str(config_path), "--connect", endpoint]
-
-
-def run_embedded(cfg: CorevlaConfig, progress=None, say=None) -> RunReport:
-    """Start the router, the takeover queue, its oracle workers and ``cfg.actor.count`` actors;
-    collect until the actors finish and the workers have answered what they flagged (at most
-    ``takeover.wait_s``).
-
-    Args:
-        progress: called with ``(report, total_episodes)`` after every message, for display.
-        say: called with a line of text about the run's phases.
-    """
-    say = say or (lambda msg: log.info(msg))
+def _new_run_dir(cfg: CorevlaConfig) -> tuple[CorevlaConfig, Path]:
     workdir = Path(cfg.run.workdir).resolve()
     run_dir = workdir / "runs" / time.strftime("%Y%m%d-%H%M%S")
     run_dir.mkdir(parents=True, exist_ok=True)
     cfg = cfg.with_workdir(workdir)
-    config_path = run_dir / "config.yaml"
-    config_path.write_text(dump_config(cfg))
-    keys = Keys(cfg.zenoh.prefix, cfg.run.name)
+    write_file_atomic(run_dir / "config.yaml", dump_config(cfg).encode())
+    return cfg, run_dir
+
+
+def _keep_failure(report: RunReport, fr: FailureReport) -> None:
+    report.failures.append(fr)
+    fdir = report.run_dir / "failures"
+    fdir.mkdir(exist_ok=True)
+    write_file_atomic(fdir / f"{fr.episode_id}.json", fr.model_dump_json(by_alias=True, indent=1).encode())
+
+
+def _finish(report: RunReport) -> RunReport:
+    write_file_atomic(report.run_dir / "summary.json", json.dumps(report.to_json(), indent=2).encode())
+    return report
+
+
+def run_embedded(cfg: CorevlaConfig, progress=None, say: Say | None = None) -> RunReport:
+    """Run the embedded default: the takeover queue, its oracle workers and ``actor.count``
+    actors (processes over loopback zenoh, or serially in this process with ``run.serial``);
+    collect until the actors finish and the workers have answered what they flagged (at most
+    ``takeover.wait_s``).
+
+    Args:
+        progress: called with ``(report, total_episodes)`` after every episode, for display.
+        say: called with a line of text about the run's phases.
+    """
+    say = say or (lambda msg: log.info(msg))
+    cfg, run_dir = _new_run_dir(cfg)
+    if cfg.run.serial:
+        return _finish(_run_serial(cfg, run_dir, progress, say))
+    return _finish(_run_processes(cfg, run_dir, progress, say))
+
+
+# -- serial: every role in this process -------------------------------------------------------
+def _run_serial(cfg: CorevlaConfig, run_dir: Path, progress, say: Say) -> RunReport:
+    report = RunReport(run_dir=run_dir, endpoint="serial")
+    total = cfg.actor.count * cfg.actor.episodes
+    store = wiring.open_queue_store(cfg) if cfg.queue.submit else None
+    registry = wiring.open_registry_store(cfg, create=False) if cfg.actor.policy.startswith("registry:") else None
+    try:
+        if store is not None:
+            say(f"takeover queue: {store.path} (in this process)")
+
+        def publish(msg) -> None:
+            if isinstance(msg, EpisodeSummary):
+                report.episodes.append(msg)
+                if progress is not None:
+                    progress(report, total)
+            else:  # a failure report, when the actors do not submit to the queue
+                _keep_failure(report, msg)
+
+        actors = [wiring.build_actor(cfg, f"actor-{i}", i, queue=store, registry=registry, publish=publish)
+                  for i in range(cfg.actor.count)]
+        try:
+            for _ in range(cfg.actor.episodes):  # round robin: the actors take turns, one episode each
+                for actor in actors:
+                    if actor.ident in report.actor_errors:
+                        continue
+                    try:
+                        actor.episode()
+                    except CorevlaError as exc:  # this actor stops, as its process would; the others go on
+                        report.actor_errors[actor.ident] = str(exc)
+        finally:
+            for actor in actors:
+                actor.close()
+        if store is not None:
+            _collect_failures(store, report)
+            if cfg.takeover.workers > 0:
+                worker = wiring.build_worker(cfg, store, WorkerKind.ORACLE, "oracle-0", say=say)
+                worker.run(until_empty=True)
+            report.queue_stats = store.stats()
+            say("takeover queue: " + ", ".join(f"{k} {v}" for k, v in report.queue_stats.depth.items()))
+    finally:
+        if store is not None:
+            store.close()
+        if registry is not None:
+            registry.close()
+    return report
+
+
+# -- processes: each role in its own, over zenoh ------------------------------------------------
+def _role_main(target: str, cfg_doc: dict, log_path: str, kwargs: dict) -> None:
+    """A role process: its output to its log file, then the role's function of :mod:`orchestrator.wiring`."""
+    fd = os.open(log_path, os.O_WRONLY | os.O_CREAT | os.O_APPEND, 0o644)
+    os.dup2(fd, 1)
+    os.dup2(fd, 2)
+    sys.stdout = open(1, "w", buffering=1, closefd=False)
+    sys.stderr = open(2, "w", buffering=1, closefd=False)
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    cfg = CorevlaConfig.model_validate(cfg_doc)
+    try:
+        getattr(wiring, target)(cfg, **kwargs)
+    except CorevlaError as exc:
+        print(f"error: {exc}", flush=True)
+        sys.exit(int(exc.exit_code))
+
+
+class _Roles:
+    """The role processes of one run, with their logs."""
+
+    def __init__(self, cfg: CorevlaConfig, logs: Path) -> None:
+        self.cfg_doc = cfg.model_dump(mode="json")
+        self.logs = logs
+        self.procs: dict[str, mp.Process] = {}
+        self.ctx = mp.get_context("spawn")
+
+    def start(self, name: str, target: str, **kwargs) -> mp.Process:
+        p = self.ctx.Process(target=_role_main, name=f"corevla-{name}",
+                             args=(target, self.cfg_doc, str(self.logs / f"{name}.log"), kwargs))
+        p.start()
+        self.procs[name] = p
+        return p
+
+    def tail(self, name: str, n: int = 5) -> str:
+        try:
+            lines = (self.logs / f"{name}.log").read_text(errors="replace").strip().splitlines()
+        except OSError:
+            return ""
+        return " | ".join(lines[-n:])
+
+    def stop(self, names: list[str]) -> None:
+        for name in names:
+            p = self.procs[name]
+            if p.is_alive():
+                p.terminate()
+        for name in names:
+            p = self.procs[name]
+            p.join(timeout=15)
+            if p.is_alive():
+                p.kill()
+                p.join(timeout=5)
+
+
+def _run_processes(cfg: CorevlaConfig, run_dir: Path, progress, say: Say) -> RunReport:
+    from corevla.queue_client import QueueClient
+    from corevla.transport import concrete_endpoints, open_session
+
+    keys = wiring.keys_of(cfg)
     if cfg.zenoh.connect:
         session = open_session("client", connect=cfg.zenoh.connect, scouting=cfg.zenoh.scouting)
         endpoint = cfg.zenoh.connect[0]
@@ -91,6 +220,7 @@ def run_embedded(cfg: CorevlaConfig, progress=None, say=None) -> RunReport:
         listen = concrete_endpoints(cfg.zenoh.listen)
         session = open_session("router", listen=listen, scouting=cfg.zenoh.scouting)
         endpoint = listen[0]
+    cfg = cfg.model_copy(update={"zenoh": cfg.zenoh.model_copy(update={"connect": [endpoint]})})
     report = RunReport(run_dir=run_dir, endpoint=endpoint)
     inbox: queue.Queue = queue.Queue()
     # Never block inside a zenoh callback: hand the bytes to the main thread.
@@ -98,104 +228,103 @@ def run_embedded(cfg: CorevlaConfig, progress=None, say=None) -> RunReport:
             session.declare_subscriber(keys.failure(), lambda s: inbox.put(("failure", s.payload.to_bytes())))]
     time.sleep(0.3)
     total = cfg.actor.count * cfg.actor.episodes
-    procs: dict[str, subprocess.Popen] = {}
     logs = run_dir / "logs"
     logs.mkdir(exist_ok=True)
-    env = dict(os.environ, PYTHONUNBUFFERED="1")
-    roles: dict[str, subprocess.Popen] = {}
+    roles = _Roles(cfg, logs)
+    services: list[str] = []
+    actors: list[str] = []
     client = None
     try:
         if cfg.queue.submit:
-            from corevla.queue_client import QueueClient
-
-            with open(logs / "queue.log", "wb") as out:
-                roles["queue"] = subprocess.Popen(role_command(config_path, endpoint, "queue", "serve"), stdout=out,
-                                                  stderr=subprocess.STDOUT, env=env)
+            roles.start("queue", "serve_queue", connect=[endpoint])
+            services.append("queue")
             for i in range(cfg.takeover.workers):
-                with open(logs / f"oracle-{i}.log", "wb") as out:
-                    roles[f"oracle-{i}"] = subprocess.Popen(
-                        role_command(config_path, endpoint, "takeover", "--worker", "oracle", "--id", f"oracle-{i}"),
-                        stdout=out, stderr=subprocess.STDOUT, env=env)
+                roles.start(f"oracle-{i}", "run_worker_role", kind=WorkerKind.ORACLE.value, ident=f"oracle-{i}",
+                            connect=[endpoint])
+                services.append(f"oracle-{i}")
             client = QueueClient(session, keys, timeout=cfg.queue.timeout)
             try:
                 client.wait_ready(timeout=60.0)
-            except CorevlaError as exc:
-                tail = (logs / "queue.log").read_text(errors="replace").strip().splitlines()[-5:]
-                raise CorevlaError(f"the takeover queue did not start: {exc} | " + " | ".join(tail)) from exc
-            say(f"takeover queue up ({cfg.queue.db_path(workdir)}), {cfg.takeover.workers} oracle worker(s)")
+            except ServiceUnavailable as exc:
+                raise CorevlaError(f"the takeover queue did not start: {exc} | {roles.tail('queue')}") from exc
+            say(f"takeover queue up ({cfg.queue.db_path(cfg.run.workdir)}), {cfg.takeover.workers} oracle worker(s)")
         if cfg.actor.policy.startswith("registry:"):  # the actors load (and follow) a registry version
-            _start_registry(roles, config_path, endpoint, logs, env, session, keys, cfg, say)
+            _start_registry(roles, services, session, cfg, say)
         for i in range(cfg.actor.count):
-            actor_id = f"actor-{i}"
-            with open(logs / f"{actor_id}.log", "wb") as out:
-                procs[actor_id] = subprocess.Popen(actor_command(config_path, endpoint, actor_id, i, cfg.actor.episodes),
-                                                   stdout=out, stderr=subprocess.STDOUT, env=env)
+            name = f"actor-{i}"
+            roles.start(name, "run_actor_role", ident=name, index=i, connect=[endpoint], episodes=cfg.actor.episodes)
+            actors.append(name)
         while True:
-            _drain(inbox, report, run_dir, progress, total, timeout=0.2)
-            if all(p.poll() is not None for p in procs.values()):
+            _drain(inbox, report, progress, total, timeout=0.2)
+            if not any(roles.procs[a].is_alive() for a in actors):
                 break
-        _drain(inbox, report, run_dir, progress, total, timeout=1.0, until_empty=True)
-        for actor_id, p in procs.items():
-            if p.returncode != 0:
-                tail = (logs / f"{actor_id}.log").read_text(errors="replace").strip().splitlines()[-5:]
-                report.actor_errors[actor_id] = f"exit code {p.returncode}: " + " | ".join(tail)
+        _drain(inbox, report, progress, total, timeout=1.0, until_empty=True)
+        for name in actors:
+            code = roles.procs[name].exitcode
+            if code != 0:
+                report.actor_errors[name] = f"exit code {code}: {roles.tail(name)}"
         if client is not None:
+            _collect_failures(client, report)
             report.queue_stats = _await_takeovers(client, cfg, say)
     finally:
-        for p in [*procs.values(), *reversed(list(roles.values()))]:
-            if p.poll() is None:
-                p.terminate()
-                try:
-                    p.wait(timeout=15)
-                except subprocess.TimeoutExpired:
-                    p.kill()
+        roles.stop(actors + list(reversed(services)))
         for s in subs:
             s.undeclare()
         session.close()
-    (run_dir / "summary.json").write_text(json.dumps(report.to_json(), indent=2))
     return report
 
 
-def _start_registry(roles, config_path, endpoint, logs, env, session, keys, cfg, say) -> None:
+def _start_registry(roles: _Roles, services: list[str], session, cfg: CorevlaConfig, say: Say) -> None:
     """Start the registry service role on the workdir's store and wait until it resolves the actors' version."""
     from corevla.registry_client import RemoteRegistry
-    from corevla.rpc import ServiceUnavailable
 
-    with open(logs / "registry.log", "wb") as out:
-        roles["registry"] = subprocess.Popen(role_command(config_path, endpoint, "registry", "serve"), stdout=out,
-                                             stderr=subprocess.STDOUT, env=env)
+    roles.start("registry", "serve_registry", connect=[cfg.zenoh.connect[0]])
+    services.append("registry")
     ref = cfg.actor.policy.split(":", 1)[1]
-    reg = RemoteRegistry(session, keys, timeout=2.0)
-    deadline = time.monotonic() + 60
-    while True:
-        try:
-            rec = reg.resolve(ref)
-            break
-        except ServiceUnavailable as exc:
-            if time.monotonic() > deadline or roles["registry"].poll() is not None:
-                tail = (logs / "registry.log").read_text(errors="replace").strip().splitlines()[-5:]
-                raise CorevlaError(f"the registry service did not start: {exc} | " + " | ".join(tail)) from exc
-            time.sleep(0.3)
+    reg = RemoteRegistry(session, wiring.keys_of(cfg), timeout=2.0)
+
+    def resolve():
+        if not roles.procs["registry"].is_alive():
+            raise CorevlaError(f"the registry service stopped: {roles.tail('registry')}")
+        return reg.resolve(ref)
+
+    try:
+        rec = retry(resolve, on=(ServiceUnavailable,), max_wait_s=60.0, cap_s=1.0, what="the registry service")
+    except ServiceUnavailable as exc:
+        raise CorevlaError(f"the registry service did not start: {exc} | {roles.tail('registry')}") from exc
     say(f"registry up ({cfg.registry.store_root(cfg.run.workdir)}); actors drive {rec.label} ({ref})")
 
 
-def _await_takeovers(client, cfg: CorevlaConfig, say) -> dict:
+def _collect_failures(queue_: TakeoverQueue, report: RunReport) -> None:
+    """The failure reports of the run's flagged episodes, from the queue (each actor sent each once)."""
+    for ep in report.episodes:
+        if ep.flagged:
+            try:
+                item = queue_.show(ep.episode_id)
+            except CorevlaError as exc:  # still in an actor's spool: it is resubmitted at its next start
+                log.warning("flagged episode %s is not in the queue yet: %s", ep.episode_id, exc)
+                continue
+            if item.report is not None:
+                _keep_failure(report, item.report)
+
+
+def _await_takeovers(client: TakeoverQueue, cfg: CorevlaConfig, say: Say) -> QueueStats:
     """Wait (up to ``takeover.wait_s``) until nothing is pending or claimed; the queue's stats."""
     deadline, last = time.monotonic() + cfg.takeover.wait_s, None
     while True:
         stats = client.stats()
-        open_items = stats["depth"]["pending"] + stats["depth"]["claimed"]
-        if open_items == 0 or cfg.takeover.workers == 0 or time.monotonic() > deadline:
+        if stats.open == 0 or cfg.takeover.workers == 0 or time.monotonic() > deadline:
             break
-        if open_items != last:
-            say(f"waiting for the oracle: {open_items} takeover(s) open, {stats['depth']['answered']} answered")
-            last = open_items
+        if stats.open != last:
+            say(f"waiting for the oracle: {stats.open} takeover(s) open, "
+                f"{stats.depth.get(ItemState.ANSWERED, 0)} answered")
+            last = stats.open
         time.sleep(0.5)
-    say("takeover queue: " + ", ".join(f"{k} {v}" for k, v in stats["depth"].items()))
+    say("takeover queue: " + ", ".join(f"{k} {v}" for k, v in stats.depth.items()))
     return stats
 
 
-def _drain(inbox: queue.Queue, report: RunReport, run_dir: Path, progress, total: int, timeout: float,
+def _drain(inbox: queue.Queue, report: RunReport, progress, total: int, timeout: float,
            until_empty: bool = False) -> None:
     deadline = time.monotonic() + timeout
     while True:
@@ -207,11 +336,7 @@ def _drain(inbox: queue.Queue, report: RunReport, run_dir: Path, progress, total
             if kind == "episode":
                 report.episodes.append(decode(data, EpisodeSummary))
             else:
-                fr = decode(data, FailureReport)
-                report.failures.append(fr)
-                fdir = run_dir / "failures"
-                fdir.mkdir(exist_ok=True)
-                (fdir / f"{fr.episode_id}.json").write_text(fr.model_dump_json(by_alias=True, indent=1))
+                _keep_failure(report, decode(data, FailureReport))
         except WireError as exc:
             report.rejected += 1
             log.warning("rejected a malformed %s message: %s", kind, exc)
@@ -221,4 +346,4 @@ def _drain(inbox: queue.Queue, report: RunReport, run_dir: Path, progress, total
             return
 
 
-__all__ = ["CorevlaError", "RunReport", "actor_command", "run_embedded"]
+__all__ = ["RunReport", "run_embedded"]

@@ -3,15 +3,15 @@
 Key expressions (``P`` = ``<zenoh.prefix>/<run.name>``):
 
 ``P/registry/rpc/<op>`` (query)
-    Payload: a JSON object of arguments. Reply: ``{"result": ...}``, or an error reply
-    ``{"type", "message", "exit_code", ...}``. Ops and arguments:
-    ``resolve {ref}``, ``versions {name?}``, ``lineage {ref}``, ``search {SearchQuery}``,
-    ``diff {a, b}``, ``aliases {name?}``,
-    ``set_alias {alias, ref, expect?, force?, via_promotion?, by?, why?}``,
-    ``alias_history {alias, name?}``, ``alias_at {alias, at, name?}``,
-    ``annotate_gate {ref, gate}``, ``has_blob {sha256}``,
-    ``publish {sha256, size, spec, draft}`` (after the upload), ``verify {}``,
-    ``gc {dry_run?, keep_days?}``, ``ping {}``.
+    Payload: the op's typed request (:mod:`corevla.registry_api`). Reply: ``{"result": ...}``,
+    or an error reply (:meth:`~corevla.errors.CorevlaError.to_wire`). Ops and requests:
+    ``resolve RefRequest {ref}``, ``versions NameRequest {name?}``, ``lineage RefRequest``,
+    ``search SearchQuery``, ``diff DiffRequest {a, b}``, ``aliases NameRequest``,
+    ``set_alias SetAliasRequest {alias, ref, expect?, force?, via_promotion?, by?, why?}``,
+    ``alias_history AliasHistoryRequest {alias, name?}``, ``alias_at AliasAtRequest {alias, at, name?}``,
+    ``annotate_gate AnnotateRequest {ref, gate}``, ``has_blob BlobRequest {sha256}``,
+    ``publish PublishRequest {sha256, size, spec, draft}`` (after the upload), ``verify {}``,
+    ``gc GcRequest {dry_run?, keep_days?}``, ``ping {}``.
 ``P/registry/blob/<sha256>?offset=O;length=L`` (query)
     Reply payload: bytes ``[O, O+L)`` of the hash-checked blob; attachment
     ``{"size": total, "offset": O}``. Default length: 1 MiB.
@@ -37,13 +37,22 @@ from typing import Any, Callable
 
 import zenoh
 
+from corevla.durable import fsync_file
+from corevla.errors import WireError
 from corevla.registry_api import (
-    BadRequestError,
-    GateAnnotation,
+    AliasAtRequest,
+    AliasHistoryRequest,
+    AnnotateRequest,
+    BlobRequest,
+    DiffRequest,
+    GcRequest,
+    NameRequest,
+    PublishRequest,
+    RefRequest,
     SearchQuery,
-    VersionDraft,
+    SetAliasRequest,
 )
-from corevla.rpc import RpcServer, int_params, str_arg
+from corevla.rpc import Empty, Op, RpcServer, int_params, op
 from corevla.transport import Heartbeat, Keys, put_reliable
 from registry.store import RegistryStore, sha256_hex
 
@@ -74,7 +83,7 @@ class _BlobCache:
             if hit is not None and ident is not None and hit[0] == ident:
                 self.items.move_to_end(sha)
                 return hit[1]
-        data = store.blob(sha)  # raises IntegrityError / UnknownReferenceError
+        data = store.blob(sha)  # raises IntegrityError / NotFoundError
         if ident is not None and len(data) <= self.max_bytes // 4:
             with self.lock:
                 old = self.items.pop(sha, None)
@@ -102,24 +111,24 @@ class RegistryService:
                  ident: str = "registry-0") -> None:
         self.store, self.session, self.keys = store, session, keys
         self.cache = _BlobCache()
-        ops: dict[str, Callable[[dict], Any]] = {
-            "ping": lambda a: {"pong": time.time(), "root": str(store.root)},
-            "resolve": lambda a: store.resolve(str_arg(a, "ref")),
-            "versions": lambda a: store.versions(a.get("name")),
-            "lineage": lambda a: store.lineage(str_arg(a, "ref")),
-            "search": lambda a: store.search(SearchQuery.model_validate(a)),
-            "diff": lambda a: store.diff(str_arg(a, "a"), str_arg(a, "b")),
-            "aliases": lambda a: store.aliases(a.get("name")),
-            "set_alias": self._set_alias,
-            "alias_history": lambda a: store.alias_history(str_arg(a, "alias"), a.get("name") or "policy"),
-            "alias_at": lambda a: store.alias_at(str_arg(a, "alias"), float(a["at"]), a.get("name") or "policy"),
-            "annotate_gate": lambda a: store.annotate_gate(str_arg(a, "ref"), GateAnnotation.model_validate(a["gate"])),
-            "has_blob": lambda a: store.has_blob(self._sha(a.get("sha256"))),
-            "publish": self._publish,
-            "verify": lambda a: store.verify(),
-            "gc": lambda a: store.gc(dry_run=bool(a.get("dry_run", True)), keep_days=a.get("keep_days")),
+        ops: dict[str, Op] = {
+            "ping": op(Empty, lambda r: {"pong": time.time(), "root": str(store.root)}),
+            "resolve": op(RefRequest, lambda r: store.resolve(r.ref)),
+            "versions": op(NameRequest, lambda r: store.versions(r.name)),
+            "lineage": op(RefRequest, lambda r: store.lineage(r.ref)),
+            "search": op(SearchQuery, store.search),
+            "diff": op(DiffRequest, lambda r: store.diff(r.a, r.b)),
+            "aliases": op(NameRequest, lambda r: store.aliases(r.name)),
+            "set_alias": op(SetAliasRequest, self._set_alias),
+            "alias_history": op(AliasHistoryRequest, lambda r: store.alias_history(r.alias, r.name)),
+            "alias_at": op(AliasAtRequest, lambda r: store.alias_at(r.alias, r.at, r.name)),
+            "annotate_gate": op(AnnotateRequest, lambda r: store.annotate_gate(r.ref, r.gate)),
+            "has_blob": op(BlobRequest, lambda r: store.has_blob(r.sha256)),
+            "publish": op(PublishRequest, self._publish),
+            "verify": op(Empty, lambda r: store.verify()),
+            "gc": op(GcRequest, lambda r: store.gc(dry_run=r.dry_run, keep_days=r.keep_days)),
         }
-        self.rpc = RpcServer(session, f"{keys.root}/registry", ops, raw={"blob": self._blob, "upload": self._upload},
+        self.rpc = RpcServer(session, keys.registry, ops, raw={"blob": self._blob, "upload": self._upload},
                              workers=workers, name="registry")
         self.heartbeat = Heartbeat(session, keys, "registry", ident)
         log.info("registry service on %s serving %s", keys.root, store.root)
@@ -131,14 +140,13 @@ class RegistryService:
     @staticmethod
     def _sha(v: Any) -> str:
         if not isinstance(v, str) or not _SHA_RE.match(v):
-            raise BadRequestError(f"{v!r} is not a SHA-256 (64 lower-case hex digits)")
+            raise WireError(f"{v!r} is not a SHA-256 (64 lower-case hex digits)")
         return v
 
     # -- ops -------------------------------------------------------------------------------
-    def _set_alias(self, a: dict) -> Any:
-        move = self.store.set_alias(str_arg(a, "alias"), str_arg(a, "ref"), expect=a.get("expect"),
-                                    force=bool(a.get("force", False)), via_promotion=bool(a.get("via_promotion", False)),
-                                    by=str(a.get("by", "")), why=str(a.get("why", "")))
+    def _set_alias(self, r: SetAliasRequest) -> Any:
+        move = self.store.set_alias(r.alias, r.ref, expect=r.expect, force=r.force, via_promotion=r.via_promotion,
+                                    by=r.by, why=r.why)
         put_reliable(self.session, self.keys.registry_event(move.name, move.alias),
                      move.model_dump_json(by_alias=True).encode())
         return move
@@ -146,24 +154,20 @@ class RegistryService:
     def _staged(self, sha: str) -> Path:
         return self.store.blobs.tmp / f"upload-{sha}.part"
 
-    def _publish(self, a: dict) -> Any:
-        sha, size = self._sha(a.get("sha256")), int(a["size"])
-        draft = VersionDraft.model_validate(a.get("draft", {}))
-        if not isinstance(a.get("spec"), dict):
-            raise BadRequestError("publish: 'spec' must be the policy spec as a JSON object")
+    def _publish(self, r: PublishRequest) -> Any:
+        sha = r.sha256
         if not self.store.has_blob(sha):
             staged = self._staged(sha)
             if not staged.is_file():
-                raise BadRequestError(f"publish: no blob sha256:{sha} and no upload of it; upload it first")
+                raise WireError(f"publish: no blob sha256:{sha} and no upload of it; upload it first")
             data = staged.read_bytes()
-            if len(data) != size or sha256_hex(data) != sha:
+            if len(data) != r.size or sha256_hex(data) != sha:
                 staged.unlink(missing_ok=True)
-                raise BadRequestError(f"publish: the upload of sha256:{sha} is incomplete or corrupt "
-                                 f"({len(data)} of {size} bytes, SHA-256 {sha256_hex(data)}); upload it again")
-            with open(staged, "rb+") as fh:
-                os.fsync(fh.fileno())
+                raise WireError(f"publish: the upload of sha256:{sha} is incomplete or corrupt "
+                                f"({len(data)} of {r.size} bytes, SHA-256 {sha256_hex(data)}); upload it again")
+            fsync_file(staged)
             self.store.blobs.adopt(staged, sha)
-        return self.store.publish_blob(sha, size, a["spec"], draft)
+        return self.store.publish_blob(sha, r.size, r.spec, r.draft)
 
     def _blob(self, sha: str, q: zenoh.Query) -> tuple[bytes, bytes]:
         self._sha(sha)
@@ -171,7 +175,7 @@ class RegistryService:
         data = self.cache.get(self.store, sha)
         offset, length = p.get("offset", 0), p.get("length", DEFAULT_CHUNK)
         if offset < 0 or length <= 0 or offset > len(data):
-            raise BadRequestError(f"blob {sha[:12]}: range offset={offset} length={length} outside 0..{len(data)}")
+            raise WireError(f"blob {sha[:12]}: range offset={offset} length={length} outside 0..{len(data)}")
         return data[offset:offset + length], json.dumps({"size": len(data), "offset": offset}).encode()
 
     def _upload(self, sha: str, q: zenoh.Query) -> tuple[bytes, None]:
@@ -179,10 +183,10 @@ class RegistryService:
         p = int_params(q)
         offset, size = p.get("offset"), p.get("size")
         if offset is None or size is None or not (0 <= offset <= size <= MAX_UPLOAD_BYTES):
-            raise BadRequestError(f"upload {sha[:12]}: needs offset and size with 0 <= offset <= size <= {MAX_UPLOAD_BYTES}")
+            raise WireError(f"upload {sha[:12]}: needs offset and size with 0 <= offset <= size <= {MAX_UPLOAD_BYTES}")
         chunk = q.payload.to_bytes() if q.payload is not None else b""
         if offset + len(chunk) > size:
-            raise BadRequestError(f"upload {sha[:12]}: chunk at {offset} of {len(chunk)} bytes runs past size {size}")
+            raise WireError(f"upload {sha[:12]}: chunk at {offset} of {len(chunk)} bytes runs past size {size}")
         if self.store.has_blob(sha):
             return json.dumps({"received": len(chunk), "stored": True}).encode(), None
         staged = self._staged(sha)

@@ -30,21 +30,19 @@ from typing import Any, Iterator
 
 import pydantic
 
-from corevla.durable import fsync_dir, write_file_atomic, write_transaction
+from corevla.durable import fsync_dir, open_sqlite, write_dir_atomic, write_file_atomic, write_transaction
+from corevla.errors import BadInputError, CorevlaError, IntegrityError
 from corevla.registry_api import (
     DEFAULT_MODEL,
     PROTECTED_ALIASES,
     AliasConflictError,
     AliasMove,
     GateAnnotation,
+    GateVerdict,
     GcReport,
-    IntegrityError,
     Lineage,
     ProtectedAliasError,
-    RegistryError,
     SearchQuery,
-    StoreError,
-    UnknownReferenceError,
     VerifyReport,
     VersionDraft,
     VersionRecord,
@@ -53,6 +51,7 @@ from corevla.registry_api import (
     diff_records,
     parse_metric_condition,
     parse_ref,
+    unknown_reference,
     version_label,
     whoami,
 )
@@ -64,7 +63,6 @@ DB_FILE = "registry.db"
 ORPHAN_GRACE_S = 3600.0  # gc leaves younger unreferenced blobs alone: a publish may be in flight
 
 _SCHEMA = """
-CREATE TABLE meta (key TEXT PRIMARY KEY, value TEXT NOT NULL);
 CREATE TABLE versions (
     name TEXT NOT NULL,
     number INTEGER NOT NULL,
@@ -161,7 +159,7 @@ class RegistryStore:
     Args:
         root: the store's directory.
         create: create an empty registry when ``root`` holds none (default). Without it, a
-            missing database is a :class:`StoreError`.
+            missing database is a :class:`~corevla.errors.NotFoundError`.
         keep_days: default retention window of :meth:`gc` [days].
 
     Example:
@@ -180,61 +178,15 @@ class RegistryStore:
 
     # -- opening ---------------------------------------------------------------------------
     def _open(self, create: bool) -> sqlite3.Connection:
-        exists = self.db_path.exists()
-        if not exists:
+        if not self.db_path.exists():
             n_blobs = sum(1 for _ in self.blobs.all())
             if n_blobs:
-                raise StoreError(f"{self.db_path}: the registry database is missing but {n_blobs} blob(s) exist "
-                                 f"under {self.blobs.dir}; refusing to start an empty registry over them")
-            if not create:
-                raise StoreError(f"{self.root}: no registry here (no {DB_FILE}); expected a store created by "
-                                 "`corevla registry` or the registry service")
-            self.root.mkdir(parents=True, exist_ok=True)
-        elif self.db_path.is_dir():
-            raise StoreError(f"{self.db_path}: is a directory, expected the registry's SQLite database file")
-        try:
-            conn = sqlite3.connect(self.db_path, timeout=30.0, isolation_level=None, check_same_thread=False)
-            conn.execute("PRAGMA busy_timeout = 30000")
-            if exists:
-                self._check_database(conn)
-            conn.execute("PRAGMA journal_mode = WAL")
-            conn.execute("PRAGMA synchronous = FULL")
-            conn.execute("PRAGMA foreign_keys = ON")
-            if not exists:
-                self._create_schema(conn)
-        except sqlite3.DatabaseError as exc:
-            raise StoreError(f"{self.db_path}: not a usable corevla registry database ({exc}); "
-                             "expected a SQLite file created by corevla") from exc
-        return conn
-
-    @staticmethod
-    def _check_database(conn: sqlite3.Connection) -> None:
-        ok = conn.execute("PRAGMA quick_check").fetchone()
-        if not ok or ok[0] != "ok":
-            raise sqlite3.DatabaseError(f"integrity check failed: {ok[0] if ok else 'no answer'}")
-        has_meta = conn.execute("SELECT 1 FROM sqlite_master WHERE type='table' AND name='meta'").fetchone()
-        if not has_meta:
-            tables = [r[0] for r in conn.execute("SELECT name FROM sqlite_master WHERE type='table'")]
-            raise sqlite3.DatabaseError(f"a SQLite database, but not a registry (tables: {tables or 'none'})")
-        row = conn.execute("SELECT value FROM meta WHERE key='format'").fetchone()
-        if not row or row[0] != FORMAT:
-            raise sqlite3.DatabaseError(f"format {row[0] if row else None!r}, expected {FORMAT!r}")
-
-    @staticmethod
-    def _create_schema(conn: sqlite3.Connection) -> None:
-        conn.execute("BEGIN IMMEDIATE")
-        try:
-            if conn.execute("SELECT 1 FROM sqlite_master WHERE name='meta'").fetchone():
-                conn.execute("ROLLBACK")  # another process created it first
-                return
-            for stmt in _SCHEMA.split(";\n"):
-                if stmt.strip():
-                    conn.execute(stmt)
-            conn.execute("INSERT INTO meta VALUES ('format', ?), ('created_at', ?)", (FORMAT, repr(time.time())))
-            conn.execute("COMMIT")
-        except BaseException:
-            conn.execute("ROLLBACK")
-            raise
+                raise IntegrityError(f"{self.db_path}: the registry database is missing but {n_blobs} blob(s) exist "
+                                     f"under {self.blobs.dir}; refusing to start an empty registry over them",
+                                     str(self.db_path))
+        return open_sqlite(self.db_path, fmt=FORMAT, schema=_SCHEMA, what="registry", create=create,
+                           missing_hint="no registry here yet: `corevla pretrain` or `corevla registry publish` "
+                                        "creates one, or give --connect ENDPOINT of a running registry service")
 
     def close(self) -> None:
         with self._lock:
@@ -258,7 +210,7 @@ class RegistryStore:
     def _record(self, name: str, number: int) -> VersionRecord:
         rows = self._q("SELECT record FROM versions WHERE name=? AND number=?", (name, number))
         if not rows:
-            raise UnknownReferenceError(version_label(name, number), self._known(name))
+            raise unknown_reference(version_label(name, number), self._known(name))
         doc = json.loads(rows[0][0])
         gate = self._q("SELECT annotation FROM gate WHERE name=? AND number=?", (name, number))
         pruned = self._q("SELECT at FROM pruned WHERE name=? AND number=?", (name, number))
@@ -283,14 +235,14 @@ class RegistryStore:
         if r.alias is not None:
             row = self._q("SELECT number FROM aliases WHERE name=? AND alias=?", (r.name, r.alias))
             if not row:
-                raise UnknownReferenceError(ref, self._known(), f"no alias {r.alias!r} on model {r.name!r}")
+                raise unknown_reference(ref, self._known(), f"no alias {r.alias!r} on model {r.name!r}")
             return self._record(r.name, row[0][0])
         rows = self._q("SELECT name, number FROM versions WHERE weights_sha256 LIKE ? ORDER BY name, number",
                        (r.sha_prefix + "%",))
         if not rows:
-            raise UnknownReferenceError(ref, self._known(), "no version's weights have that SHA-256 prefix")
+            raise unknown_reference(ref, self._known(), "no version's weights have that SHA-256 prefix")
         if len(rows) > 1:
-            raise RegistryError(f"reference {ref!r} is ambiguous: it matches "
+            raise BadInputError(f"reference {ref!r} is ambiguous: it matches "
                                 f"{', '.join(version_label(n, k) for n, k in rows)}; use a longer prefix or a version")
         return self._record(*rows[0])
 
@@ -315,20 +267,20 @@ class RegistryStore:
     def publish_blob(self, sha: str, size: int, spec: dict[str, Any], draft: VersionDraft,
                      weights: bytes | None = None) -> VersionRecord:
         """Publish weights already stored as blob ``sha`` (how the service publishes uploads)."""
-        from corevla.policy.checkpoint import CheckpointError, net_from_bytes, sidecar_document
+        from corevla.policy.checkpoint import net_from_bytes, sidecar_document
         from corevla.policy.network import PolicySpec
 
         try:
             pspec = PolicySpec.model_validate(spec)
         except pydantic.ValidationError as exc:
-            raise RegistryError(f"publish {draft.name}: invalid policy spec: {exc}") from exc
+            raise BadInputError(f"publish {draft.name}: invalid policy spec: {exc}") from exc
         data = weights if weights is not None else self.blobs.read(sha)
         try:
             net_from_bytes(pspec, data, sha, where=f"publish {draft.name}")
-        except CheckpointError as exc:
-            raise RegistryError(str(exc)) from exc
+        except IntegrityError as exc:  # weights that do not fit the spec are the request's fault
+            raise BadInputError(str(exc)) from exc
         if len(data) != size:
-            raise RegistryError(f"publish {draft.name}: weights are {len(data)} bytes, the request said {size}")
+            raise BadInputError(f"publish {draft.name}: weights are {len(data)} bytes, the request said {size}")
         code = draft.code_version or code_version()
         metadata = {"name": draft.name, "producer": draft.producer, "round": draft.round,
                     "config": draft.config, "hyperparams": draft.hyperparams, "metrics": draft.metrics,
@@ -337,7 +289,7 @@ class RegistryStore:
             sidecar = json.dumps(sidecar_document(pspec, sha, metadata), indent=2, sort_keys=True,
                                  allow_nan=False).encode()
         except (TypeError, ValueError) as exc:
-            raise RegistryError(f"publish {draft.name}: metadata is not JSON-serialisable ({exc})") from exc
+            raise BadInputError(f"publish {draft.name}: metadata is not JSON-serialisable ({exc})") from exc
         sidecar_sha = self.blobs.put(sidecar)
         now = time.time()
         with self._write() as db:
@@ -413,10 +365,10 @@ class RegistryStore:
                     raise ProtectedAliasError(
                         f"alias {name}@{alias} is protected: it moves only by promotion through the regression gate, "
                         "or by a person with --force (which is recorded)")
-                if target.gate is None or target.gate.verdict != "promote":
+                if target.gate is None or target.gate.verdict != GateVerdict.PROMOTE:
                     raise ProtectedAliasError(
                         f"cannot promote {target.label} to {alias}: it has no gate verdict 'promote' "
-                        f"(found {target.gate.verdict if target.gate else 'none'})")
+                        f"(found {target.gate.verdict.value if target.gate else 'none'})")
             now = time.time()
             cur = db.execute("INSERT INTO alias_history (name, alias, from_number, to_number, at, by, why, forced, "
                              "via_promotion) VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?)",
@@ -512,7 +464,7 @@ class RegistryStore:
                 "SELECT name, number FROM versions WHERE weights_sha256=? OR sidecar_sha256=? ORDER BY number",
                 (sha256, sha256))]
             if not users and not self._known_blob(sha256):
-                raise UnknownReferenceError(f"sha256:{sha256}", [], "no such blob in this registry") from None
+                raise unknown_reference(f"sha256:{sha256}", [], "no such blob in this registry") from None
             raise IntegrityError(f"{', '.join(users) or 'blob'}: {exc}", ", ".join(users), exc.expected,
                                  exc.found) from None
 
@@ -627,40 +579,33 @@ def export_version(registry, ref: str, directory: str | os.PathLike[str]) -> Pat
 
     rec = registry.resolve(ref)
     if rec.pruned_at is not None:
-        raise RegistryError(f"{rec.label} was garbage-collected; its weights are gone")
+        raise CorevlaError(f"{rec.label} was garbage-collected; its weights are gone")
     target = Path(directory)
     if target.exists() and any(target.iterdir()):
-        raise RegistryError(f"export {rec.label}: {target} exists and is not empty")
+        raise BadInputError(f"export {rec.label}: {target} exists and is not empty")
     weights, sidecar = registry.blob(rec.weights_sha256), registry.blob(rec.sidecar_sha256)
-    tmp = target.with_name(f".{target.name}.tmp-{os.getpid()}")
-    tmp.mkdir(parents=True, exist_ok=False)
-    for fname, data in ((WEIGHTS_FILE, weights), (SIDECAR_FILE, sidecar),
-                        ("version.json", rec.model_dump_json(by_alias=True, indent=2).encode())):
-        with open(tmp / fname, "wb") as fh:
-            fh.write(data)
-            fh.flush()
-            os.fsync(fh.fileno())
-    if target.exists():
-        target.rmdir()
-    os.replace(tmp, target)
-    return target
+
+    def fill(tmp: Path) -> None:
+        (tmp / WEIGHTS_FILE).write_bytes(weights)
+        (tmp / SIDECAR_FILE).write_bytes(sidecar)
+        (tmp / "version.json").write_bytes(rec.model_dump_json(by_alias=True, indent=2).encode())
+
+    return write_dir_atomic(target, fill, replace=True)
 
 
 def read_checkpoint_dir(directory: str | os.PathLike[str]) -> tuple[bytes, dict[str, Any], dict[str, Any], dict | None]:
     """(weights bytes, spec, sidecar metadata, version.json or None) of a checkpoint directory,
     with the weights hash-checked against ``policy.json``."""
-    from corevla.policy.checkpoint import SIDECAR_FILE, WEIGHTS_FILE, CheckpointError, read_sidecar
+    from corevla.policy.checkpoint import SIDECAR_FILE, WEIGHTS_FILE, read_sidecar
 
     d = Path(directory)
     if not d.is_dir():
-        raise RegistryError(f"{d}: not a directory; expected a checkpoint directory ({WEIGHTS_FILE} + {SIDECAR_FILE})")
+        raise BadInputError(f"{d}: not a directory; expected a checkpoint directory ({WEIGHTS_FILE} + {SIDECAR_FILE})")
+    doc = read_sidecar(d / SIDECAR_FILE)
     try:
-        doc = read_sidecar(d / SIDECAR_FILE)
         weights = (d / WEIGHTS_FILE).read_bytes()
-    except CheckpointError as exc:
-        raise RegistryError(str(exc)) from exc
     except OSError as exc:
-        raise RegistryError(f"{d / WEIGHTS_FILE}: cannot read ({exc})") from exc
+        raise IntegrityError(f"{d / WEIGHTS_FILE}: cannot read ({exc})", str(d)) from exc
     expected, found = doc["sha256"][WEIGHTS_FILE], sha256_hex(weights)
     if expected != found:
         raise IntegrityError(f"{d / WEIGHTS_FILE}: SHA-256 mismatch: expected {expected}, found {found}",
@@ -670,7 +615,7 @@ def read_checkpoint_dir(directory: str | os.PathLike[str]) -> tuple[bytes, dict[
         try:
             version = json.loads((d / "version.json").read_text())
         except (OSError, ValueError) as exc:
-            raise RegistryError(f"{d / 'version.json'}: unreadable ({exc})") from exc
+            raise IntegrityError(f"{d / 'version.json'}: unreadable ({exc})", str(d)) from exc
     return weights, doc["spec"], doc.get("metadata", {}), version
 
 

@@ -37,6 +37,7 @@ from corevla.takeover import (
     TakeoverRecord,
     TakeoverTry,
     WorkerKind,
+    report_sha256,
 )
 
 PANEL = 70  # [px] the text panel under the road view
@@ -154,7 +155,7 @@ class HumanConsole:
         res = run_takeover(report, start, ScriptedPolicy(actions), self.suite, self.cfg.detectors)
         reason = res.failure_reason.value if res.failure_reason else None
         return TakeoverRecord(
-            episode_id=report.episode_id, report=report, worker_id=self.worker_id, worker_kind=WorkerKind.HUMAN,
+            episode_id=report.episode_id, report_sha256=report_sha256(report), worker_id=self.worker_id, worker_kind=WorkerKind.HUMAN,
             lease_id=claim.lease_id, start_step=start, takeover_actions=res.replay_key.actions[start:],
             policy_actions=[key.actions[start] if start < len(key.actions) else None]
             + [None] * (len(res.replay_key.actions) - start - 1),

@@ -14,7 +14,7 @@ import time
 from corevla.config import DetectorsSection
 from corevla.episode.takeover import attention_target, run_takeover, takeover_start
 from corevla.search import LookaheadPlanner
-from corevla.takeover import Claim, TakeoverOutcome, TakeoverRecord, TakeoverTry, WorkerKind
+from corevla.takeover import Claim, TakeoverOutcome, TakeoverRecord, TakeoverTry, WorkerKind, report_sha256
 
 
 def oracle_answer(claim: Claim, suite, detectors: DetectorsSection, *, worker_id: str, horizon: int = 16,
@@ -53,7 +53,7 @@ def oracle_answer(claim: Claim, suite, detectors: DetectorsSection, *, worker_id
     actions = res.replay_key.actions[start:]
     policy_actions = [key.actions[start] if start < len(key.actions) else None] + [None] * (len(actions) - 1)
     return TakeoverRecord(
-        episode_id=report.episode_id, report=report, worker_id=worker_id, worker_kind=WorkerKind.ORACLE,
+        episode_id=report.episode_id, report_sha256=report_sha256(report), worker_id=worker_id, worker_kind=WorkerKind.ORACLE,
         lease_id=claim.lease_id, start_step=start, takeover_actions=actions, policy_actions=policy_actions,
         outcome=TakeoverOutcome.RECOVERED if recovered else TakeoverOutcome.UNRECOVERABLE,
         outcome_reason=None if recovered else (

@@ -17,26 +17,28 @@ from __future__ import annotations
 
 import json
 import logging
-import sqlite3
 import threading
 import time
 import uuid
 from pathlib import Path
-from typing import Any, Callable
+from typing import Callable
 
-from corevla.durable import write_transaction
+from corevla.durable import OwnerLock, open_sqlite, write_transaction
+from corevla.errors import BadInputError, NotFoundError
 from corevla.schemas import FailureReport
 from corevla.takeover import (
+    AnsweredTakeover,
     AnswerRejected,
     Claim,
+    ConsumeResult,
     ItemState,
     LeaseError,
-    QueueError,
     QueueItem,
+    QueueStats,
     SubmitAck,
     TakeoverOutcome,
+    TakeoverPage,
     TakeoverRecord,
-    UnknownItemError,
     WorkerKind,
 )
 
@@ -45,7 +47,6 @@ log = logging.getLogger(__name__)
 FORMAT = "corevla.queue/1"
 
 _SCHEMA = """
-CREATE TABLE meta (key TEXT PRIMARY KEY, value TEXT NOT NULL);
 CREATE TABLE items (
     id TEXT PRIMARY KEY,
     state TEXT NOT NULL,
@@ -86,47 +87,54 @@ def cluster_of(report: FailureReport) -> str:
     return "/".join(parts)
 
 
-Verifier = Callable[[TakeoverRecord, FailureReport], None]  # raises AnswerRejected
+Verifier = Callable[[TakeoverRecord, FailureReport], None]  # raises AnswerRejected when the answer does not hold
 
 
 class QueueStore:
-    """The queue's single owner of its database.
+    """The queue's single owner of its database. Implements :class:`corevla.takeover.TakeoverQueue`.
+
+    Opening it takes ``<path>.lock``: while one process holds the store, a second one (a
+    second service, or a command on the same workdir) is refused with
+    :class:`~corevla.errors.StoreOwnedError` naming the first.
 
     Args:
-        path: the SQLite file (created with its folder when missing).
+        path: the SQLite file (created with its folder when missing, unless ``create`` is off).
         lease_s: visibility timeout of a claim [s].
         max_attempts: claims before an item goes to the dead letters.
-        budgets: answers allowed per round per worker kind (missing: unlimited).
+        budgets: answers allowed per round per worker kind (missing or None: unlimited).
+        takeover_before_s: how long before the failure a claim asks workers to take over [s].
+        verifier: re-simulates an answer (raises :class:`AnswerRejected`); None accepts any
+            answer whose lease and report match.
+        create: create a missing database; without it a missing one is a :class:`NotFoundError`.
+
+    Example:
+        >>> q = QueueStore(tmp_path / "queue.db")                      # doctest: +SKIP
+        >>> q.submit(report).created
+        True
     """
 
     def __init__(self, path: str | Path, *, lease_s: float = 60.0, max_attempts: int = 3,
-                 budgets: dict[str, int | None] | None = None) -> None:
+                 budgets: dict[str, int | None] | None = None, takeover_before_s: float = 3.0,
+                 verifier: Verifier | None = None, create: bool = True) -> None:
         self.path = Path(path)
         self.lease_s, self.max_attempts = float(lease_s), int(max_attempts)
-        self.budgets = {k: v for k, v in (budgets or {}).items() if v is not None}
+        self.budgets = {str(k): int(v) for k, v in (budgets or {}).items() if v is not None}
+        self.takeover_before_s = float(takeover_before_s)
+        self.verifier = verifier
         self._lock = threading.RLock()
-        exists = self.path.exists()
-        self.path.parent.mkdir(parents=True, exist_ok=True)
+        if not create and not self.path.exists():  # say so before taking a lock beside nothing
+            raise NotFoundError("takeover queue database", str(self.path),
+                                message=f"no takeover queue database at {self.path}; run `corevla run` first, or "
+                                        "give --connect ENDPOINT of a running queue service")
+        self._owner = OwnerLock(self.path, what="takeover queue",
+                                hint="Talk to the running service with --connect ENDPOINT instead")
         try:
-            self._conn = sqlite3.connect(self.path, timeout=30.0, isolation_level=None, check_same_thread=False)
-            if exists:
-                ok = self._conn.execute("PRAGMA quick_check").fetchone()
-                if not ok or ok[0] != "ok":
-                    raise sqlite3.DatabaseError(f"integrity check failed: {ok}")
-                row = self._conn.execute("SELECT value FROM meta WHERE key='format'").fetchone()
-                if not row or row[0] != FORMAT:
-                    raise sqlite3.DatabaseError(f"format {row[0] if row else None!r}, expected {FORMAT!r}")
-            self._conn.execute("PRAGMA journal_mode = WAL")
-            self._conn.execute("PRAGMA synchronous = FULL")
-            if not exists:
-                with self._tx() as db:
-                    for stmt in _SCHEMA.split(";\n"):
-                        if stmt.strip():
-                            db.execute(stmt)
-                    db.execute("INSERT INTO meta VALUES ('format', ?), ('round', '1')", (FORMAT,))
+            self._conn = open_sqlite(self.path, fmt=FORMAT, schema=_SCHEMA, what="queue", create=create,
+                                     meta={"round": "1"})
             self._load_counts()
-        except sqlite3.DatabaseError as exc:
-            raise QueueError(f"{self.path}: not a usable corevla queue database ({exc})") from exc
+        except BaseException:
+            self._owner.release()
+            raise
 
     # -- plumbing --------------------------------------------------------------------------
     def _tx(self):
@@ -139,7 +147,16 @@ class QueueStore:
 
     def close(self) -> None:
         with self._lock:
-            self._conn.close()
+            if self._conn is not None:
+                self._conn.close()
+                self._conn = None
+                self._owner.release()
+
+    def __enter__(self) -> QueueStore:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
 
     @property
     def round(self) -> int:
@@ -188,9 +205,11 @@ class QueueStore:
         return self.submit_many([report])[0]
 
     # -- claim / lease ---------------------------------------------------------------------
-    def claim(self, worker_id: str, kind: WorkerKind, takeover_before_s: float = 3.0) -> Claim | None:
+    def claim(self, worker_id: str, kind: WorkerKind, takeover_before_s: float | None = None) -> Claim | None:
         """The highest-priority pending item under a new lease, or None (empty, or budget spent)."""
         now = time.time()
+        kind = WorkerKind(kind)
+        takeover_before_s = self.takeover_before_s if takeover_before_s is None else float(takeover_before_s)
         with self._tx() as db:
             budget = self.budgets.get(kind.value)
             if budget is not None:
@@ -280,10 +299,10 @@ class QueueStore:
         return [r[0] for r in rows]
 
     # -- answer ----------------------------------------------------------------------------
-    def answer(self, record: TakeoverRecord, verify: Verifier | None = None) -> QueueItem:
+    def answer(self, record: TakeoverRecord) -> QueueItem:
         """Validate and commit a worker's answer.
 
-        The lease must be current; the record must answer the claimed report; ``verify``
+        The lease must be current; the record must answer the claimed report; the verifier
         (re-simulation) must accept it. Verification runs outside the database lock.
         """
         now = time.time()
@@ -297,10 +316,11 @@ class QueueStore:
         if record.episode_id != item_id:
             raise AnswerRejected(f"answer names episode {record.episode_id}, but lease {record.lease_id} holds {item_id}")
         stored = FailureReport.model_validate_json(report_json)
-        if record.report != stored:
-            raise AnswerRejected(f"answer for {item_id}: its report is not the one that was claimed")
-        if verify is not None:
-            verify(record, stored)
+        if not record.answers(stored):
+            raise AnswerRejected(f"answer for {item_id}: it names report SHA-256 {record.report_sha256[:12]}…, not the "
+                                 "report that was claimed")
+        if self.verifier is not None:
+            self.verifier(record, stored)
         with self._tx() as db:
             self._leased(db, record.lease_id, time.time())  # still ours after the (slow) verification
             db.execute("UPDATE items SET state='answered', record=?, answered_kind=?, answered_round=?, lease_id=NULL, "
@@ -311,24 +331,53 @@ class QueueStore:
             self._event(db, item_id, ItemState.ANSWERED, now, record.worker_id, detail)
         return self.show(item_id)
 
-    def consume(self, item_ids: list[str], round_: int) -> list[str]:
-        """Mark answered items as used by learner round ``round_``; the queue's round moves past it."""
+    def answered(self, limit: int = 100, after: str | None = None) -> TakeoverPage:
+        """A page of answered takeovers (report and record), highest priority first.
+
+        ``after`` is the ``next`` cursor of the previous page (keyset pagination on priority,
+        submission time and id: an item answered meanwhile never shifts a page).
+        """
+        sql = "SELECT priority, submitted_at, id, report, record FROM items WHERE state='answered'"
+        args: tuple = ()
+        if after is not None:
+            try:
+                p, t, i = json.loads(after)
+                p, t, i = float(p), float(t), str(i)
+            except (ValueError, TypeError) as exc:
+                raise BadInputError(f"answered: cursor {after!r} is not one this queue gave out ({exc})") from None
+            sql += " AND (priority < ? OR (priority = ? AND (submitted_at > ? OR (submitted_at = ? AND id > ?))))"
+            args = (p, p, t, t, i)
+        with self._lock:
+            rows = self._conn.execute(sql + " ORDER BY priority DESC, submitted_at, id LIMIT ?",
+                                      (*args, int(limit) + 1)).fetchall()
+        more = len(rows) > limit
+        rows = rows[:limit]
+        items = [AnsweredTakeover(report=FailureReport.model_validate_json(r[3]),
+                                  record=TakeoverRecord.model_validate_json(r[4])) for r in rows]
+        nxt = json.dumps([rows[-1][0], rows[-1][1], rows[-1][2]]) if more and rows else None
+        return TakeoverPage(items=items, next=nxt)
+
+    def consume(self, ids: list[str], round_: int) -> ConsumeResult:
+        """Mark answered items as used by learner round ``round_``; the queue's round moves past it.
+
+        Items that are not answered (unknown, or in another state) are skipped, each with why.
+        """
         now = time.time()
+        done, skipped = [], {}
         with self._tx() as db:
-            done = []
-            for item_id in item_ids:
+            for item_id in ids:
                 row = db.execute("SELECT state FROM items WHERE id=?", (item_id,)).fetchone()
-                if row is None:
-                    raise UnknownItemError(f"unknown item {item_id!r}")
-                if row[0] != ItemState.ANSWERED.value:
-                    raise QueueError(f"item {item_id} is {row[0]}; only answered items can be consumed")
+                if row is None or row[0] != ItemState.ANSWERED.value:
+                    skipped[item_id] = "unknown item" if row is None else f"{row[0]}, not answered"
+                    continue
                 db.execute("UPDATE items SET state='consumed', consumed_round=?, updated_at=? WHERE id=?",
                            (round_, now, item_id))
                 self._event(db, item_id, ItemState.CONSUMED, now, None, f"round {round_}")
                 done.append(item_id)
-            db.execute("UPDATE meta SET value=? WHERE key='round' AND CAST(value AS INTEGER) <= ?",
-                       (str(round_ + 1), round_))
-        return done
+            if done:
+                db.execute("UPDATE meta SET value=? WHERE key='round' AND CAST(value AS INTEGER) <= ?",
+                           (str(round_ + 1), round_))
+        return ConsumeResult(consumed=done, skipped=skipped)
 
     # -- queries ---------------------------------------------------------------------------
     _COLS = ("id, state, family, reason, severity, priority, cluster, attempts, submitted_at, updated_at, "
@@ -348,24 +397,22 @@ class QueueStore:
         with self._lock:
             row = self._conn.execute(f"SELECT {self._COLS}, report, record FROM items WHERE id=?", (item_id,)).fetchone()
             if row is None:
-                import difflib
-
                 ids = [r[0] for r in self._conn.execute("SELECT id FROM items ORDER BY submitted_at DESC LIMIT 1000")]
-                close = [i for i in ids if i.startswith(item_id)] or difflib.get_close_matches(item_id, ids, n=3)
-                raise UnknownItemError(f"unknown item {item_id!r}" + (f"; did you mean {', '.join(close)}?" if close else ""))
+                raise NotFoundError("item", item_id, ids, hint=None if ids else "; the queue is empty")
         return self._item(row, full=True)
 
     def ls(self, state: ItemState | None = None, limit: int = 100) -> list[QueueItem]:
+        """Items (without their report and record), highest priority first."""
         sql = f"SELECT {self._COLS} FROM items"
         args: tuple = ()
         if state is not None:
             sql += " WHERE state=?"
             args = (state.value,)
         with self._lock:
-            rows = self._conn.execute(sql + " ORDER BY priority DESC, submitted_at LIMIT ?", (*args, limit)).fetchall()
+            rows = self._conn.execute(sql + " ORDER BY priority DESC, submitted_at, id LIMIT ?", (*args, limit)).fetchall()
         return [self._item(r) for r in rows]
 
-    def stats(self, window_s: float = 600.0) -> dict[str, Any]:
+    def stats(self, window_s: float = 600.0) -> QueueStats:
         now = time.time()
         with self._lock:
             depth = {s.value: 0 for s in ItemState}
@@ -379,7 +426,8 @@ class QueueStore:
                 "FROM items GROUP BY family").fetchall()}
             clusters = self._conn.execute("SELECT COUNT(DISTINCT cluster) FROM items").fetchone()[0]
         minutes = window_s / 60.0
-        return {"depth": depth, "oldest_pending_age_s": (now - oldest) if oldest else None,
-                "answers_per_minute": {k: round(v / minutes, 3) for k, v in per_kind.items()},
-                "window_s": window_s, "round": self.round, "clusters": clusters, "by_family": by_family,
-                "budgets": self.budgets}
+        return QueueStats(depth=depth, oldest_pending_age_s=(now - oldest) if oldest else None,
+                          answers_per_minute={k: round(v / minutes, 3) for k, v in per_kind.items()},
+                          window_s=window_s, round=self.round, clusters=clusters,
+                          by_family={f: {k: int(v or 0) for k, v in c.items()} for f, c in by_family.items()},
+                          budgets=self.budgets)

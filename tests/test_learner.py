@@ -19,22 +19,22 @@ import pytest
 import torch
 from tensordict import TensorDict
 
-from corevla.config import load_config
+from corevla.config import Method, PreferenceLoss, load_config
 from corevla.episode.rollout import run_episode
-from corevla.errors import CorevlaError
+from corevla.errors import BadInputError, CorevlaError, NotFoundError
 from corevla.policy.builtin import NetworkPolicy
 from corevla.policy.checkpoint import weights_bytes
 from corevla.policy.network import PolicySpec, build_policy
-from corevla.registry_api import SearchQuery, UnknownReferenceError, VersionDraft
+from corevla.registry_api import SearchQuery, VersionDraft
 from corevla.scenarios import ScenarioSuite
 from corevla.schemas import FailureReason, FailureReport
-from corevla.takeover import Claim, TakeoverOutcome, TakeoverRecord, WorkerKind
+from corevla.takeover import AnsweredTakeover, Claim, TakeoverOutcome, TakeoverRecord, WorkerKind, report_sha256
 from corevla.transport import free_port
 from learner.data import load_dataset
 from learner.demos import collect, nominal_tasks
-from learner.losses import gather_logp, preference_loss
+from learner.losses import gather_logp, preference_loss, refinement_loss
 from learner.pairs import PairSet
-from learner.rounds import RoundError, pending_rounds, read_takeovers, run_round
+from learner.rounds import pending_rounds, read_takeovers, run_round
 from learner.train import RoundParams, TrainingDiverged, bc_eval, clone, dpo_round, drift, fit_bc, pair_accuracy
 from registry.store import RegistryStore
 from takeover.oracle import oracle_answer
@@ -158,6 +158,125 @@ def test_nan_loss_stops_the_round_naming_the_batch():
         dpo_round(clone(reference), reference, pairs, None, RoundParams(epochs=1))
 
 
+
+def _loss_batches(reference, n: int = 32, q: int = 3, t: int = 4):
+    """A state, trajectory, anchor and retention batch with the reference's log-probabilities."""
+    pairs = synthetic_pairs(reference, n=n)
+    state = pairs.state.clone()
+    traj = TensorDict({"chosen_observation": synthetic_obs(q * t, 1).reshape(q, t, F, N, D),
+                       "rejected_observation": synthetic_obs(q * t, 2).reshape(q, t, F, N, D),
+                       "chosen_action": torch.arange(q * t).reshape(q, t) % A,
+                       "rejected_action": (torch.arange(q * t).reshape(q, t) + 2) % A,
+                       "chosen_weight": torch.ones(q, t), "rejected_weight": torch.ones(q, t)}, batch_size=[q, t])
+    keep = retention_states(n=16)
+    with torch.no_grad():
+        lp = torch.log_softmax(reference(state["observation"]), -1)
+        state["ref_chosen"] = gather_logp(lp, state["chosen"])
+        state["ref_rejected"] = gather_logp(lp, state["rejected"])
+        for side in ("chosen", "rejected"):
+            obs = traj[f"{side}_observation"].reshape(q * t, F, N, D)
+            traj[f"ref_{side}"] = gather_logp(torch.log_softmax(reference(obs), -1),
+                                              traj[f"{side}_action"].reshape(-1)).reshape(q, t)
+        ret = TensorDict({"observation": keep["observation"],
+                          "ref_logp": torch.log_softmax(reference(keep["observation"]), -1)}, batch_size=[16])
+    return state, traj, pairs.anchor, ret
+
+
+def test_refinement_loss_returns_named_parts_that_add_up_to_the_total():
+    reference = build_policy(SPEC, seed=0).eval()
+    policy = clone(reference)
+    with torch.no_grad():  # move the policy off the reference so that every part is non-zero
+        for p in policy.parameters():
+            p.add_(0.05 * torch.randn(p.shape, generator=torch.Generator().manual_seed(p.numel())))
+    state, traj, anchor, ret = _loss_batches(reference)
+    parts = refinement_loss(policy, state, traj, anchor, ret, beta=0.5, kind=PreferenceLoss.SIGMOID,
+                            label_smoothing=0.0, anchor=0.7, kl=0.3)
+    for name in ("loss", "preference", "trajectory", "anchor_nll", "kl", "rewards_chosen", "rewards_rejected",
+                 "rewards_accuracies", "rewards_margins", "logps_chosen", "logps_rejected", "trajectory_accuracies",
+                 "trajectory_margins"):
+        value = getattr(parts, name)
+        assert isinstance(value, torch.Tensor) and value.shape == () and torch.isfinite(value), name
+    assert parts.kl.item() > 0 and parts.anchor_nll.item() > 0
+    assert (parts.anchor_weight, parts.kl_weight) == (0.7, 0.3)
+    total = parts.preference + parts.trajectory + 0.7 * parts.anchor_nll + 0.3 * parts.kl
+    assert torch.equal(parts.loss, total)  # bit for bit: the same additions in the same order
+    assert parts.loss.requires_grad and not parts.rewards_margins.requires_grad
+    assert list(parts.metrics()) == ["loss/preference", "rewards/chosen", "rewards/rejected", "rewards/accuracies",
+                                     "rewards/margins", "logps/chosen", "logps/rejected", "loss/trajectory",
+                                     "trajectory/accuracies", "trajectory/margins", "nll", "kl", "loss"]
+    assert not any(v.requires_grad for v in parts.metrics().values())
+    # absent batches: absent parts, not in the sum nor in the metrics; the kind may be a string
+    bare = refinement_loss(policy, state, None, None, None, beta=0.5, kind="ipo", anchor=0.7, kl=0.3)
+    assert bare.trajectory is None and bare.anchor_nll is None and bare.kl is None
+    assert torch.equal(bare.loss, bare.preference) and (bare.anchor_weight, bare.kl_weight) == (0.0, 0.0)
+    assert set(bare.metrics()) == {"loss", "loss/preference", "rewards/chosen", "rewards/rejected",
+                                   "rewards/accuracies", "rewards/margins", "logps/chosen", "logps/rejected"}
+    # a round logs exactly these keys (means over the epoch's steps)
+    pairs = synthetic_pairs(reference, n=32)
+    [row] = dpo_round(clone(reference), reference, pairs, retention_states(n=16), RoundParams(epochs=1))
+    assert set(row) - {"epoch", "wall_s"} == {"loss", "loss/preference", "rewards/chosen", "rewards/rejected",
+                                              "rewards/accuracies", "rewards/margins", "logps/chosen",
+                                              "logps/rejected", "nll", "kl"}
+
+
+def test_loss_shape_mismatches_are_refused_naming_the_shapes():
+    reference = build_policy(SPEC, seed=0).eval()
+    state, traj, anchor, ret = _loss_batches(reference, n=32)
+    kw = dict(beta=0.5, anchor=1.0, kl=1.0)
+    short = {k: state[k] for k in state.keys()}
+    short["chosen"] = short["chosen"][:31]
+    with pytest.raises(ValueError, match=r"state batch: 'chosen' has shape \(31,\), expected \(32,\) .*"
+                                         rf"\(32, {F}, {N}, {D}\)"):
+        refinement_loss(reference, short, None, None, None, **kw)
+    flat = {k: traj[k] for k in traj.keys()}
+    flat["rejected_action"] = flat["rejected_action"].reshape(-1)
+    with pytest.raises(ValueError, match=r"trajectory batch: 'rejected_action' has shape \(12,\), expected \(3, 4\) "
+                                         r"\(\(Q, T\)"):
+        refinement_loss(reference, state, flat, None, None, **kw)
+    with pytest.raises(ValueError, match=r"trajectory batch: 'chosen_observation' has shape \(12,\), expected "
+                                         r"\(Q, T, \.\.\.\)"):
+        refinement_loss(reference, state, {**flat, "chosen_observation": torch.zeros(12)}, None, None, **kw)
+    anchor_bad = {"observation": anchor["observation"], "action": anchor["action"], "weight": torch.ones(5)}
+    with pytest.raises(ValueError, match=r"anchor batch: 'weight' has shape \(5,\), expected \(32,\)"):
+        refinement_loss(reference, state, None, anchor_bad, None, **kw)
+    ret_bad = {"observation": ret["observation"], "ref_logp": ret["ref_logp"][:, :3]}
+    with pytest.raises(ValueError, match=rf"retention batch: 'ref_logp' has shape \(16, 3\), expected \(16, {A}\)"):
+        refinement_loss(reference, state, None, None, ret_bad, **kw)
+    with pytest.raises(ValueError, match=r"retention batch: 'ref_logp' has shape \(8, 5\), expected \(B, A\)"):
+        refinement_loss(reference, state, None, None, {**ret_bad, "ref_logp": torch.zeros(8, 5)}, **kw)
+    with pytest.raises(ValueError, match=r"got shapes \(2,\), \(2,\), \(3,\), \(2,\)"):
+        preference_loss(torch.zeros(2), torch.zeros(2), torch.zeros(3), torch.zeros(2), beta=0.5)
+    with pytest.raises(ValueError, match="unknown preference loss 'kto'; expected one of sigmoid, ipo, hinge"):
+        refinement_loss(reference, state, None, None, None, kind="kto", **kw)
+    # the enum and its value are the same loss
+    pi = torch.tensor([-1.0, -0.5])
+    assert torch.equal(preference_loss(pi, pi - 1, pi, pi, beta=0.5, kind=PreferenceLoss.IPO).losses,
+                       preference_loss(pi, pi - 1, pi, pi, beta=0.5, kind="ipo").losses)
+
+
+def test_method_hyper_parameters_from_config_zero_the_ablation_and_stay_plain_json():
+    cfg = load_config(None, ["learner.anchor=0.5", "learner.kl=2.0", "learner.loss=ipo", "learner.epochs=7",
+                             "learner.seed=3"])
+    dpo = RoundParams.from_config(cfg, "dpo")
+    assert dpo.method is Method.DPO and dpo.loss is PreferenceLoss.IPO
+    assert (dpo.anchor, dpo.kl, dpo.epochs, dpo.seed) == (0.5, 2.0, 7, 3)
+    ablation = RoundParams.from_config(cfg, Method.DPO_NO_ANCHOR)
+    assert ablation.method is Method.DPO_NO_ANCHOR and (ablation.anchor, ablation.kl) == (0.0, 0.0)
+    assert RoundParams.from_config(cfg, "bc").method is Method.BC
+    doc = ablation.as_dict()
+    assert doc["method"] == "dpo-no-anchor" and doc["loss"] == "ipo"
+    assert type(doc["method"]) is str and type(doc["loss"]) is str  # plain JSON values: round ids hash them
+    assert list(doc) == ["method", "loss", "beta", "label_smoothing", "anchor", "kl", "epochs", "lr", "batch_size",
+                         "trajectory_batch", "min_steps_per_epoch", "max_grad_norm", "seed"]
+    assert RoundParams(**json.loads(json.dumps(doc))) == ablation  # a manifest read back from disk
+    assert RoundParams(method="bc").method is Method.BC
+    with pytest.raises(ValueError, match="method 'ppo': expected one of dpo, bc, dpo-no-anchor"):
+        RoundParams.from_config(cfg, "ppo")
+    with pytest.raises(ValueError, match="method 'ppo': expected one of dpo, bc, dpo-no-anchor"):
+        RoundParams(method="ppo")
+    with pytest.raises(ValueError, match="loss 'kto': expected one of sigmoid, ipo, hinge"):
+        RoundParams(loss="kto")
+
 # -- the pre-stage on real demonstrations ----------------------------------------------------
 def test_behaviour_cloning_reduces_held_out_loss(suite):
     nominal = [suite.get("highway-dense"), suite.get("merge-ramp")]
@@ -178,7 +297,7 @@ SMALL = ["learner.dagger_rounds=1", "learner.dagger_episodes=4", "learner.pretra
          "learner.eval_seeds=1", "learner.epochs=4", "learner.retention_episodes=4"]
 
 
-def _records(store, suite, cfg, family: str = "cut-in", want: int = 3) -> list[TakeoverRecord]:
+def _records(store, suite, cfg, family: str = "cut-in", want: int = 3) -> list[AnsweredTakeover]:
     """Failures of the champion on ``family``'s collection seeds, answered by the oracle."""
     policy = NetworkPolicy.from_registry(store, "@champion")
     fam = suite.get(family)
@@ -191,7 +310,7 @@ def _records(store, suite, cfg, family: str = "cut-in", want: int = 3) -> list[T
                       attempts=1, report=res.failure_report, takeover_before_s=3.0)
         rec = oracle_answer(claim, suite, cfg.detectors, worker_id="oracle-test")
         if rec.outcome == TakeoverOutcome.RECOVERED:
-            out.append(rec)
+            out.append(AnsweredTakeover(report=res.failure_report, record=rec))
         if len(out) == want:
             break
     assert out, f"the pre-stage clone did not fail on {family} (cannot build takeovers)"
@@ -206,7 +325,7 @@ def trained(tmp_path_factory):
     wd = tmp_path_factory.mktemp("learner")
     cfg = load_config(None, [f"run.workdir={wd}", *SMALL])
     store = RegistryStore(cfg.registry.store_root(wd))
-    summary = run_pretrain(cfg, store, episodes=6)
+    summary = run_pretrain(cfg, store, episodes=6).to_json()
     suite = ScenarioSuite.default()
     records = _records(store, suite, cfg)
     (wd / "takeovers.jsonl").write_text("".join(r.model_dump_json(by_alias=True) + "\n" for r in records))
@@ -252,9 +371,9 @@ def test_pairs_from_real_takeovers_replay_the_episode(trained):
     assert [t["id"] for t in m["takeovers"]] == [r.episode_id for r in recs]
     assert sum(t["states"] for t in m["takeovers"]) == pairs.anchor.batch_size[0]
     for t, r in zip(m["takeovers"], recs):  # the chosen side is the takeover, step for step
-        assert t["states"] <= len(r.takeover_actions) and t["start_step"] == r.start_step
+        assert t["states"] <= len(r.record.takeover_actions) and t["start_step"] == r.record.start_step
     rows = pairs.anchor["takeover"] == 0
-    assert pairs.anchor["action"][rows].tolist() == recs[0].takeover_actions[:int(rows.sum())]
+    assert pairs.anchor["action"][rows].tolist() == recs[0].record.takeover_actions[:int(rows.sum())]
     # chosen != rejected in every per-state pair, and rejected is the reference's greedy action
     assert bool((pairs.state["chosen"] != pairs.state["rejected"]).all())
     with torch.no_grad():
@@ -267,7 +386,7 @@ def test_pairs_from_real_takeovers_replay_the_episode(trained):
     traj = pairs.trajectory[0]
     n_rej = int((traj["rejected_weight"] > 0).sum())
     key = recs[0].report.replay_key
-    assert traj["rejected_action"][:n_rej].tolist() == [a for a in key.actions[recs[0].start_step:]][:n_rej]
+    assert traj["rejected_action"][:n_rej].tolist() == [a for a in key.actions[recs[0].record.start_step:]][:n_rej]
 
 
 def test_round_publishes_a_candidate_whose_lineage_names_parent_and_takeovers(trained, tmp_path):
@@ -275,7 +394,7 @@ def test_round_publishes_a_candidate_whose_lineage_names_parent_and_takeovers(tr
     cfg = trained["cfg"].with_workdir(tmp_path)
     store = RegistryStore(cfg.registry.store_root(tmp_path))
     try:
-        res = run_round(cfg, store, trained["records"], base="@champion", method="dpo")
+        res = run_round(cfg, store, trained["records"], base="@champion", method="dpo").to_json()
         rec = store.resolve(res["version"])
         assert rec.parents == ["policy@v1"] and rec.producer == "learner" and rec.round == 1
         assert [t["id"] for t in rec.data_manifest["takeovers"]] == [r.episode_id for r in trained["records"]]
@@ -289,13 +408,13 @@ def test_round_publishes_a_candidate_whose_lineage_names_parent_and_takeovers(tr
         assert manifest["state_pairs"] == state.batch_size[0] == rec.metrics["data/state_pairs"]
         # the same round again is found by its tag, not published twice
         again = run_round(cfg, store, trained["records"], base="policy@v1", method="dpo")
-        assert again["version"] == res["version"] and again["resumed"]
+        assert again.version == res["version"] and again.resumed
         # the baselines run on the same data
         for method in ("bc", "dpo-no-anchor"):
             b = run_round(cfg, store, trained["records"], base="policy@v1", method=method)
-            brec = store.resolve(b["version"])
+            brec = store.resolve(b.version)
             assert brec.tags["method"] == method and brec.parents == ["policy@v1"]
-        assert store.resolve(b["version"]).hyperparams["anchor"] == 0.0
+        assert store.resolve(b.version).hyperparams["anchor"] == 0.0
     finally:
         store.close()
 
@@ -309,9 +428,9 @@ def test_bad_rounds_are_refused_before_training(trained, tmp_path):
     src.close()
     try:
         n = len(store.versions())
-        with pytest.raises(RoundError, match="the set is empty"):
+        with pytest.raises(BadInputError, match="the set is empty"):
             run_round(cfg, store, [], base="@champion")
-        with pytest.raises(UnknownReferenceError, match="policy@v9"):
+        with pytest.raises(NotFoundError, match="policy@v9"):
             run_round(cfg, store, trained["records"], base="v9")
         three = PolicySpec(frames=3)
         store.publish(weights_bytes(build_policy(three, seed=0)), three.model_dump(mode="json"),
@@ -327,11 +446,11 @@ def test_bad_rounds_are_refused_before_training(trained, tmp_path):
         report = FailureReport(episode_id=key.episode_id, sender="test", reason=FailureReason.NEAR_MISS, severity=0.1,
                                step=len(key.actions), time=1.0, policy_version="policy@v1", trigger_score=0.1,
                                detections=[], replay_key=key, metrics={}, created_at=time.time())
-        agree = TakeoverRecord(episode_id=key.episode_id, report=report, worker_id="t", worker_kind=WorkerKind.ORACLE,
-                               lease_id="l", start_step=0, takeover_actions=list(key.actions), outcome="recovered",
-                               success=True)
-        with pytest.raises(RoundError, match="agrees with the takeover action at every weighted state"):
-            run_round(cfg, store, [agree], base="v1")
+        agree = TakeoverRecord(episode_id=key.episode_id, report_sha256=report_sha256(report), worker_id="t",
+                               worker_kind=WorkerKind.ORACLE, lease_id="l", start_step=0,
+                               takeover_actions=list(key.actions), outcome="recovered", success=True)
+        with pytest.raises(BadInputError, match="agrees with the takeover action at every weighted state"):
+            run_round(cfg, store, [AnsweredTakeover(report=report, record=agree)], base="v1")
         assert len(store.versions()) == n + 1  # only the v2 published above
     finally:
         store.close()
@@ -440,9 +559,14 @@ def test_learner_worker_runs_a_round_when_takeovers_arrive(trained, tmp_path):
         _, stderr = worker.communicate(timeout=300)
         assert worker.returncode == 0, stderr
         assert "round done: policy@v2" in stderr
-        assert client.stats()["depth"]["consumed"] == 2
+        assert client.stats().depth["consumed"] == 2
         # asked over zenoh: a worker whose trigger is out of reach runs a round on request
-        from corevla.rpc import RpcClient
+        from corevla.errors import WireError
+        from corevla.rpc import Request, RpcClient
+        from learner.worker import RoundRequest
+
+        class Raw(Request):  # a request the worker's own model would refuse to build
+            method: str
 
         client.submit(trained["records"][2].report)
         work = _run(["takeover", "--worker", "oracle", "--until-empty", "--connect", ep, *common], tmp_path)
@@ -450,7 +574,7 @@ def test_learner_worker_runs_a_round_when_takeovers_arrive(trained, tmp_path):
         asked = _start(["learner", "serve", "--connect", ep, *common, "--set", "learner.trigger_takeovers=100",
                         "--set", "learner.poll_s=0.5", "--set", "learner.epochs=2"], tmp_path)
         procs.append(asked)
-        rpc = RpcClient(session, f"corevla/{run}/learner", timeout=2.0)
+        rpc = RpcClient(session, Keys("corevla", run).learner, timeout=2.0)
         deadline = time.time() + 120
         while True:
             try:
@@ -459,14 +583,14 @@ def test_learner_worker_runs_a_round_when_takeovers_arrive(trained, tmp_path):
             except Exception:
                 assert time.time() < deadline and asked.poll() is None
                 time.sleep(0.5)
-        assert rpc.call("round", method="dpo")["queued"]
+        assert rpc.call("round", RoundRequest(method="dpo"))["queued"]
         while not rpc.call("status")["rounds"]:
             assert time.time() < deadline, "the requested round did not run"
             time.sleep(0.5)
         [entry] = rpc.call("status")["rounds"]
         assert entry["ok"] and entry["version"] == "policy@v3" and entry["consumed"] == 1
-        with pytest.raises(Exception, match="method 'ppo'"):
-            rpc.call("round", method="ppo")
+        with pytest.raises(WireError, match="method: Input should be 'dpo', 'bc' or 'dpo-no-anchor'"):
+            rpc.call("round", Raw(method="ppo"))
     finally:
         session.close()
         for p in procs:
@@ -510,8 +634,8 @@ def test_a_round_killed_mid_training_reruns_from_its_manifest(trained, tmp_path)
 
 def test_embedded_run_drives_the_champion_then_learn_from_the_workdir_queue(trained, tmp_path):
     """`corevla run` with actors on registry:@champion (the launcher starts the registry service),
-    then `corevla learn --from-queue` with no service running: the workdir's queue is served
-    in-process, the round publishes v2 and consumes what the run's oracle answered."""
+    then `corevla learn --from-queue` with no service running: it reads the workdir's queue
+    database itself, the round publishes v2 and consumes what the run's oracle answered."""
     _copy_workdir(trained["workdir"], tmp_path)
     common = ["--workdir", tmp_path]
     run = _run(["run", "--actors", "1", "--episodes", "3", "--json", *common, "--set", "actor.policy=registry:@champion",

@@ -9,8 +9,8 @@ import pytest
 import torch
 from tensordict import TensorDict
 
+from corevla.errors import BadInputError, IntegrityError
 from corevla.policy.checkpoint import (
-    CheckpointError,
     file_sha256,
     load_checkpoint,
     save_checkpoint,
@@ -209,7 +209,7 @@ def test_checkpoint_round_trip(tmp_path, net):
 
 def test_checkpoint_refuses_overwrite(tmp_path, net):
     d = save_checkpoint(tmp_path / "ckpt", net, metadata={"v": 1})
-    with pytest.raises(CheckpointError, match="not empty"):
+    with pytest.raises(BadInputError, match="not empty"):
         save_checkpoint(d, net, metadata={"v": 2})
     save_checkpoint(d, net, metadata={"v": 2}, overwrite=True)
     assert load_checkpoint(d)[1] == {"v": 2}
@@ -217,7 +217,7 @@ def test_checkpoint_refuses_overwrite(tmp_path, net):
     empty = tmp_path / "empty"
     empty.mkdir()
     save_checkpoint(empty, net)  # an existing empty directory is fine
-    with pytest.raises(CheckpointError, match="JSON"):
+    with pytest.raises(BadInputError, match="JSON"):
         save_checkpoint(tmp_path / "bad", net, metadata={"x": object()})
     assert not (tmp_path / "bad").exists()
 
@@ -229,7 +229,7 @@ def test_checkpoint_corrupted_weights(tmp_path, net):
     data = bytearray(w.read_bytes())
     data[len(data) // 2] ^= 0x01
     w.write_bytes(bytes(data))
-    with pytest.raises(CheckpointError) as info:
+    with pytest.raises(IntegrityError) as info:
         load_checkpoint(d)
     msg = str(info.value)
     assert expected in msg and file_sha256(w) in msg and "weights.safetensors" in msg
@@ -239,12 +239,12 @@ def test_checkpoint_corrupted_weights(tmp_path, net):
 def test_checkpoint_missing_file(tmp_path, net, name):
     d = save_checkpoint(tmp_path / "ckpt", net)
     (d / name).unlink()
-    with pytest.raises(CheckpointError, match="missing"):
+    with pytest.raises(IntegrityError, match="missing"):
         load_checkpoint(d)
 
 
 def test_checkpoint_missing_directory(tmp_path):
-    with pytest.raises(CheckpointError, match="does not exist"):
+    with pytest.raises(IntegrityError, match="does not exist"):
         load_checkpoint(tmp_path / "nope" / "policy.json")
 
 
@@ -258,7 +258,7 @@ def _edit_sidecar(d, fn):
 def test_checkpoint_bad_spec(tmp_path, net):
     d = save_checkpoint(tmp_path / "ckpt", net)
     _edit_sidecar(d, lambda doc: doc["spec"].update(heads=3))
-    with pytest.raises(CheckpointError, match="invalid policy spec") as info:
+    with pytest.raises(IntegrityError, match="invalid policy spec") as info:
         load_checkpoint(d)
     assert "heads=3" in str(info.value) and "embed_dim=64" in str(info.value)
 
@@ -266,16 +266,16 @@ def test_checkpoint_bad_spec(tmp_path, net):
 def test_checkpoint_bad_json_and_format(tmp_path, net):
     d = save_checkpoint(tmp_path / "ckpt", net)
     _edit_sidecar(d, lambda doc: doc.update(format="corevla.policy/99"))
-    with pytest.raises(CheckpointError, match="unknown format"):
+    with pytest.raises(IntegrityError, match="unknown format"):
         load_checkpoint(d)
     (d / "policy.json").write_text("{not json")
-    with pytest.raises(CheckpointError, match="invalid JSON"):
+    with pytest.raises(IntegrityError, match="invalid JSON"):
         load_checkpoint(d)
 
 
 def test_checkpoint_weights_do_not_fit_spec(tmp_path, net):
     d = save_checkpoint(tmp_path / "ckpt", net)
     _edit_sidecar(d, lambda doc: doc["spec"].update(hidden=32))  # hash still matches
-    with pytest.raises(CheckpointError, match="shape mismatches") as info:
+    with pytest.raises(IntegrityError, match="shape mismatches") as info:
         load_checkpoint(d)
     assert "encoder.0.0.weight" in str(info.value)

@@ -16,17 +16,13 @@ import pytest
 
 from corevla.policy.checkpoint import save_checkpoint, weights_bytes
 from corevla.policy.network import PolicySpec, build_policy
+from corevla.errors import BadInputError, CorevlaError, IntegrityError, NotFoundError, ServiceUnavailable
 from corevla.registry_api import (
     AliasConflictError,
     AliasMove,
-    BadReferenceError,
     GateAnnotation,
-    IntegrityError,
     ProtectedAliasError,
-    RegistryError,
     SearchQuery,
-    StoreError,
-    UnknownReferenceError,
     VersionDraft,
     load_policy,
     parse_ref,
@@ -64,7 +60,7 @@ class Service:
             try:
                 self.client.ping()
                 break
-            except RegistryError:
+            except ServiceUnavailable:
                 if time.time() > deadline:
                     raise
                 time.sleep(0.05)
@@ -114,7 +110,7 @@ def test_parse_ref(text, expected):
 
 @pytest.mark.parametrize("text", ["", "x7", "@", "sha256:zz", "sha256:ab", "Bad Name@v1", "a@B!"])
 def test_parse_ref_refuses_garbage(text):
-    with pytest.raises(BadReferenceError):
+    with pytest.raises(BadInputError):
         parse_ref(text)
 
 
@@ -137,9 +133,9 @@ def test_publish_resolve_and_load(reg):
 
 def test_publish_refuses_weights_that_do_not_fit_the_spec(reg):
     other = weights_bytes(build_policy(PolicySpec(hidden=32), seed=0))
-    with pytest.raises(RegistryError, match="do not match the spec"):
+    with pytest.raises(BadInputError, match="do not match the spec"):
         reg.publish(other, spec_doc(), VersionDraft())
-    with pytest.raises(RegistryError, match="spec"):
+    with pytest.raises(BadInputError, match="spec"):
         reg.publish(weights(0), {"arch": "nope"}, VersionDraft())
     assert reg.versions() == []
 
@@ -148,12 +144,12 @@ def test_unknown_reference_lists_the_closest(reg):
     publish(reg, 0)
     publish(reg, 1)
     reg.set_alias("champion", "v1", by="test")
-    with pytest.raises(UnknownReferenceError) as info:
+    with pytest.raises(NotFoundError) as info:
         reg.resolve("v12")
     assert "policy@v1" in str(info.value) and "policy@v2" in str(info.value)
-    with pytest.raises(UnknownReferenceError, match="closest: policy@champion"):
+    with pytest.raises(NotFoundError, match="did you mean policy@champion"):
         reg.resolve("@champoin")
-    with pytest.raises(UnknownReferenceError):
+    with pytest.raises(NotFoundError):
         reg.resolve("sha256:00000000")
 
 
@@ -236,7 +232,7 @@ def test_lineage_search_and_diff(reg):
     v3_time = reg.resolve("v3").created_at
     assert labels(SearchQuery(since=v3_time)) == ["policy@v3", "policy@v4"]
     assert labels(SearchQuery(until=v3_time, producer="dpo")) == ["policy@v2"]
-    with pytest.raises(RegistryError, match="expected NAME OP NUMBER"):
+    with pytest.raises(BadInputError, match="expected NAME OP NUMBER"):
         reg.search(SearchQuery(metrics=["success ~ 3"]))
     d = reg.diff("v2", "v4")
     assert d["hyperparams"] == {"beta": {"a": 0.1, "b": 0.2}}
@@ -277,7 +273,7 @@ def test_gc_keeps_alias_targets_and_their_ancestors(reg):
     for ref in ("v1", "v2", "v3", "v5"):
         load_policy(reg, ref)
     assert reg.resolve("v4").pruned_at is not None  # the record and its lineage stay
-    with pytest.raises(RegistryError, match="garbage-collected"):
+    with pytest.raises(CorevlaError, match="garbage-collected"):
         load_policy(reg, "v4")
     assert reg.verify().ok
 
@@ -293,7 +289,7 @@ def test_export_and_import_round_trip(reg, tmp_path):
     assert net.spec == SPEC
     again = reg.publish(w, spec, VersionDraft(producer="import", tags={"imported_from": rec.label}))
     assert again.weights_sha256 == rec.weights_sha256 and again.number == 2
-    with pytest.raises(RegistryError, match="not empty"):
+    with pytest.raises(BadInputError, match="not empty"):
         export_version(reg, "v1", out)
 
 
@@ -323,17 +319,17 @@ def test_service_survives_malformed_queries(service):
         assert len(replies) == 1 and replies[0].err is not None, selector
         return json.loads(replies[0].err.payload.to_bytes())
 
-    assert err_of(keys.registry_rpc("resolve"), b"\xff not json")["type"] == "bad_request"
-    assert err_of(keys.registry_rpc("resolve"), b"[1, 2]")["type"] == "bad_request"
-    assert err_of(keys.registry_rpc("resolve"), b'{"ref": 5}')["type"] == "bad_request"
-    assert err_of(keys.registry_rpc("resolve"), b'{"ref": "v99"}')["type"] == "unknown_reference"
-    assert "known:" in err_of(keys.registry_rpc("frobnicate"), b"{}")["message"]
-    assert err_of(keys.registry_rpc("search"), b'{"limit": "many"}')["type"] == "bad_request"
-    assert err_of(keys.registry_rpc("publish"), b'{"sha256": "00", "size": 1}')["type"] == "bad_request"
-    assert err_of(keys.registry_blob("nothex"))["type"] == "bad_request"
-    assert err_of(keys.registry_blob("0" * 64))["type"] == "unknown_reference"
-    assert err_of(keys.registry_upload("0" * 64) + "?offset=5;size=2", b"abc")["type"] == "bad_request"
-    assert err_of(keys.registry_blob("0" * 64) + "?offset=x")["type"] == "bad_request"
+    assert err_of(keys.registry.rpc("resolve"), b"\xff not json")["type"] == "bad_request"
+    assert err_of(keys.registry.rpc("resolve"), b"[1, 2]")["type"] == "bad_request"
+    assert err_of(keys.registry.rpc("resolve"), b'{"ref": 5}')["type"] == "bad_request"
+    assert err_of(keys.registry.rpc("resolve"), b'{"ref": "v99"}')["type"] == "not_found"
+    assert "known:" in err_of(keys.registry.rpc("frobnicate"), b"{}")["message"]
+    assert err_of(keys.registry.rpc("search"), b'{"limit": "many"}')["type"] == "bad_request"
+    assert err_of(keys.registry.rpc("publish"), b'{"sha256": "00", "size": 1}')["type"] == "bad_request"
+    assert err_of(keys.registry.endpoint("blob", "nothex"))["type"] == "bad_request"
+    assert err_of(keys.registry.endpoint("blob", "0" * 64))["type"] == "not_found"
+    assert err_of(keys.registry.endpoint("upload", "0" * 64) + "?offset=5;size=2", b"abc")["type"] == "bad_request"
+    assert err_of(keys.registry.endpoint("blob", "0" * 64) + "?offset=x")["type"] == "bad_request"
     rec = publish(service.client, 0)  # and it still serves
     assert service.client.resolve("v1") == rec
 
@@ -427,20 +423,20 @@ def test_truncated_or_foreign_database_is_an_error(tmp_path):
     assert not (root / "registry.db-wal").exists()  # closed cleanly: everything is in the main file
     original = db.read_bytes()
     db.write_bytes(original[: len(original) // 3])
-    with pytest.raises(StoreError, match="registry.db"):
+    with pytest.raises(IntegrityError, match="registry.db"):
         RegistryStore(root)
     db.write_bytes(b"this is not sqlite at all" * 100)
-    with pytest.raises(StoreError, match="not a usable corevla registry database"):
+    with pytest.raises(IntegrityError, match="not a usable corevla registry database"):
         RegistryStore(root)
     db.unlink()
     foreign = sqlite3.connect(db)
     foreign.execute("CREATE TABLE stuff (x)")
     foreign.commit()
     foreign.close()
-    with pytest.raises(StoreError, match="not a registry"):
+    with pytest.raises(IntegrityError, match="not a registry"):
         RegistryStore(root)
     db.unlink()
-    with pytest.raises(StoreError, match="database is missing but 2 blob"):
+    with pytest.raises(IntegrityError, match="database is missing but 2 blob"):
         RegistryStore(root)  # blobs without their database: never a silently empty registry
 
 
@@ -456,7 +452,7 @@ def test_versions_are_immutable_in_the_database(tmp_path):
 
 
 def test_store_refuses_to_create_when_told_not_to(tmp_path):
-    with pytest.raises(StoreError, match="no registry here"):
+    with pytest.raises(NotFoundError, match="no registry here"):
         RegistryStore(tmp_path / "nothing", create=False)
 
 
@@ -501,7 +497,7 @@ def test_registry_cli_local_store(cli, tmp_path):
     found = json.loads(cli("registry", "search", "--tag", "round=1", "--json", *wd).stdout)
     assert [f["number"] for f in found] == [2]
     unknown = cli("registry", "show", "v9", *wd)
-    assert unknown.returncode == 2 and "closest" in unknown.stderr and "Traceback" not in unknown.stderr
+    assert unknown.returncode == 2 and "did you mean" in unknown.stderr and "Traceback" not in unknown.stderr
     assert cli("registry", "export", "@champion", tmp_path / "exp", *wd).returncode == 0
     imp = cli("registry", "import", tmp_path / "exp", "--json", *wd)
     assert imp.returncode == 0 and json.loads(imp.stdout)["tags"]["imported_from"] == "policy@v2"

@@ -10,11 +10,11 @@ import pytest
 from corevla.episode.rollout import run_episode
 from conftest import squash
 from corevla.config import DetectorsSection
-from corevla.errors import ReplayError, UnknownScenarioError
+from corevla.errors import ReplayError, NotFoundError
 from corevla.policy.builtin import FASTER, LANE_LEFT, LANE_RIGHT, SLOWER, make_policy
 from corevla.replay import TrajectoryDigest, package_versions, replay_env, state_bytes, verify
 from corevla.schemas import FailureReport, ReplayKey
-from orchestrator.replay_source import load_replay_source
+from corevla.replay_source import load_replay_source
 
 ROLL_FAMILY, ROLL_SEED = "cut-in", 1  # constant policy: near miss, then a collision at step 7
 
@@ -174,7 +174,7 @@ def test_replay_env_stops_at_a_step(long_episode):
 
 def test_replay_of_an_unknown_family_names_the_known_ones(long_episode):
     key = long_episode.replay_key.model_copy(update={"family": "vanished-family"})
-    with pytest.raises(UnknownScenarioError, match="merge-ramp"):
+    with pytest.raises(NotFoundError, match="merge-ramp"):
         verify(key)
 
 

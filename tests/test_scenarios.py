@@ -10,7 +10,7 @@ import pytest
 
 from corevla.episode.rollout import run_episode
 from corevla.config import load_config
-from corevla.errors import ConfigError, CorevlaError, UnknownScenarioError
+from corevla.errors import ConfigError, CorevlaError, NotFoundError
 from corevla.policy.builtin import SLOWER, make_policy
 from corevla.replay import state_bytes, verify
 from corevla.scenarios import ACTIONS
@@ -101,7 +101,7 @@ def test_env_config_holds_the_drawn_scenario(suite):
 
 
 def test_unknown_family_lists_the_known_ones(suite):
-    with pytest.raises(UnknownScenarioError) as info:
+    with pytest.raises(NotFoundError) as info:
         suite.get("no-such-family")
     err = info.value
     assert isinstance(err, CorevlaError) and isinstance(err, KeyError)
@@ -109,7 +109,7 @@ def test_unknown_family_lists_the_known_ones(suite):
     assert "no-such-family" in msg
     for name in suite.names():
         assert name in msg
-    with pytest.raises(UnknownScenarioError, match="Did you mean cut-in"):
+    with pytest.raises(NotFoundError, match="Did you mean cut-in"):
         suite.get("cut-inn")
 
 

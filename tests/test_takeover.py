@@ -1,5 +1,6 @@
-"""The takeover queue and its oracle worker: real SQLite, real zenoh sessions on loopback,
-real highway-env failures, real processes killed with SIGKILL."""
+"""The takeover queue and its oracle worker: one contract suite run against the store and the
+zenoh client, real SQLite, real zenoh sessions on loopback, real highway-env failures, real
+processes killed with SIGKILL."""
 
 from __future__ import annotations
 
@@ -15,17 +16,24 @@ import pytest
 from corevla.config import CorevlaConfig
 from corevla.episode.rollout import run_episode
 from corevla.episode.takeover import verify_record
+from corevla.errors import ExitCode, NotFoundError, StoreOwnedError
 from corevla.policy.builtin import make_policy
 from corevla.queue_client import QueueClient, Spool
 from corevla.scenarios.suite import ScenarioSuite
 from corevla.takeover import (
+    AnsweredTakeover,
     AnswerRejected,
     ItemState,
     LeaseError,
     TakeoverOutcome,
+    TakeoverQueue,
+    TakeoverRecord,
     WorkerKind,
+    all_answered,
+    report_sha256,
 )
 from corevla.transport import Keys, free_port, open_client, open_session
+from orchestrator.wiring import answer_verifier, run_worker_role
 from takeover.oracle import oracle_answer
 from takeover.queue_store import QueueStore, cluster_of
 from takeover.service import QueueService
@@ -48,42 +56,140 @@ def synthetic(report, i: int, **update):
     return report.model_copy(update={"episode_id": f"syn-{i:05d}", **update})
 
 
+def record_for(claim, worker: str = "w", **update) -> TakeoverRecord:
+    """A well-formed answer to ``claim`` (for queue-logic tests that do not re-simulate)."""
+    doc = dict(episode_id=claim.item_id, report_sha256=report_sha256(claim.report), worker_id=worker,
+               worker_kind=WorkerKind.ORACLE, lease_id=claim.lease_id, start_step=0, takeover_actions=[1, 1],
+               outcome=TakeoverOutcome.RECOVERED, success=True)
+    return TakeoverRecord(**{**doc, **update})
+
+
+STORE_KW = dict(lease_s=60, max_attempts=2, budgets={"human": 2})
+
+
 @pytest.fixture
 def store(tmp_path):
-    s = QueueStore(tmp_path / "queue.db", lease_s=60, max_attempts=2, budgets={"human": 2})
+    s = QueueStore(tmp_path / "queue.db", **STORE_KW)
     yield s
     s.close()
 
 
-# -- the store's logic, on a real SQLite file ------------------------------------------------
-def test_submit_is_idempotent_and_durable(store, failure, tmp_path):
-    a = store.submit(failure)
-    b = store.submit(failure)
+@pytest.fixture(params=["store", "zenoh"])
+def queue(request, tmp_path) -> TakeoverQueue:
+    """The same contract, against the store and the zenoh client of the service."""
+    if request.param == "store":
+        s = QueueStore(tmp_path / "queue.db", **STORE_KW)
+        yield s
+        s.close()
+    else:
+        served = Served(tmp_path, verify=False, **STORE_KW)
+        yield served.client
+        served.close()
+
+
+# -- the contract: the store and the zenoh client --------------------------------------------
+def test_submit_is_idempotent(queue, failure):
+    a = queue.submit(failure)
+    b = queue.submit(failure)
     assert a.created and not b.created and a.item_id == b.item_id == failure.episode_id
+    assert [i.id for i in queue.ls()] == [failure.episode_id]
+    assert queue.show(failure.episode_id).report == failure
+
+
+def test_submit_is_durable(store, failure, tmp_path):
+    store.submit(failure)
     store.close()
-    again = QueueStore(tmp_path / "queue.db")
-    try:
+    with QueueStore(tmp_path / "queue.db") as again:
         assert [i.id for i in again.ls()] == [failure.episode_id]
         assert again.show(failure.episode_id).report == failure
-    finally:
-        again.close()
 
 
-def test_priority_severity_rarity_novelty(store, failure):
-    store.submit(synthetic(failure, 1, severity=0.5))
-    store.submit(synthetic(failure, 2, severity=0.5))  # same family and cluster: less rare, less novel
-    store.submit(synthetic(failure, 3, severity=0.9))
-    p = {i.id: i.priority for i in store.ls()}
+def test_priority_severity_rarity_novelty(queue, failure):
+    queue.submit(synthetic(failure, 1, severity=0.5))
+    queue.submit(synthetic(failure, 2, severity=0.5))  # same family and cluster: less rare, less novel
+    queue.submit(synthetic(failure, 3, severity=0.9))
+    p = {i.id: i.priority for i in queue.ls()}
     assert p["syn-00001"] > p["syn-00002"]
-    claim = store.claim("w", WorkerKind.ORACLE)
+    claim = queue.claim("w", WorkerKind.ORACLE)
     assert claim.item_id == "syn-00003"  # most severe first
+    assert claim.takeover_before_s == 3.0  # the queue's default
 
 
+def test_leases_release_and_reject(queue, failure):
+    queue.submit(failure)
+    queue.submit(synthetic(failure, 1))
+    c = queue.claim("w", WorkerKind.ORACLE)
+    assert queue.extend(c.lease_id) >= c.lease_expires - 1
+    assert queue.release(c.lease_id, "shutting down").state == ItemState.PENDING
+    with pytest.raises(LeaseError):  # released: the lease is gone
+        queue.extend(c.lease_id)
+    c = queue.claim("w", WorkerKind.ORACLE)
+    dead = queue.reject(c.lease_id, "the replay key is from a broken build")
+    assert dead.state == ItemState.DEAD and "broken build" in dead.dead_reason
+    with pytest.raises(LeaseError):
+        queue.answer(record_for(c))
+
+
+def test_human_claims_skip_duplicate_clusters_and_respect_the_budget(queue, failure):
+    for i in range(4):
+        queue.submit(synthetic(failure, i))
+    other = synthetic(failure, 9, situation={**failure.situation, "ego_speed": 3.0})
+    queue.submit(other)
+    assert cluster_of(other) != cluster_of(failure)
+    h1 = queue.claim("alice", WorkerKind.HUMAN)
+    h2 = queue.claim("bob", WorkerKind.HUMAN)
+    assert cluster_of(h1.report) != cluster_of(h2.report)  # one human per cluster
+    assert queue.claim("carol", WorkerKind.HUMAN) is None  # clusters covered (and the budget of 2 is held)
+    assert queue.claim("oracle", WorkerKind.ORACLE) is not None  # oracles are not deduplicated
+
+
+def test_answers_are_read_in_pages_and_consumed_once(queue, failure):
+    for i in range(5):
+        queue.submit(synthetic(failure, i, severity=0.1 * (i + 1)))
+    for _ in range(5):
+        c = queue.claim("w", WorkerKind.ORACLE)
+        item = queue.answer(record_for(c))
+        assert item.state == ItemState.ANSWERED and item.record.report_sha256 == report_sha256(c.report)
+    first = queue.answered(limit=2)
+    assert len(first.items) == 2 and first.next is not None
+    every = all_answered(queue, page=2)
+    assert [t.episode_id for t in every][:2] == [t.episode_id for t in first.items]
+    listed = queue.ls(ItemState.ANSWERED)
+    assert sorted(t.episode_id for t in every) == [f"syn-{i:05d}" for i in range(5)]  # each once
+    assert [t.episode_id for t in every] == [i.id for i in listed]  # highest priority first
+    assert [i.priority for i in listed] == sorted((i.priority for i in listed), reverse=True)
+    assert all(isinstance(t, AnsweredTakeover) and t.record.answers(t.report) for t in every)
+    assert [t.episode_id for t in all_answered(queue, limit=3)] == [t.episode_id for t in every[:3]]
+    res = queue.consume([t.episode_id for t in every[:3]] + ["nothing-here"], 1)
+    assert res.consumed == [t.episode_id for t in every[:3]] and "unknown" in res.skipped["nothing-here"]
+    again = queue.consume([every[0].episode_id], 1)
+    assert again.consumed == [] and "consumed" in again.skipped[every[0].episode_id]
+    assert [t.episode_id for t in all_answered(queue)] == [t.episode_id for t in every[3:]]
+    stats = queue.stats()
+    assert stats.depth["consumed"] == 3 and stats.depth["answered"] == 2 and stats.round == 2
+    assert stats.answers_per_minute["oracle"] > 0 and stats.open == 0
+
+
+def test_an_answer_for_another_report_is_rejected(queue, failure):
+    queue.submit(failure)
+    c = queue.claim("w", WorkerKind.ORACLE)
+    with pytest.raises(AnswerRejected, match="names report SHA-256"):
+        queue.answer(record_for(c, report_sha256="0" * 64))
+    with pytest.raises(LeaseError):
+        queue.answer(record_for(c, lease_id="forged"))
+
+
+def test_unknown_items_name_the_known_ones(queue, failure):
+    queue.submit(failure)
+    with pytest.raises(NotFoundError, match=f"did you mean {failure.episode_id}"):
+        queue.show(failure.episode_id[:6])
+
+
+# -- the store alone --------------------------------------------------------------------------
 def test_leases_expire_and_items_die_after_max_attempts(store, failure):
     store.submit(failure)
     c1 = store.claim("w1", WorkerKind.ORACLE)
     assert store.claim("w2", WorkerKind.ORACLE) is None  # nothing else pending
-    assert store.extend(c1.lease_id) > c1.lease_expires - 1
     assert store.sweep(now=time.time() + 3600) == [failure.episode_id]  # the lease expired
     with pytest.raises(LeaseError):
         store.extend(c1.lease_id)
@@ -96,39 +202,21 @@ def test_leases_expire_and_items_die_after_max_attempts(store, failure):
     assert [h["state"] for h in item.history] == ["pending", "claimed", "pending", "claimed", "dead"]
 
 
-def test_release_and_reject(store, failure):
-    store.submit(failure)
-    store.submit(synthetic(failure, 1))
-    c = store.claim("w", WorkerKind.ORACLE)
-    assert store.release(c.lease_id, "shutting down").state == ItemState.PENDING
-    c = store.claim("w", WorkerKind.ORACLE)
-    dead = store.reject(c.lease_id, "the replay key is from a broken build")
-    assert dead.state == ItemState.DEAD and "broken build" in dead.dead_reason
+def test_a_second_owner_of_the_database_is_refused(store, tmp_path, cli):
+    with pytest.raises(StoreOwnedError, match=f"pid {os.getpid()}"):
+        QueueStore(tmp_path / "queue.db")  # even in the same process
+    r = cli("queue", "stats", "--set", f"queue.path={tmp_path / 'queue.db'}")  # another process
+    assert r.returncode == ExitCode.STORE_OWNED, r.stderr
+    assert "owned by another process" in r.stderr and "--connect" in r.stderr and "Traceback" not in r.stderr
+    store.close()
+    with QueueStore(tmp_path / "queue.db") as again:  # once the owner is gone, the next one may open it
+        assert again.stats().depth["pending"] == 0
 
 
-def test_human_claims_skip_duplicate_clusters_and_respect_the_budget(store, failure):
-    for i in range(4):
-        store.submit(synthetic(failure, i))
-    other = synthetic(failure, 9, situation={**failure.situation, "ego_speed": 3.0})
-    store.submit(other)
-    assert cluster_of(other) != cluster_of(failure)
-    h1 = store.claim("alice", WorkerKind.HUMAN)
-    h2 = store.claim("bob", WorkerKind.HUMAN)
-    assert cluster_of(h1.report) != cluster_of(h2.report)  # one human per cluster
-    assert store.claim("carol", WorkerKind.HUMAN) is None  # clusters covered (and the budget of 2 is held)
-    assert store.claim("oracle", WorkerKind.ORACLE) is not None  # oracles are not deduplicated
-
-
-def test_consume_marks_the_round(store, failure):
-    store.submit(failure)
-    c = store.claim("w", WorkerKind.ORACLE)
-    rec = oracle_answer(c, ScenarioSuite.default(), DETECTORS, worker_id="w")
-    store.answer(rec)
-    assert store.consume([failure.episode_id], 1) == [failure.episode_id]
-    item = store.show(failure.episode_id)
-    assert item.state == ItemState.CONSUMED and item.consumed_round == 1 and store.round == 2
-    stats = store.stats()
-    assert stats["depth"]["consumed"] == 1 and stats["answers_per_minute"]["oracle"] > 0
+def test_read_only_commands_on_a_workdir_without_a_queue_say_so(cli, tmp_path):
+    r = cli("queue", "ls", "--workdir", tmp_path / "empty")
+    assert r.returncode == ExitCode.BAD_INPUT and "no takeover queue database at" in r.stderr
+    assert not (tmp_path / "empty" / "queue").exists()  # nothing was created
 
 
 def test_a_foreign_database_is_refused(tmp_path):
@@ -159,17 +247,20 @@ def test_oracle_recovers_a_real_failure_and_the_record_verifies(failure):
     other = failure.model_copy(update={"replay_key": failure.replay_key.model_copy(
         update={"step_digests": ["0" * 16] * len(failure.replay_key.step_digests)})})
     with pytest.raises(AnswerRejected, match="does not replay to the claimed episode"):
-        verify_record(rec.model_copy(update={"report": other}), other, suite, DETECTORS)
+        verify_record(rec, other, suite, DETECTORS)
 
 
 # -- the service over zenoh ------------------------------------------------------------------
 class Served:
-    def __init__(self, tmp_path: Path, **store_kw) -> None:
+    """A queue service on a loopback router (its store re-simulates answers unless ``verify`` is off)."""
+
+    def __init__(self, tmp_path: Path, verify: bool = True, **store_kw) -> None:
         self.endpoint = f"tcp/127.0.0.1:{free_port()}"
         self.keys = Keys("corevla", f"q{free_port()}")
-        self.store = QueueStore(tmp_path / "queue.db", **store_kw)
+        verifier = answer_verifier(CorevlaConfig()) if verify else None
+        self.store = QueueStore(tmp_path / "queue.db", verifier=verifier, **store_kw)
         self.server = open_session("router", listen=[self.endpoint])
-        self.svc = QueueService(self.store, self.server, self.keys, ScenarioSuite.default(), DETECTORS, sweep_s=0.2)
+        self.svc = QueueService(self.store, self.server, self.keys, sweep_s=0.2)
         self.session = open_session("client", connect=[self.endpoint])
         self.client = QueueClient(self.session, self.keys)
         self.client.wait_ready(20)
@@ -192,14 +283,15 @@ def test_service_refuses_bad_input_and_keeps_serving(served, failure):
     s, keys = served.session, served.keys
 
     def err_of(op, payload):
-        replies = list(s.get(f"{keys.root}/queue/rpc/{op}", payload=payload, timeout=10))
+        replies = list(s.get(keys.queue.rpc(op), payload=payload, timeout=10))
         assert len(replies) == 1 and replies[0].err is not None
         return json.loads(replies[0].err.payload.to_bytes())
 
     assert err_of("submit", b"nope")["type"] == "bad_request"
     assert err_of("submit", b'{"report": {"episode_id": 3}}')["type"] == "bad_request"
     assert err_of("claim", b'{"worker_id": "w", "kind": "robot"}')["type"] == "bad_request"
-    assert err_of("show", b'{"id": "nothing"}')["type"] == "unknown_item"
+    assert err_of("show", b'{"id": "nothing"}')["type"] == "not_found"
+    assert err_of("answered", b'{"limit": 0}')["type"] == "bad_request"
     ack = served.client.submit(failure)  # still serving
     assert ack.created
     claim = served.client.claim("w", WorkerKind.ORACLE)
@@ -471,7 +563,6 @@ def test_human_worker_loop_rejects_and_skips_through_the_queue(console_env, tmp_
     import pygame
 
     from takeover.console import HumanConsole
-    from takeover.worker import run_worker
 
     served = Served(tmp_path, lease_s=60.0)
     try:
@@ -485,8 +576,8 @@ def test_human_worker_loop_rejects_and_skips_through_the_queue(console_env, tmp_
 
         console = HumanConsole(CorevlaConfig(), "carol", realtime=False, feed=feed)
         cfg = CorevlaConfig().model_copy(update={"run": CorevlaConfig().run.model_copy(update={"name": served.keys.run})})
-        counts = run_worker(cfg, WorkerKind.HUMAN, "carol", [served.endpoint], max_items=2, until_empty=True,
-                            answer_fn=console.answer)
+        counts = run_worker_role(cfg, WorkerKind.HUMAN, "carol", [served.endpoint], max_items=2, until_empty=True,
+                                 answer_fn=console.answer)
         console.close()
         assert counts["rejected"] == 1 and counts["skipped"] == 2
         states = {i.id: i for i in served.client.ls(limit=10)}

@@ -21,7 +21,7 @@ from typing import Protocol
 import numpy as np
 from highway_env.vehicle.behavior import IDMVehicle
 
-from corevla.errors import CorevlaError
+from corevla.errors import BadInputError, CorevlaError
 from corevla.scenarios import ACTIONS
 
 LANE_LEFT, IDLE, LANE_RIGHT, FASTER, SLOWER = range(5)
@@ -227,7 +227,7 @@ def make_policy(ref: str, device: str = "cpu", registry=None) -> Policy:
     ``registry:REF`` (a version of ``registry``, e.g. ``registry:@champion``)."""
     if ref.startswith(REGISTRY_PREFIX):
         if registry is None:
-            raise CorevlaError(f"policy {ref!r} names a registry version, but no registry is at hand")
+            raise BadInputError(f"policy {ref!r} names a registry version, but no registry is at hand")
         return NetworkPolicy.from_registry(registry, ref[len(REGISTRY_PREFIX):], device=device)
     if ref == "idm":
         return IDMPolicy()
@@ -237,6 +237,6 @@ def make_policy(ref: str, device: str = "cpu", registry=None) -> Policy:
         return RandomPolicy()
     if Path(ref).exists():
         return NetworkPolicy.from_checkpoint(ref, device=device)
-    raise CorevlaError(f"unknown policy {ref!r}; expected one of {', '.join(BUILTIN_POLICIES)}, the path "
+    raise BadInputError(f"unknown policy {ref!r}; expected one of {', '.join(BUILTIN_POLICIES)}, the path "
                        "of a checkpoint directory (policy.json + weights.safetensors), or registry:REF "
                        "(e.g. registry:@champion)")

@@ -18,8 +18,6 @@ import hashlib
 import json
 import logging
 import os
-import shutil
-import tempfile
 from pathlib import Path
 from typing import Any
 
@@ -29,14 +27,13 @@ from safetensors import SafetensorError
 from safetensors.torch import load as st_load
 from safetensors.torch import save as st_save
 
-from corevla.durable import fsync_dir
-from corevla.errors import CorevlaError
+from corevla.durable import write_dir_atomic
+from corevla.errors import BadInputError, CorevlaError, IntegrityError
 from corevla.policy.network import EgoAttentionPolicy, PolicySpec, build_policy
 
 log = logging.getLogger(__name__)
 
 __all__ = [
-    "CheckpointError",
     "FORMAT",
     "WEIGHTS_FILE",
     "SIDECAR_FILE",
@@ -54,12 +51,6 @@ WEIGHTS_FILE = "weights.safetensors"
 SIDECAR_FILE = "policy.json"
 
 
-class CheckpointError(CorevlaError):
-    """A checkpoint could not be written or is missing, malformed or corrupted."""
-
-    exit_code = 2
-
-
 def file_sha256(path: str | os.PathLike[str]) -> str:
     """Hex SHA-256 digest of the file at ``path``."""
     h = hashlib.sha256()
@@ -67,13 +58,6 @@ def file_sha256(path: str | os.PathLike[str]) -> str:
         for chunk in iter(lambda: fh.read(1 << 20), b""):
             h.update(chunk)
     return h.hexdigest()
-
-
-def _write_synced(path: Path, data: bytes) -> None:
-    with open(path, "wb") as fh:
-        fh.write(data)
-        fh.flush()
-        os.fsync(fh.fileno())
 
 
 def save_checkpoint(
@@ -98,38 +82,25 @@ def save_checkpoint(
     """
     target = Path(directory)
     if target.exists() and not target.is_dir():
-        raise CheckpointError(f"{target}: exists and is not a directory")
+        raise BadInputError(f"{target}: exists and is not a directory")
     if target.is_dir() and any(target.iterdir()) and not overwrite:
-        raise CheckpointError(f"{target}: directory exists and is not empty (pass overwrite=True)")
+        raise BadInputError(f"{target}: directory exists and is not empty (pass overwrite=True)")
     metadata = dict(metadata or {})
     weights = weights_bytes(net)
     sidecar = sidecar_document(net.spec, hashlib.sha256(weights).hexdigest(), metadata)
     try:
         sidecar_bytes = json.dumps(sidecar, indent=2, sort_keys=True, allow_nan=False).encode()
     except (TypeError, ValueError) as exc:
-        raise CheckpointError(f"{target}: metadata/spec is not JSON-serialisable: {exc}") from exc
+        raise BadInputError(f"{target}: metadata/spec is not JSON-serialisable: {exc}") from exc
 
-    target.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{target.name}.tmp-", dir=target.parent))
-    trash: Path | None = None
+    def fill(tmp: Path) -> None:
+        (tmp / WEIGHTS_FILE).write_bytes(weights)
+        (tmp / SIDECAR_FILE).write_bytes(sidecar_bytes)
+
     try:
-        _write_synced(tmp / WEIGHTS_FILE, weights)
-        _write_synced(tmp / SIDECAR_FILE, sidecar_bytes)
-        fsync_dir(tmp)
-        if target.is_dir() and any(target.iterdir()):
-            trash = Path(tempfile.mkdtemp(prefix=f".{target.name}.old-", dir=target.parent))
-            os.replace(target, trash)  # rename onto the (empty) trash dir
-        os.replace(tmp, target)  # onto a missing or empty directory: atomic on POSIX
-        fsync_dir(target.parent)
+        write_dir_atomic(target, fill, replace=True)
     except OSError as exc:
-        shutil.rmtree(tmp, ignore_errors=True)
-        if trash is not None and not target.exists():
-            os.replace(trash, target)  # roll back
-            trash = None
-        raise CheckpointError(f"{target}: failed to write checkpoint: {exc}") from exc
-    finally:
-        if trash is not None:
-            shutil.rmtree(trash, ignore_errors=True)
+        raise CorevlaError(f"{target}: failed to write checkpoint: {exc}") from exc
     log.info("saved checkpoint %s (sha256 %s)", target, sidecar["sha256"][WEIGHTS_FILE][:12])
     return target
 
@@ -138,27 +109,27 @@ def read_sidecar(sidecar: Path) -> dict[str, Any]:
     try:
         raw = sidecar.read_text(encoding="utf-8")
     except FileNotFoundError as exc:
-        raise CheckpointError(f"{sidecar}: missing checkpoint sidecar {SIDECAR_FILE}") from exc
+        raise IntegrityError(f"{sidecar}: missing checkpoint sidecar {SIDECAR_FILE}") from exc
     except (OSError, UnicodeDecodeError) as exc:
-        raise CheckpointError(f"{sidecar}: cannot read sidecar: {exc}") from exc
+        raise IntegrityError(f"{sidecar}: cannot read sidecar: {exc}") from exc
     try:
         doc = json.loads(raw)
     except json.JSONDecodeError as exc:
-        raise CheckpointError(f"{sidecar}: invalid JSON: {exc}") from exc
+        raise IntegrityError(f"{sidecar}: invalid JSON: {exc}") from exc
     if not isinstance(doc, dict):
-        raise CheckpointError(f"{sidecar}: expected a JSON object, found {type(doc).__name__}")
+        raise IntegrityError(f"{sidecar}: expected a JSON object, found {type(doc).__name__}")
     if doc.get("format") != FORMAT:
-        raise CheckpointError(
+        raise IntegrityError(
             f"{sidecar}: unknown format {doc.get('format')!r}; expected {FORMAT!r}"
         )
     for key, typ in (("spec", dict), ("sha256", dict)):
         if not isinstance(doc.get(key), typ):
-            raise CheckpointError(f"{sidecar}: field {key!r} missing or not a JSON object")
+            raise IntegrityError(f"{sidecar}: field {key!r} missing or not a JSON object")
     if not isinstance(doc["sha256"].get(WEIGHTS_FILE), str):
-        raise CheckpointError(f"{sidecar}: sha256 entry for {WEIGHTS_FILE!r} missing")
+        raise IntegrityError(f"{sidecar}: sha256 entry for {WEIGHTS_FILE!r} missing")
     meta = doc.get("metadata", {})
     if not isinstance(meta, dict):
-        raise CheckpointError(f"{sidecar}: field 'metadata' must be a JSON object")
+        raise IntegrityError(f"{sidecar}: field 'metadata' must be a JSON object")
     return doc
 
 
@@ -179,16 +150,16 @@ def net_from_bytes(spec: PolicySpec, data: bytes, expected_sha256: str, *, where
     The hash is checked before anything is deserialised; safetensors never runs code.
 
     Raises:
-        CheckpointError: a hash mismatch, unparsable safetensors, or tensors that do not fit the spec.
+        IntegrityError: a hash mismatch, unparsable safetensors, or tensors that do not fit the spec.
     """
     expected = expected_sha256.lower()
     found = hashlib.sha256(data).hexdigest()
     if found != expected:
-        raise CheckpointError(f"{where}: SHA-256 mismatch: expected {expected}, found {found}")
+        raise IntegrityError(f"{where}: SHA-256 mismatch: expected {expected}, found {found}", where, expected, found)
     try:
         tensors = st_load(data)  # hashed bytes are exactly the ones deserialised
     except (SafetensorError, ValueError, RuntimeError) as exc:
-        raise CheckpointError(f"{where}: cannot parse safetensors: {exc}") from exc
+        raise IntegrityError(f"{where}: cannot parse safetensors: {exc}") from exc
     net = build_policy(spec)
     reference = net.state_dict()
     missing = sorted(set(reference) - set(tensors))
@@ -206,7 +177,7 @@ def net_from_bytes(spec: PolicySpec, data: bytes, expected_sha256: str, *, where
             parts.append(f"unexpected tensors {unexpected}")
         if bad_shapes:
             parts.append("shape mismatches [" + "; ".join(bad_shapes) + "]")
-        raise CheckpointError(f"{where}: weights do not match the spec's network: " + ", ".join(parts))
+        raise IntegrityError(f"{where}: weights do not match the spec's network: " + ", ".join(parts))
     net.load_state_dict(tensors, strict=True)
     net.eval()
     return net
@@ -223,7 +194,7 @@ def load_checkpoint(
     Returns:
         (net in eval mode, sidecar metadata dict).
     Raises:
-        CheckpointError: missing files, bad JSON, unknown format, invalid spec, hash
+        IntegrityError: missing files, bad JSON, unknown format, invalid spec, hash
             mismatch, or weights that do not fit the spec's network.
     """
     p = Path(path)
@@ -232,23 +203,23 @@ def load_checkpoint(
     elif p.name == SIDECAR_FILE or p.suffix == ".json":
         directory, sidecar = p.parent, p
     else:
-        raise CheckpointError(f"{p}: not a checkpoint directory or {SIDECAR_FILE} file")
+        raise IntegrityError(f"{p}: not a checkpoint directory or {SIDECAR_FILE} file")
     if not directory.is_dir():
-        raise CheckpointError(f"{directory}: checkpoint directory does not exist")
+        raise IntegrityError(f"{directory}: checkpoint directory does not exist")
     doc = read_sidecar(sidecar)
 
     try:
         spec = PolicySpec.model_validate(doc["spec"])
     except pydantic.ValidationError as exc:
-        raise CheckpointError(f"{sidecar}: invalid policy spec: {exc}") from exc
+        raise IntegrityError(f"{sidecar}: invalid policy spec: {exc}") from exc
 
     wpath = directory / WEIGHTS_FILE
     try:
         data = wpath.read_bytes()
     except FileNotFoundError as exc:
-        raise CheckpointError(f"{wpath}: missing weights file {WEIGHTS_FILE}") from exc
+        raise IntegrityError(f"{wpath}: missing weights file {WEIGHTS_FILE}") from exc
     except OSError as exc:
-        raise CheckpointError(f"{wpath}: cannot read weights: {exc}") from exc
+        raise IntegrityError(f"{wpath}: cannot read weights: {exc}") from exc
     net = net_from_bytes(spec, data, doc["sha256"][WEIGHTS_FILE], where=str(wpath))
     net.to(device)
     found = hashlib.sha256(data).hexdigest()

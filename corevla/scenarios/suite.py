@@ -22,12 +22,12 @@ from dataclasses import dataclass, field
 import gymnasium as gym
 import numpy as np
 
-from corevla.errors import ConfigError, UnknownScenarioError
+from corevla.errors import ConfigError, NotFoundError
 from corevla.scenarios import families as F
 from corevla.scenarios.base import CorevlaEnv
 
 
-class FamilyKind(str, enum.Enum):
+class FamilyKind(enum.StrEnum):
     NOMINAL = "nominal"
     LONG_TAIL = "long-tail"
 
@@ -207,10 +207,16 @@ class ScenarioSuite:
         return iter(self._by_name.values())
 
     def get(self, name: str) -> ScenarioFamily:
+        """The family called ``name``; a :class:`~corevla.errors.NotFoundError` names the known ones."""
         try:
             return self._by_name[name]
         except KeyError:
-            raise UnknownScenarioError(name, self.names()) from None
+            import difflib
+
+            known = self.names()
+            close = difflib.get_close_matches(name, known, n=3)
+            hint = f"; known families: {', '.join(known)}." + (f" Did you mean {', '.join(close)}?" if close else "")
+            raise NotFoundError("scenario family", name, known, hint=hint) from None
 
     def by_kind(self, kind: FamilyKind) -> list[ScenarioFamily]:
         return [f for f in self if f.kind is kind]

@@ -1,73 +1,38 @@
 """``corevla registry …``: the checkpoint registry from the command line.
 
-Every command works on a local store (``--workdir DIR`` → ``DIR/registry``, or
-``registry.root``) or, with ``--connect ENDPOINT``, on a running registry service.
+Every command works on the workdir's store (``--workdir DIR`` → ``DIR/registry``, or
+``registry.root``) or, with ``--connect ENDPOINT``, on a running registry service. A
+read-only command on a workdir that has no registry says so instead of creating one.
 """
 
 from __future__ import annotations
 
-import contextlib
 import datetime as dt
 import json
-import sys
 from pathlib import Path
-from typing import Annotated, Any, Iterator, Optional
+from typing import Annotated, Any, Optional
 
 import typer
 from rich.table import Table
 
-from corevla.config import CorevlaConfig, load_config
-from orchestrator.cli_common import (ConfigOpt, JsonOpt, SetOpt, WorkdirOpt, err, handle_errors, out, service_session,
-                                     stop_on_signals)
-from corevla.registry_api import (
-    GateAnnotation,
-    IntegrityError,
-    Registry,
-    RegistryError,
-    SearchQuery,
-    VersionDraft,
-    VersionRecord,
-)
+from cli.common import (ConfigOpt, ConnectOpt, JsonOpt, ListenOpt, SetOpt, WorkdirOpt, emit_json, err,
+                        handle_errors, load_cfg, out)
+from corevla.errors import BadInputError, ExitCode, IntegrityError
+from corevla.registry_api import GateAnnotation, GateVerdict, SearchQuery, VersionDraft, VersionRecord
+from orchestrator.wiring import open_registry, serve_registry
 
 app = typer.Typer(no_args_is_help=True, help="The checkpoint registry: versions, aliases, lineage, integrity.")
 alias_app = typer.Typer(no_args_is_help=True, help="Named pointers to versions (compare-and-set).")
 app.add_typer(alias_app, name="alias")
 
-ConnectOpt = Annotated[Optional[list[str]], typer.Option("--connect", help="Use the registry service reachable at this zenoh endpoint instead of a local store (repeatable).")]
-
-
-@contextlib.contextmanager
-def open_registry(cfg: CorevlaConfig, connect: list[str] | None) -> Iterator[Registry]:
-    """The registry of this config: the zenoh service when ``connect`` is given, else the local store."""
-    if connect:
-        from corevla.registry_client import RemoteRegistry
-        from corevla.transport import Keys, open_session
-
-        session = open_session("client", connect=connect, scouting=cfg.zenoh.scouting)
-        reg = RemoteRegistry(session, Keys(cfg.zenoh.prefix, cfg.run.name), timeout=cfg.registry.timeout,
-                             chunk_bytes=cfg.registry.chunk_kib * 1024)
-        try:
-            yield reg
-        finally:
-            reg.close()
-            session.close()
-    else:
-        from registry.store import RegistryStore
-
-        store = RegistryStore(cfg.registry.store_root(cfg.run.workdir), keep_days=cfg.registry.keep_days)
-        try:
-            yield store
-        finally:
-            store.close()
-
-
-def _ctx(config, set_, workdir, connect):
-    cfg = load_config(config, set_ or [], workdir)
-    return cfg, open_registry(cfg, list(connect or []))
+def _ctx(config_path, set_, workdir, connect, *, write: bool = False):
+    """The config and the registry it names (read-only commands do not create a store)."""
+    cfg = load_cfg(config_path, set_, workdir)
+    return cfg, open_registry(cfg, list(connect or []), create=write)
 
 
 def _emit(doc: Any) -> None:
-    sys.stdout.write(json.dumps(doc, indent=None, default=str) + "\n")
+    emit_json(doc)
 
 
 def _dump(rec: VersionRecord) -> dict:
@@ -87,7 +52,7 @@ def _parse_time(text: str) -> float:
     try:
         t = dt.datetime.fromisoformat(text)
     except ValueError:
-        raise RegistryError(f"time {text!r}: expected unix seconds or ISO 8601 (e.g. 2026-12-14T16:00:00)") from None
+        raise BadInputError(f"time {text!r}: expected unix seconds or ISO 8601 (e.g. 2026-12-14T16:00:00)") from None
     return (t if t.tzinfo else t.astimezone()).timestamp()
 
 
@@ -96,7 +61,7 @@ def _kv(items: list[str] | None, what: str) -> dict[str, str]:
     for item in items or []:
         k, sep, v = item.partition("=")
         if not sep or not k:
-            raise RegistryError(f"{what} {item!r}: expected KEY=VALUE")
+            raise BadInputError(f"{what} {item!r}: expected KEY=VALUE")
         outd[k] = v
     return outd
 
@@ -312,7 +277,7 @@ def verify(config: ConfigOpt = None, set_: SetOpt = None, workdir: WorkdirOpt = 
         for p in rep.problems:
             out.print(f"  [red]✗[/] {p}", highlight=False)
     if not rep.ok:
-        raise typer.Exit(IntegrityError.exit_code)
+        raise typer.Exit(int(ExitCode.INTEGRITY))
 
 
 @app.command("gc")
@@ -353,17 +318,17 @@ def publish(weights: Annotated[Path, typer.Argument(help="A .safetensors file; i
     try:
         data = weights.read_bytes()
     except OSError as exc:
-        raise RegistryError(f"{weights}: cannot read ({exc.strerror})") from exc
+        raise BadInputError(f"{weights}: cannot read ({exc.strerror})") from exc
     spec_path = spec or weights.with_name(SIDECAR_FILE)
     try:
         doc = json.loads(spec_path.read_text())
     except FileNotFoundError:
-        raise RegistryError(f"{weights}: no {SIDECAR_FILE} beside it; give the policy spec with --spec FILE") from None
+        raise BadInputError(f"{weights}: no {SIDECAR_FILE} beside it; give the policy spec with --spec FILE") from None
     except (OSError, ValueError) as exc:
-        raise RegistryError(f"{spec_path}: not a readable JSON file ({exc})") from exc
+        raise BadInputError(f"{spec_path}: not a readable JSON file ({exc})") from exc
     spec_doc = doc.get("spec", doc) if isinstance(doc, dict) else None
     if not isinstance(spec_doc, dict):
-        raise RegistryError(f"{spec_path}: expected a policy spec object (or a policy.json holding one)")
+        raise BadInputError(f"{spec_path}: expected a policy spec object (or a policy.json holding one)")
     if isinstance(doc, dict) and isinstance(doc.get("sha256"), dict) and spec is None:
         import hashlib
 
@@ -376,8 +341,8 @@ def publish(weights: Annotated[Path, typer.Argument(help="A .safetensors file; i
         try:
             metric_doc = json.loads(metrics.read_text())
         except (OSError, ValueError) as exc:
-            raise RegistryError(f"--metrics {metrics}: not a readable JSON file ({exc})") from exc
-    cfg, ctx = _ctx(config, set_, workdir, connect)
+            raise BadInputError(f"--metrics {metrics}: not a readable JSON file ({exc})") from exc
+    cfg, ctx = _ctx(config, set_, workdir, connect, write=True)
     draft = VersionDraft(name=name or cfg.registry.model, parents=list(parent or []), producer=producer,
                          round=round_, metrics=metric_doc, tags=_kv(tag, "--tag"),
                          data_manifest={"source": str(weights.name)})
@@ -416,7 +381,7 @@ def import_(directory: Annotated[Path, typer.Argument(help="A checkpoint folder 
     from registry.store import read_checkpoint_dir
 
     weights, spec_doc, meta, version = read_checkpoint_dir(directory)
-    cfg, ctx = _ctx(config, set_, workdir, connect)
+    cfg, ctx = _ctx(config, set_, workdir, connect, write=True)
     src = version or {}
     tags = dict(src.get("tags", {})) | _kv(tag, "--tag")
     if version:
@@ -441,45 +406,28 @@ def import_(directory: Annotated[Path, typer.Argument(help="A checkpoint folder 
 @app.command("annotate")
 @handle_errors
 def annotate(ref: Annotated[str, typer.Argument(help="Version reference.")],
-             verdict: Annotated[str, typer.Option(help="The gate's verdict: promote, reject or inconclusive.")],
+             verdict: Annotated[GateVerdict, typer.Option(help="The gate's verdict.")],
              report: Annotated[str, typer.Option(help="Where the gate report lives.")] = "",
              config: ConfigOpt = None, set_: SetOpt = None, workdir: WorkdirOpt = None, connect: ConnectOpt = None) -> None:
     """Attach a regression-gate verdict to a version (what the gate does after a run)."""
     import time
 
-    if verdict not in ("promote", "reject", "inconclusive"):
-        raise RegistryError(f"--verdict {verdict!r}: expected promote, reject or inconclusive")
     cfg, ctx = _ctx(config, set_, workdir, connect)
     with ctx as reg:
         rec = reg.annotate_gate(ref, GateAnnotation(verdict=verdict, report=report, at=time.time()))
-    out.print(f"{rec.label}: gate verdict {verdict}")
+    out.print(f"{rec.label}: gate verdict {verdict.value}")
 
 
 # -- the service ----------------------------------------------------------------------------
 @app.command("serve")
 @handle_errors
-def serve(listen: Annotated[Optional[list[str]], typer.Option(help="Listen on this zenoh endpoint (router mode), e.g. tcp/127.0.0.1:7450; repeatable. Port 0 picks a free one.")] = None,
-          connect: ConnectOpt = None,
+def serve(listen: ListenOpt = None, connect: ConnectOpt = None,
           config: ConfigOpt = None, set_: SetOpt = None, workdir: WorkdirOpt = None) -> None:
-    """Serve the local store over zenoh until interrupted (the store's single owner)."""
-    from corevla.transport import Keys
-    from registry.service import serve as run_service
-    from registry.store import RegistryStore
+    """Serve the workdir's store over zenoh until interrupted (the store's single owner)."""
+    cfg = load_cfg(config, set_, workdir)
 
-    cfg = load_config(config, set_ or [], workdir)
-    session, where, how = service_session(cfg, listen, connect)
-    store = RegistryStore(cfg.registry.store_root(cfg.run.workdir), keep_days=cfg.registry.keep_days)
-    stop = stop_on_signals()
-    keys = Keys(cfg.zenoh.prefix, cfg.run.name)
-
-    def ready(_svc) -> None:
-        err.print(f"registry service: store {store.root}, keys {keys.root}/registry/**, "
-                  f"{how} {', '.join(where)}", highlight=False)
+    def ready(line: str) -> None:
+        err.print(line, highlight=False)
         err.print("ready", highlight=False)
 
-    try:
-        run_service(store, session, keys, stop=stop, on_ready=ready)
-    finally:
-        store.close()
-        session.close()
-
+    serve_registry(cfg, listen=listen, connect=connect, on_ready=ready)

@@ -1,0 +1,5 @@
+"""``python -m cli`` is ``corevla``."""
+
+from cli import main
+
+main()

@@ -1,0 +1,348 @@
+"""The wiring: every role built from the config, in one place.
+
+Roles never import each other; this module is the one place that knows them all (a test
+checks it). The CLI, the embedded launcher (processes or serial), the benchmarks and the
+tests build roles through it, so one config gives the same role however it is started.
+
+=================================  ===========================================================
+builder                            builds
+=================================  ===========================================================
+:func:`open_registry`              a :class:`~corevla.registry_api.Registry`: the local store,
+                                   or the registry service's zenoh client
+:func:`open_queue`                 a :class:`~corevla.takeover.TakeoverQueue`: the queue's store
+                                   (its single owner), or the queue service's zenoh client
+:func:`open_queue_store`           the queue's store, with its re-simulation verifier
+:func:`build_queue_service`        the queue service on a zenoh session
+:func:`build_registry_service`     the registry service on a zenoh session
+:func:`build_actor`                an :class:`~actors.service.Actor` (zenoh or in-process outlets)
+:func:`build_worker`               a :class:`~takeover.worker.TakeoverWorker` (oracle or human)
+:func:`build_learner`              a :class:`~learner.worker.LearnerWorker`
+=================================  ===========================================================
+
+The ``serve_*`` / ``run_*_role`` functions are what one role process runs: a session from
+the config (a client of ``--connect``, or a router of its own), the role, its heartbeat,
+until it is stopped. ``corevla <role> …`` calls them, and so do the launcher's processes.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import logging
+import os
+import threading
+from pathlib import Path
+from typing import Callable, Iterator
+
+from corevla.config import CorevlaConfig
+from corevla.errors import BadInputError
+from corevla.registry_api import Registry
+from corevla.scenarios.suite import ScenarioSuite
+from corevla.takeover import TakeoverQueue, WorkerKind
+from corevla.transport import Heartbeat, Keys, concrete_endpoints, open_client, open_session
+
+log = logging.getLogger(__name__)
+
+Say = Callable[[str], None]
+
+
+def keys_of(cfg: CorevlaConfig) -> Keys:
+    return Keys(cfg.zenoh.prefix, cfg.run.name)
+
+
+def suite_of(cfg: CorevlaConfig) -> ScenarioSuite:
+    return ScenarioSuite.default(cfg.scenarios.extra)
+
+
+# -- sessions ---------------------------------------------------------------------------------
+def client_session(cfg: CorevlaConfig, connect: list[str] | None = None, *, wait_s: float = 60.0):
+    """A client session of ``connect`` (default ``zenoh.connect``), waiting for a router that is
+    still starting; a clear error when there is nothing to connect to."""
+    eps = list(connect or cfg.zenoh.connect)
+    if not eps:
+        raise BadInputError("no zenoh endpoint to talk to: give --connect ENDPOINT (the one a service printed) "
+                            "or set zenoh.connect")
+    return open_client(eps, timeout=wait_s, scouting=cfg.zenoh.scouting)
+
+
+def service_session(cfg: CorevlaConfig, listen: list[str] | None = None, connect: list[str] | None = None):
+    """The session of a service role: a client of ``connect``, else a router on ``listen``
+    (default ``zenoh.listen``; port 0 → a free port). Returns (session, endpoints, how)."""
+    if connect:
+        return open_client(list(connect), scouting=cfg.zenoh.scouting), list(connect), "connected to"
+    eps = concrete_endpoints(list(listen or cfg.zenoh.listen))
+    return open_session("router", listen=eps, scouting=cfg.zenoh.scouting), eps, "listening on"
+
+
+# -- the durable services ---------------------------------------------------------------------
+def open_registry_store(cfg: CorevlaConfig, *, create: bool = True):
+    """The workdir's registry store (``registry.root``, default ``<workdir>/registry``)."""
+    from registry.store import RegistryStore
+
+    return RegistryStore(cfg.registry.store_root(cfg.run.workdir), keep_days=cfg.registry.keep_days, create=create)
+
+
+@contextlib.contextmanager
+def open_registry(cfg: CorevlaConfig, connect: list[str] | None = None, *, create: bool = True,
+                  session=None) -> Iterator[Registry]:
+    """The registry of this config: the service's client when ``connect`` (default
+    ``zenoh.connect``) or ``session`` is given, else the workdir's store (``create`` off: a
+    missing store is an error, for read-only commands)."""
+    from corevla.registry_client import RemoteRegistry
+
+    connect = list(connect or cfg.zenoh.connect)
+    if connect or session is not None:
+        own = session is None
+        session = session if session is not None else client_session(cfg, connect)
+        reg = RemoteRegistry(session, keys_of(cfg), timeout=cfg.registry.timeout,
+                             chunk_bytes=cfg.registry.chunk_kib * 1024)
+        try:
+            yield reg
+        finally:
+            reg.close()
+            if own:
+                session.close()
+        return
+    store = open_registry_store(cfg, create=create)
+    try:
+        yield store
+    finally:
+        store.close()
+
+
+def answer_verifier(cfg: CorevlaConfig, suite: ScenarioSuite | None = None):
+    """The queue's check of an answer: re-simulate the record (raises ``AnswerRejected``)."""
+    from corevla.episode.takeover import verify_record
+
+    suite = suite or suite_of(cfg)
+    return lambda record, report: verify_record(record, report, suite, cfg.detectors)
+
+
+def open_queue_store(cfg: CorevlaConfig, *, create: bool = True):
+    """The workdir's queue database (``queue.path``, default ``<workdir>/queue/queue.db``), opened as
+    its single owner, with the re-simulation verifier."""
+    from takeover.queue_store import QueueStore
+
+    q = cfg.queue
+    return QueueStore(q.db_path(cfg.run.workdir), lease_s=q.lease_s, max_attempts=q.max_attempts,
+                      budgets={"human": q.budget_human, "oracle": q.budget_oracle},
+                      takeover_before_s=q.takeover_before_s, verifier=answer_verifier(cfg), create=create)
+
+
+@contextlib.contextmanager
+def open_queue(cfg: CorevlaConfig, connect: list[str] | None = None, *, create: bool = True,
+               session=None) -> Iterator[TakeoverQueue]:
+    """The takeover queue of this config: the service's client when ``connect`` (default
+    ``zenoh.connect``) or ``session`` is given, else the workdir's store itself (refused while a
+    service owns it; ``create`` off: a missing database is an error, for read-only commands)."""
+    from corevla.queue_client import QueueClient
+
+    connect = list(connect or cfg.zenoh.connect)
+    if connect or session is not None:
+        own = session is None
+        session = session if session is not None else client_session(cfg, connect)
+        client = QueueClient(session, keys_of(cfg), timeout=cfg.queue.timeout)
+        try:
+            client.wait_ready(timeout=cfg.queue.timeout)
+            yield client
+        finally:
+            if own:
+                session.close()
+        return
+    store = open_queue_store(cfg, create=create)
+    try:
+        yield store
+    finally:
+        store.close()
+
+
+def build_queue_service(cfg: CorevlaConfig, session, store=None):
+    """The queue service on ``session``, over ``store`` (default: the workdir's)."""
+    from takeover.service import QueueService
+
+    return QueueService(store or open_queue_store(cfg), session, keys_of(cfg))
+
+
+def build_registry_service(cfg: CorevlaConfig, session, store=None):
+    """The registry service on ``session``, over ``store`` (default: the workdir's)."""
+    from registry.service import RegistryService
+
+    return RegistryService(store or open_registry_store(cfg), session, keys_of(cfg))
+
+
+# -- actors, workers, the learner -------------------------------------------------------------
+def build_actor(cfg: CorevlaConfig, ident: str, index: int, *, session=None, queue: TakeoverQueue | None = None,
+                registry: Registry | None = None, publish=None):
+    """An actor.
+
+    Over zenoh (``session`` given): its reports are spooled under ``<workdir>/spool/<id>/`` and
+    sent once to the queue service (when ``queue.submit``), its summaries (and, without the
+    queue, its reports) published on its keys, its policy loaded from the registry service.
+    In-process (``session`` None): reports go to ``queue`` directly, summaries to ``publish``,
+    the policy comes from ``registry``.
+    """
+    from actors.service import Actor, PolicySource
+    from corevla.episode.writer import RecordingWriter
+
+    policy_spec = cfg.actor.policy
+    writer = RecordingWriter() if cfg.actor.record and cfg.actor.record_writer else None
+    submit = submitter = beat = None
+    if session is not None:
+        from corevla.queue_client import QueueClient, Spool, SpoolingSubmitter
+        from corevla.registry_client import RemoteRegistry
+        from corevla.schemas import EpisodeSummary, encode
+        from corevla.transport import put_reliable
+
+        keys = keys_of(cfg)
+        if registry is None and policy_spec.startswith("registry:"):
+            registry = RemoteRegistry(session, keys, timeout=cfg.registry.timeout,
+                                      chunk_bytes=cfg.registry.chunk_kib * 1024)
+        if cfg.queue.submit:
+            submitter = SpoolingSubmitter(QueueClient(session, keys, timeout=cfg.queue.timeout),
+                                          Spool(Path(cfg.run.workdir) / "spool" / ident))
+            submit = submitter.submit
+
+        def publish(msg) -> None:
+            key = keys.episode(ident) if isinstance(msg, EpisodeSummary) else keys.failure(ident)
+            put_reliable(session, key, encode(msg))
+
+        beat = Heartbeat(session, keys, "actor", ident)
+    elif cfg.queue.submit:
+        if queue is None:
+            raise BadInputError("an in-process actor with queue.submit on needs the takeover queue")
+        submit = queue.submit
+    if publish is None:
+        raise BadInputError("an in-process actor needs somewhere to publish its summaries")
+    return Actor(cfg, ident, index, PolicySource(policy_spec, registry), submit=submit, publish=publish,
+                 writer=writer, heartbeat=beat, submitter=submitter)
+
+
+def build_worker(cfg: CorevlaConfig, queue: TakeoverQueue, kind: WorkerKind | str, ident: str, *,
+                 answer_fn=None, heartbeat: Heartbeat | None = None, say: Say | None = None):
+    """A takeover worker on ``queue``: the lookahead oracle, or ``answer_fn`` (a human console)."""
+    from takeover.worker import TakeoverWorker, oracle_answer_fn
+
+    kind = WorkerKind(kind)
+    if answer_fn is None:
+        if kind != WorkerKind.ORACLE:
+            raise BadInputError("a human worker needs its console (answer_fn)")
+        answer_fn = oracle_answer_fn(cfg, ident)
+    on_progress = (lambda state, counts: heartbeat.beat(state=state, **counts)) if heartbeat else None
+    return TakeoverWorker(queue, kind, ident, answer_fn, idle_poll_s=cfg.takeover.idle_poll_s,
+                          on_progress=on_progress, say=say)
+
+
+def build_learner(cfg: CorevlaConfig, queue: TakeoverQueue, registry: Registry, *, method=None,
+                  say: Say | None = None):
+    """The learner worker on ``queue`` and ``registry``."""
+    from learner.worker import LearnerWorker
+
+    return LearnerWorker(cfg, queue, registry, method=method, say=say)
+
+
+# -- role processes ---------------------------------------------------------------------------
+def stop_on_signals() -> threading.Event:
+    """An event set by SIGINT or SIGTERM: a role stops cleanly (and exits 0) when asked to."""
+    import signal
+
+    stop = threading.Event()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, lambda *_: stop.set())
+    return stop
+
+
+def serve_queue(cfg: CorevlaConfig, *, listen: list[str] | None = None, connect: list[str] | None = None,
+                stop: threading.Event | None = None, on_ready: Callable[[str], None] | None = None) -> None:
+    """The queue service role: own the workdir's queue, serve it until ``stop`` (or a signal)."""
+    from takeover.service import serve
+
+    stop = stop or stop_on_signals()
+    store = open_queue_store(cfg)  # before the session: a second owner is refused at once
+    try:
+        session, where, how = service_session(cfg, listen, connect)
+        try:
+            keys = keys_of(cfg)
+            serve(store, session, keys, stop=stop, on_ready=lambda svc: on_ready and on_ready(
+                f"queue service: database {store.path}, keys {keys.queue.base}/**, {how} {', '.join(where)}"))
+        finally:
+            session.close()
+    finally:
+        store.close()
+
+
+def serve_registry(cfg: CorevlaConfig, *, listen: list[str] | None = None, connect: list[str] | None = None,
+                   stop: threading.Event | None = None, on_ready: Callable[[str], None] | None = None) -> None:
+    """The registry service role: serve the workdir's store until ``stop`` (or a signal)."""
+    from registry.service import serve
+
+    stop = stop or stop_on_signals()
+    store = open_registry_store(cfg)
+    try:
+        session, where, how = service_session(cfg, listen, connect)
+        try:
+            keys = keys_of(cfg)
+            serve(store, session, keys, stop=stop, on_ready=lambda svc: on_ready and on_ready(
+                f"registry service: store {store.root}, keys {keys.registry.base}/**, {how} {', '.join(where)}"))
+        finally:
+            session.close()
+    finally:
+        store.close()
+
+
+def run_actor_role(cfg: CorevlaConfig, ident: str, index: int, connect: list[str] | None,
+                   episodes: int | None, stop: threading.Event | None = None) -> int:
+    """One actor process over zenoh: drive ``episodes`` (forever when None); returns how many."""
+    import time
+
+    session = client_session(cfg, connect) if (connect or cfg.zenoh.connect) else open_session(
+        "peer", scouting=cfg.zenoh.scouting)
+    actor = None
+    try:
+        actor = build_actor(cfg, ident, index, session=session)
+        done = actor.run(episodes, stop=stop)
+        actor.flush(cfg.queue.flush_s)
+        actor.beat(state="finished")
+        time.sleep(0.2)  # let the last puts leave before the session closes
+        return done
+    finally:
+        if actor is not None:
+            actor.close()
+        session.close()
+
+
+def run_worker_role(cfg: CorevlaConfig, kind: WorkerKind | str, ident: str, connect: list[str] | None, *,
+                    max_items: int | None = None, until_empty: bool = False, answer_fn=None,
+                    say: Say | None = None, stop: threading.Event | None = None) -> dict[str, int]:
+    """One takeover worker process over zenoh; returns its counts."""
+    session = client_session(cfg, connect)
+    beat = Heartbeat(session, keys_of(cfg), "takeover", ident)
+    try:
+        with open_queue(cfg, session=session) as queue:
+            worker = build_worker(cfg, queue, kind, ident, answer_fn=answer_fn, heartbeat=beat, say=say)
+            return worker.run(max_items=max_items, until_empty=until_empty, stop=stop)
+    finally:
+        beat.close()
+        session.close()
+
+
+def run_learner_role(cfg: CorevlaConfig, connect: list[str] | None, *, method=None, once: bool = False,
+                     stop: threading.Event | None = None, say: Say | None = None) -> list[dict]:
+    """The learner worker process over zenoh: rounds until ``stop`` (or a signal); returns them."""
+    stop = stop or stop_on_signals()
+    say = say or log.info
+    session = client_session(cfg, connect)
+    try:
+        with open_queue(cfg, session=session) as queue, open_registry(cfg, session=session) as registry:
+            worker = build_learner(cfg, queue, registry, method=method, say=say)
+            worker.serve(session, keys_of(cfg))
+            try:
+                say(f"learner worker {worker.ident}: method {worker.method.value}, base {cfg.learner.base}, a round "
+                    f"at {cfg.learner.trigger_takeovers} answered takeovers; keys {keys_of(cfg).learner.rpc()}; ready")
+                return worker.run(once=once, stop=stop)
+            finally:
+                worker.close()
+    finally:
+        session.close()
+
+
+def worker_id(kind: WorkerKind | str, ident: str | None = None) -> str:
+    return ident or f"{WorkerKind(kind).value}-{os.getpid()}"
