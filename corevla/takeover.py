@@ -124,6 +124,16 @@ class TakeoverRecord(_Model):
     timings: dict[str, float] = {}  # claimed_at, started_at, finished_at, wall_s, …
     note: str = ""
 
+    @model_validator(mode="before")
+    @classmethod
+    def _from_version_1(cls, data: Any) -> Any:
+        """A ``corevla.takeover_record/1`` (which carried a copy of its report) reads as this version."""
+        if isinstance(data, dict) and data.get("schema") == "corevla.takeover_record/1" and "report" in data:
+            data = {k: v for k, v in data.items() if k != "report"} | {
+                "schema": "corevla.takeover_record/2", "report_sha256": report_sha256(
+                    FailureReport.model_validate(data["report"]))}
+        return data
+
     def answers(self, report: FailureReport) -> bool:
         """Whether this record answers ``report`` (same episode, same content)."""
         return self.episode_id == report.episode_id and self.report_sha256 == report_sha256(report)
@@ -135,6 +145,14 @@ class AnsweredTakeover(_Model):
     schema_: Literal["corevla.answered_takeover/1"] = Field("corevla.answered_takeover/1", alias="schema")
     report: FailureReport
     record: TakeoverRecord
+
+    @model_validator(mode="before")
+    @classmethod
+    def _from_record_version_1(cls, data: Any) -> Any:
+        """A ``corevla.takeover_record/1`` alone (it carried its report) reads as an answered takeover."""
+        if isinstance(data, dict) and data.get("schema") == "corevla.takeover_record/1" and "report" in data:
+            return {"report": data["report"], "record": data}
+        return data
 
     @model_validator(mode="after")
     def _matches(self) -> AnsweredTakeover:

@@ -129,11 +129,12 @@ def open_queue_store(cfg: CorevlaConfig, *, create: bool = True):
 
 
 @contextlib.contextmanager
-def open_queue(cfg: CorevlaConfig, connect: list[str] | None = None, *, create: bool = True,
-               session=None) -> Iterator[TakeoverQueue]:
+def open_queue(cfg: CorevlaConfig, connect: list[str] | None = None, *, create: bool = True, session=None,
+               wait_s: float | None = None) -> Iterator[TakeoverQueue]:
     """The takeover queue of this config: the service's client when ``connect`` (default
     ``zenoh.connect``) or ``session`` is given, else the workdir's store itself (refused while a
-    service owns it; ``create`` off: a missing database is an error, for read-only commands)."""
+    service owns it; ``create`` off: a missing database is an error, for read-only commands). A
+    client first waits up to ``wait_s`` (default ``queue.timeout``) for the service to answer."""
     from corevla.queue_client import QueueClient
 
     connect = list(connect or cfg.zenoh.connect)
@@ -142,7 +143,7 @@ def open_queue(cfg: CorevlaConfig, connect: list[str] | None = None, *, create: 
         session = session if session is not None else client_session(cfg, connect)
         client = QueueClient(session, keys_of(cfg), timeout=cfg.queue.timeout)
         try:
-            client.wait_ready(timeout=cfg.queue.timeout)
+            client.wait_ready(timeout=cfg.queue.timeout if wait_s is None else wait_s)
             yield client
         finally:
             if own:
@@ -250,23 +251,28 @@ def stop_on_signals() -> threading.Event:
     return stop
 
 
+def _serve(cfg: CorevlaConfig, store, serve, what: str, *, listen, connect, stop, on_ready) -> None:
+    """Serve ``store`` (opened before the session: a second owner is refused at once) until ``stop``."""
+    stop = stop or stop_on_signals()
+    try:
+        session, where, how = service_session(cfg, listen, connect)
+        try:
+            serve(store, session, keys_of(cfg), stop=stop,
+                  on_ready=lambda svc: on_ready and on_ready(f"{what}, {how} {', '.join(where)}"))
+        finally:
+            session.close()
+    finally:
+        store.close()
+
+
 def serve_queue(cfg: CorevlaConfig, *, listen: list[str] | None = None, connect: list[str] | None = None,
                 stop: threading.Event | None = None, on_ready: Callable[[str], None] | None = None) -> None:
     """The queue service role: own the workdir's queue, serve it until ``stop`` (or a signal)."""
     from takeover.service import serve
 
-    stop = stop or stop_on_signals()
-    store = open_queue_store(cfg)  # before the session: a second owner is refused at once
-    try:
-        session, where, how = service_session(cfg, listen, connect)
-        try:
-            keys = keys_of(cfg)
-            serve(store, session, keys, stop=stop, on_ready=lambda svc: on_ready and on_ready(
-                f"queue service: database {store.path}, keys {keys.queue.base}/**, {how} {', '.join(where)}"))
-        finally:
-            session.close()
-    finally:
-        store.close()
+    store = open_queue_store(cfg)
+    _serve(cfg, store, serve, f"queue service: database {store.path}, keys {keys_of(cfg).queue.base}/**",
+           listen=listen, connect=connect, stop=stop, on_ready=on_ready)
 
 
 def serve_registry(cfg: CorevlaConfig, *, listen: list[str] | None = None, connect: list[str] | None = None,
@@ -274,18 +280,9 @@ def serve_registry(cfg: CorevlaConfig, *, listen: list[str] | None = None, conne
     """The registry service role: serve the workdir's store until ``stop`` (or a signal)."""
     from registry.service import serve
 
-    stop = stop or stop_on_signals()
     store = open_registry_store(cfg)
-    try:
-        session, where, how = service_session(cfg, listen, connect)
-        try:
-            keys = keys_of(cfg)
-            serve(store, session, keys, stop=stop, on_ready=lambda svc: on_ready and on_ready(
-                f"registry service: store {store.root}, keys {keys.registry.base}/**, {how} {', '.join(where)}"))
-        finally:
-            session.close()
-    finally:
-        store.close()
+    _serve(cfg, store, serve, f"registry service: store {store.root}, keys {keys_of(cfg).registry.base}/**",
+           listen=listen, connect=connect, stop=stop, on_ready=on_ready)
 
 
 def run_actor_role(cfg: CorevlaConfig, ident: str, index: int, connect: list[str] | None,
@@ -316,7 +313,7 @@ def run_worker_role(cfg: CorevlaConfig, kind: WorkerKind | str, ident: str, conn
     session = client_session(cfg, connect)
     beat = Heartbeat(session, keys_of(cfg), "takeover", ident)
     try:
-        with open_queue(cfg, session=session) as queue:
+        with open_queue(cfg, session=session, wait_s=60.0) as queue:
             worker = build_worker(cfg, queue, kind, ident, answer_fn=answer_fn, heartbeat=beat, say=say)
             return worker.run(max_items=max_items, until_empty=until_empty, stop=stop)
     finally:
@@ -331,7 +328,7 @@ def run_learner_role(cfg: CorevlaConfig, connect: list[str] | None, *, method=No
     say = say or log.info
     session = client_session(cfg, connect)
     try:
-        with open_queue(cfg, session=session) as queue, open_registry(cfg, session=session) as registry:
+        with open_queue(cfg, session=session, wait_s=60.0) as queue, open_registry(cfg, session=session) as registry:
             worker = build_learner(cfg, queue, registry, method=method, say=say)
             worker.serve(session, keys_of(cfg))
             try:

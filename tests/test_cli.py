@@ -268,7 +268,7 @@ def test_embedded_run_survives_garbage_on_the_bus(cli_popen, tmp_path):
 
     from corevla.errors import ConfigError
     from corevla.schemas import MAX_MESSAGE_BYTES
-    from corevla.transport import free_port, open_session, put_reliable
+    from corevla.transport import Keys, free_port, open_session, put_reliable
 
     port = free_port()
     workdir = tmp_path / "work"
@@ -289,9 +289,10 @@ def test_embedded_run_survives_garbage_on_the_bus(cli_popen, tmp_path):
     probe.close()
     time.sleep(0.3)
     session = open_session("client", connect=endpoint)
-    garbage = [("corevla/default/actors/intruder/failure", b"\x00\xffgarbage, not a failure report"),
-               ("corevla/default/actors/intruder/failure", b'{"schema": "corevla.failure_report/1"}'),
-               ("corevla/default/actors/intruder/episode", b"x" * (MAX_MESSAGE_BYTES + 10))]
+    keys = Keys("corevla", "default")
+    garbage = [(keys.failure("intruder"), b"\x00\xffgarbage, not a failure report"),
+               (keys.failure("intruder"), b'{"schema": "corevla.failure_report/1"}'),
+               (keys.episode("intruder"), b"x" * (MAX_MESSAGE_BYTES + 10))]
     try:
         time.sleep(0.3)  # let the subscription reach the client
         for key, payload in garbage:
@@ -308,3 +309,36 @@ def test_embedded_run_survives_garbage_on_the_bus(cli_popen, tmp_path):
     assert summary["rejected_messages"] == len(garbage)
     assert summary["episodes"] == 6 and summary["actor_errors"] == {}
     assert json.loads(stdout) == summary
+
+
+# -- the small things -------------------------------------------------------------------------
+def test_version_completion_and_compact_json(cli, tmp_path):
+    from importlib.metadata import version
+
+    v = cli("--version")
+    assert v.returncode == 0 and v.stdout.strip() == f"corevla {version('corevla')}"
+    assert "--install-completion" in cli("--help").stdout
+    for args in (("scenarios", "list", "--json"), ("rollout", "-s", "cut-in", "--max-steps", "2", "--json")):
+        r = cli(*args)
+        assert r.returncode == 0, r.stderr
+        doc = json.loads(r.stdout)  # every --json answer is one compact line
+        assert r.stdout == json.dumps(doc, separators=(",", ":")) + "\n", args
+
+
+def test_read_only_commands_on_a_workdir_without_a_store_say_so(cli, tmp_path):
+    empty = tmp_path / "empty"
+    for args, what in ((("registry", "ls"), "no registry database at"), (("queue", "stats"), "no takeover queue"),
+                       (("registry", "show", "v1"), "no registry database at")):
+        r = cli(*args, "--workdir", empty)
+        assert r.returncode == 2 and what in squash(r.stderr), (args, r.stderr)
+        no_traceback(r)
+    assert not empty.exists()  # nothing was created
+
+
+def test_choices_come_from_the_enums(cli):
+    r = cli("learn", "--method", "ppo", "--takeovers", "x.jsonl")
+    assert r.returncode == 2 and "'dpo', 'bc', 'dpo-no-anchor'" in squash(r.stderr)
+    r = cli("takeover", "--worker", "robot")
+    assert r.returncode == 2 and "'oracle', 'human'" in squash(r.stderr)
+    r = cli("queue", "ls", "--state", "lost")
+    assert r.returncode == 2 and "'pending', 'claimed', 'answered', 'consumed', 'dead'" in squash(r.stderr)

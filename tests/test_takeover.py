@@ -185,6 +185,21 @@ def test_unknown_items_name_the_known_ones(queue, failure):
         queue.show(failure.episode_id[:6])
 
 
+def test_a_version_1_record_reads_as_version_2(failure):
+    """Records of the earlier format carried a copy of their report: they still read, as the slim
+    record (named by the report's hash) and as an answered takeover."""
+    v1 = {"schema": "corevla.takeover_record/1", "episode_id": failure.episode_id,
+          "report": json.loads(failure.model_dump_json(by_alias=True)), "worker_id": "w", "worker_kind": "oracle",
+          "lease_id": "l", "start_step": 0, "takeover_actions": [1], "outcome": "recovered", "success": True}
+    rec = TakeoverRecord.model_validate_json(json.dumps(v1))
+    assert rec.schema_ == "corevla.takeover_record/2" and rec.answers(failure)
+    assert "report" not in rec.model_dump(by_alias=True)
+    taken = AnsweredTakeover.model_validate(v1)
+    assert taken.report == failure and taken.record == rec
+    with pytest.raises(ValueError, match="does not answer report"):
+        AnsweredTakeover(report=synthetic(failure, 1), record=rec)
+
+
 # -- the store alone --------------------------------------------------------------------------
 def test_leases_expire_and_items_die_after_max_attempts(store, failure):
     store.submit(failure)
