@@ -183,20 +183,26 @@ def build_actor(cfg: CorevlaConfig, ident: str, index: int, *, session=None, que
     """
     from actors.service import Actor, PolicySource
     from corevla.episode.writer import RecordingWriter
+    from corevla.policy.builtin import REGISTRY_PREFIX
 
-    policy_spec = cfg.actor.policy
-    writer = RecordingWriter() if cfg.actor.record and cfg.actor.record_writer else None
-    submit = submitter = beat = None
+    keys = keys_of(cfg)
+    if session is None:
+        if publish is None:
+            raise BadInputError("an in-process actor needs somewhere to publish its summaries")
+        if cfg.queue.submit and queue is None:
+            raise BadInputError("an in-process actor with queue.submit on needs the takeover queue")
+    elif registry is None and cfg.actor.policy.startswith(REGISTRY_PREFIX):
+        from corevla.registry_client import RemoteRegistry
+
+        registry = RemoteRegistry(session, keys, timeout=cfg.registry.timeout, chunk_bytes=cfg.registry.chunk_kib * 1024)
+    policy = PolicySource(cfg.actor.policy, registry)  # may wait for the registry: before anything is started
+    submit = queue.submit if (session is None and cfg.queue.submit) else None
+    submitter = beat = None
     if session is not None:
         from corevla.queue_client import QueueClient, Spool, SpoolingSubmitter
-        from corevla.registry_client import RemoteRegistry
         from corevla.schemas import EpisodeSummary, encode
         from corevla.transport import put_reliable
 
-        keys = keys_of(cfg)
-        if registry is None and policy_spec.startswith("registry:"):
-            registry = RemoteRegistry(session, keys, timeout=cfg.registry.timeout,
-                                      chunk_bytes=cfg.registry.chunk_kib * 1024)
         if cfg.queue.submit:
             submitter = SpoolingSubmitter(QueueClient(session, keys, timeout=cfg.queue.timeout),
                                           Spool(Path(cfg.run.workdir) / "spool" / ident))
@@ -207,14 +213,9 @@ def build_actor(cfg: CorevlaConfig, ident: str, index: int, *, session=None, que
             put_reliable(session, key, encode(msg))
 
         beat = Heartbeat(session, keys, "actor", ident)
-    elif cfg.queue.submit:
-        if queue is None:
-            raise BadInputError("an in-process actor with queue.submit on needs the takeover queue")
-        submit = queue.submit
-    if publish is None:
-        raise BadInputError("an in-process actor needs somewhere to publish its summaries")
-    return Actor(cfg, ident, index, PolicySource(policy_spec, registry), submit=submit, publish=publish,
-                 writer=writer, heartbeat=beat, submitter=submitter)
+    writer = RecordingWriter() if cfg.actor.record and cfg.actor.record_writer else None
+    return Actor(cfg, ident, index, policy, submit=submit, publish=publish, writer=writer, heartbeat=beat,
+                 submitter=submitter)
 
 
 def build_worker(cfg: CorevlaConfig, queue: TakeoverQueue, kind: WorkerKind | str, ident: str, *,
