@@ -8,6 +8,7 @@ module                    commands
 :mod:`cli.queue`          ``queue …``, ``takeover``
 :mod:`cli.registry`       ``registry …``
 :mod:`cli.learner`        ``pretrain``, ``learn``, ``learner serve``
+:mod:`cli.gate`           ``bench`` (the closed-loop benchmark), ``gate`` (the regression gate)
 ========================  =========================================================
 
 Every command takes ``--config FILE``, ``--set KEY.PATH=VALUE`` (repeatable) and
@@ -25,7 +26,7 @@ from typing import Annotated
 
 import typer
 
-from cli import actors, learner, queue, registry, run
+from cli import actors, gate, learner, queue, registry, run
 from cli.common import handle_errors, out
 
 app = typer.Typer(no_args_is_help=True, pretty_exceptions_enable=False,
@@ -65,6 +66,8 @@ app.add_typer(registry.app, name="registry")
 app.command("pretrain")(handle_errors(learner.pretrain))
 app.command("learn")(handle_errors(learner.learn))
 app.add_typer(learner.app, name="learner")
+app.command("bench")(gate.bench)
+app.command("gate")(gate.gate)
 
 
 def main() -> None:

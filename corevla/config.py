@@ -217,15 +217,18 @@ def _apply(data: dict, path: list[str], value: Any) -> None:
     node[path[-1]] = value
 
 
-def _describe(err: dict) -> str:
+def describe_error(err: dict, root: type[BaseModel] | None = None) -> str:
+    """One validation error of a config-like model: the key, what is wrong, the value given, and
+    for an unknown key the keys allowed there."""
     loc = ".".join(str(p) for p in err["loc"])
     if err["type"] == "extra_forbidden":
-        return f"{loc}: unknown key (value {err['input']!r}); allowed keys here: {', '.join(_allowed(err['loc']))}"
+        return (f"{loc}: unknown key (value {err['input']!r}); allowed keys here: "
+                f"{', '.join(_allowed(err['loc'], root or CorevlaConfig))}")
     return f"{loc}: {err['msg']} (got {err['input']!r})"
 
 
-def _allowed(loc: tuple) -> list[str]:
-    model: type[BaseModel] = CorevlaConfig
+def _allowed(loc: tuple, root: type[BaseModel]) -> list[str]:
+    model: type[BaseModel] = root
     for part in loc[:-1]:
         field = model.model_fields.get(str(part))
         ann = field.annotation if field else None
@@ -307,7 +310,7 @@ def load_config(path: str | Path | None = None, sets: list[str] | tuple[str, ...
     try:
         cfg = CorevlaConfig.model_validate(data)
     except pydantic.ValidationError as exc:
-        problems += [_describe(e) for e in exc.errors()]
+        problems += [describe_error(e) for e in exc.errors()]
         problems += semantic_problems(*_partial(data))
         raise ConfigError(problems) from None
     cfg = cfg.with_workdir(workdir)

@@ -29,6 +29,8 @@ code  class               meaning
 9     AnswerRejected      a takeover answer that does not hold on re-simulation
 10    ServiceUnavailable  a service that did not answer (or answered nonsense)
 11    StoreOwnedError     a store whose single owner is another process
+12    (a verdict)         ``corevla gate``: inconclusive at its budget (never promoted);
+                          a rejected candidate exits 1, a promoted one 0
 ====  ==================  ==========================================================
 """
 
@@ -54,6 +56,7 @@ class ExitCode(enum.IntEnum):
     ANSWER_REJECTED = 9
     UNAVAILABLE = 10
     STORE_OWNED = 11
+    GATE_INCONCLUSIVE = 12  # a verdict, not an error: the gate could not decide within its budget
 
 
 _KINDS: dict[str, type[CorevlaError]] = {}

@@ -35,7 +35,7 @@ from corevla.config import CorevlaConfig
 from corevla.episode.evaluate import PolicyRef, evaluate, gate_tasks, success_table
 from corevla.errors import BadInputError, CorevlaError
 from corevla.policy.checkpoint import weights_bytes
-from corevla.policy.network import PolicySpec, build_policy
+from corevla.policy.network import PolicySpec, build_policy, observation_spec
 from corevla.registry_api import AliasConflictError, Registry, VersionDraft, code_version
 from corevla.scenarios import ScenarioSuite
 from corevla.scenarios.suite import FamilyKind, ScenarioFamily
@@ -58,33 +58,6 @@ def save_demos(cfg: CorevlaConfig, demos: TensorDict, summaries: list[dict], fam
     """Keep idm demonstrations on the nominal ``families``' collection seeds in :func:`demos_dir`."""
     save_dataset(demos_dir(cfg), demos, {"kind": "demonstrations", "demonstrator": "idm", "episodes": summaries,
                                          "families": [f.name for f in families], "seed_set": "collection"})
-
-
-def observation_spec(suite: ScenarioSuite) -> PolicySpec:
-    """The policy spec that fits the suite's observation (every family must share it)."""
-    configs = {}
-    for fam in suite:
-        obs = fam.env_class.default_config()["observation"]
-        configs[fam.name] = {k: obs[k] for k in sorted(obs)}
-    distinct = {tuple(sorted(c.items())) for c in configs.values()}
-    if len(distinct) != 1:
-        raise CorevlaError("the scenario families observe differently, one policy cannot drive them all: "
-                           + "; ".join(f"{k}: {v}" for k, v in configs.items()))
-    obs = next(iter(configs.values()))
-    return PolicySpec(frames=int(obs["frames"]), vehicles=int(obs["vehicles"]), observation=obs)
-
-
-def check_spec(spec: PolicySpec, suite: ScenarioSuite) -> None:
-    """A clear error when a policy's spec does not fit the suite's observation."""
-    want = observation_spec(suite)
-    problems = []
-    if spec.obs_shape != want.obs_shape:
-        problems.append(f"observation shape (frames, vehicles, features) {spec.obs_shape}, the scenarios give "
-                        f"{want.obs_shape}")
-    if spec.observation and spec.observation != want.observation:
-        problems.append(f"observation config {spec.observation}, the scenarios use {want.observation}")
-    if problems:
-        raise BadInputError("the policy spec does not match the observation config: " + "; ".join(problems))
 
 
 @dataclass(frozen=True)

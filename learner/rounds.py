@@ -48,7 +48,8 @@ from corevla.takeover import AnsweredTakeover, QueueItem, TakeoverQueue, all_ans
 from learner.data import load_dataset, save_dataset
 from learner.demos import collect, nominal_tasks
 from learner.pairs import NoPairsError, PairSet, build_pairs, record_sha256
-from learner.pretrain import check_spec, demos_dir, save_demos
+from corevla.policy.network import check_spec
+from learner.pretrain import demos_dir, save_demos
 from learner.train import RoundParams, check_device, clone, dpo_round, drift, finite_metrics, fit_bc, pair_accuracy
 
 log = logging.getLogger(__name__)

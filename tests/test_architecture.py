@@ -95,7 +95,8 @@ def test_no_two_kinds_of_error_share_an_exit_code():
         if "exit_code" in cls.__dict__:
             codes.setdefault(int(cls.exit_code), []).append(cls.__name__)
     assert all(len(names) == 1 for names in codes.values()), codes
-    assert sorted(codes) == sorted(int(c) for c in ExitCode if c != ExitCode.OK)
+    verdicts = {ExitCode.OK, ExitCode.GATE_INCONCLUSIVE}  # the gate's verdicts (reject is FAILED)
+    assert sorted(codes) == sorted(int(c) for c in ExitCode if c not in verdicts)
 
 
 def test_errors_cross_the_wire_as_themselves():

@@ -72,8 +72,8 @@ class PolicyRef:
 _WORKER: dict[str, Any] = {}
 
 
-def _init_worker(ref: PolicyRef | None, extra_families: tuple[str, ...], detectors: dict | None,
-                 one_thread: bool = True) -> None:
+def _init_worker(ref: PolicyRef | dict[str, PolicyRef] | None, extra_families: tuple[str, ...],
+                 detectors: dict | None, one_thread: bool = True) -> None:
     if one_thread:  # a spawned worker: one torch thread each, the pool is the parallelism
         import torch
 
@@ -81,7 +81,11 @@ def _init_worker(ref: PolicyRef | None, extra_families: tuple[str, ...], detecto
     from corevla.config import DetectorsSection
     from corevla.scenarios import ScenarioSuite
 
-    _WORKER["policy"] = ref.build() if ref is not None else None
+    if isinstance(ref, dict):  # an EpisodePool: every policy, by name
+        _WORKER["policies"] = {name: r.build() for name, r in ref.items()}
+        _WORKER["policy"] = None
+    else:
+        _WORKER["policy"] = ref.build() if ref is not None else None
     _WORKER["suite"] = ScenarioSuite.default(extra_families)
     _WORKER["detectors"] = DetectorsSection.model_validate(detectors or {})
 
@@ -138,6 +142,68 @@ def _episode(task: tuple[str, int]) -> dict:
             "failure_reason": res.failure_reason.value if res.failure_reason else None,
             "steps": int(res.steps), "digest": res.digest, "flagged": res.failure_report is not None,
             "metrics": res.metrics}
+
+
+def _named_episode(task: tuple[str, str, int]) -> dict:
+    from corevla.episode.rollout import run_episode
+
+    name, family, seed = task
+    w = worker_state()
+    res = run_episode(w["suite"].get(family), int(seed), w["policies"][name], w["detectors"])
+    return {"policy": name, "family": family, "seed": int(seed), "success": bool(res.success),
+            "failure_reason": res.failure_reason.value if res.failure_reason else None,
+            "steps": int(res.steps), "digest": res.digest, "flagged": res.failure_report is not None,
+            "metrics": res.metrics}
+
+
+class EpisodePool:
+    """Worker processes that hold several policies (by name) and drive episodes of any of them,
+    kept alive across calls (the sequential gate asks for one batch per look).
+
+    Example:
+        >>> with EpisodePool({"a": PolicyRef.builtin("idm"), "b": PolicyRef.builtin("constant")}, processes=2) as pool:
+        ...     rows = pool.run([("a", "cut-in", 3), ("b", "cut-in", 3)])          # doctest: +SKIP
+    """
+
+    def __init__(self, policies: dict[str, PolicyRef], *, processes: int = os.cpu_count() or 1,
+                 extra_families: Iterable[str] = (), detectors: dict | None = None) -> None:
+        self.policies, self.processes = dict(policies), max(1, int(processes))
+        self.args = (self.policies, tuple(extra_families), detectors)
+        self._pool: ProcessPoolExecutor | None = None
+
+    def __enter__(self) -> EpisodePool:
+        if self.processes > 1:
+            self._pool = ProcessPoolExecutor(max_workers=self.processes, mp_context=mp.get_context("spawn"),
+                                             initializer=_init_worker, initargs=self.args)
+        return self
+
+    def __exit__(self, *exc) -> None:
+        if self._pool is not None:
+            self._pool.shutdown(wait=True, cancel_futures=True)
+            self._pool = None
+
+    def run(self, tasks: Sequence[tuple[str, str, int]], progress: Progress | None = None) -> list[dict]:
+        """One result per (policy name, family, seed), in task order (see :func:`evaluate`), with ``policy``."""
+        tasks = list(tasks)
+        out: list = [None] * len(tasks)
+        if self._pool is None:
+            saved = dict(_WORKER)
+            try:
+                _init_worker(*self.args, one_thread=False)
+                for i, t in enumerate(tasks):
+                    out[i] = _named_episode(t)
+                    if progress:
+                        progress(i + 1, len(tasks))
+            finally:
+                _WORKER.clear()
+                _WORKER.update(saved)
+            return out
+        futures = {self._pool.submit(_named_episode, t): i for i, t in enumerate(tasks)}
+        for done, fut in enumerate(as_completed(futures), 1):
+            out[futures[fut]] = fut.result()
+            if progress:
+                progress(done, len(tasks))
+        return out
 
 
 def evaluate(policy: PolicyRef, tasks: Sequence[tuple[str, int]], *, processes: int = os.cpu_count() or 1,

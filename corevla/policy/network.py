@@ -21,6 +21,8 @@ import pydantic
 import torch
 from torch import nn
 
+from corevla.errors import BadInputError, ConfigError
+
 log = logging.getLogger(__name__)
 
 __all__ = ["PolicySpec", "EgoAttentionPolicy", "NumpyEgoAttention", "build_policy", "count_parameters", "make_actor"]
@@ -265,3 +267,31 @@ def make_actor(net: EgoAttentionPolicy, *, log_prob_key: str = "action_log_prob"
         log_prob_key=log_prob_key,
         default_interaction_type=InteractionType.RANDOM,
     )
+
+
+# -- the spec against the scenarios -----------------------------------------------------------
+def observation_spec(suite) -> PolicySpec:
+    """The policy spec that fits the observation of a scenario suite's families (which must all share it)."""
+    configs = {}
+    for fam in suite:
+        obs = fam.env_class.default_config()["observation"]
+        configs[fam.name] = {k: obs[k] for k in sorted(obs)}
+    distinct = {tuple(sorted(c.items())) for c in configs.values()}
+    if len(distinct) != 1:
+        raise ConfigError(["the scenario families observe differently, one policy cannot drive them all: "
+                           + "; ".join(f"{k}: {v}" for k, v in configs.items())])
+    obs = next(iter(configs.values()))
+    return PolicySpec(frames=int(obs["frames"]), vehicles=int(obs["vehicles"]), observation=obs)
+
+
+def check_spec(spec: PolicySpec, suite) -> None:
+    """A clear error when a policy's spec does not fit the suite's observation."""
+    want = observation_spec(suite)
+    problems = []
+    if spec.obs_shape != want.obs_shape:
+        problems.append(f"observation shape (frames, vehicles, features) {spec.obs_shape}, the scenarios give "
+                        f"{want.obs_shape}")
+    if spec.observation and spec.observation != want.observation:
+        problems.append(f"observation config {spec.observation}, the scenarios use {want.observation}")
+    if problems:
+        raise BadInputError("the policy spec does not match the observation config: " + "; ".join(problems))

@@ -72,12 +72,14 @@ class CorevlaEnv(AbstractEnv):
         self._next_uid = 0
         self.keep_clear: list[tuple[int, float, float]] = []  # (lane, x_from, x_to) free of traffic
         self.frame_log: list[tuple[float, ...]] = []
+        self.traffic_log: list[float] = []  # the traffic's mean speed around the ego, once per decision [m/s]
         self._create_road()
         self._create_ego()
         self._create_hazards()
         self._create_traffic()
         self.start_x = float(self.vehicle.position[0])
         self._log_frame()
+        self._log_traffic()
 
     def _create_road(self) -> None:
         net = RoadNetwork.straight_road_network(
@@ -157,6 +159,7 @@ class CorevlaEnv(AbstractEnv):
             self.road.step(dt)
             self.steps += 1
             self._log_frame()
+        self._log_traffic()
 
     def _log_frame(self) -> None:
         ego = self.vehicle
@@ -164,6 +167,20 @@ class CorevlaEnv(AbstractEnv):
         self.frame_log.append((self.steps / self.config["simulation_frequency"],
                                float(ego.position[0]), float(ego.position[1]), float(ego.speed),
                                float(ego.heading), acc))
+
+    TRAFFIC_RANGE = 100.0  # [m] vehicles this close (along the road) are the traffic around the ego
+
+    def _log_traffic(self) -> None:
+        """The mean speed of the other vehicles within ``TRAFFIC_RANGE`` of the ego (the speed
+        limit of the ego's lane when there are none): what the efficiency metric compares with."""
+        ego = self.vehicle
+        x = ego.position[0]
+        speeds = [v.speed for v in self.road.vehicles if v is not ego and abs(v.position[0] - x) < self.TRAFFIC_RANGE]
+        if speeds:
+            self.traffic_log.append(float(sum(speeds) / len(speeds)))
+        else:
+            limit = getattr(self.road.network.get_lane(ego.lane_index), "speed_limit", None) if ego.lane_index else None
+            self.traffic_log.append(float(limit) if limit else float(ego.speed))
 
     # -- episode end ------------------------------------------------------------------------
     @property

@@ -1,0 +1,15 @@
+# The default suite of `corevla bench` and `corevla gate` (the defaults of orchestrator.bench.Suite;
+# a test keeps the two equal). Every key is documented in README.md (Benchmark and gate).
+name: default
+seed_set: gate
+families: []
+seeds: 30
+gate:
+  alpha: 0.05
+  margins:
+    success: 0.1
+    driving_score: 0.1
+  look_seeds: 20
+  max_seeds: 60
+  targets: []
+  bootstrap: 2000

@@ -1,0 +1,363 @@
+"""The regression gate: is a candidate no worse than the baseline (the champion), and better
+where it should be? A sequential, paired, closed-loop test that fails closed.
+
+Candidate and baseline drive the same (family, seed) episodes of the suite, a batch of
+``look_seeds`` seeds per family at each **look**, up to ``max_seeds`` per family. At every look,
+per family and per metric (success, driving score), with Δ = candidate − baseline and the
+metric's margin δ:
+
+- **non-inferior** when H0: Δ ≤ −δ is rejected (success: the exact unconditional test on the
+  discordant pairs, :func:`orchestrator.stats.paired_success_p`; driving score: the paired
+  bootstrap of the mean difference, :func:`orchestrator.stats.paired_mean_p`);
+- **inferior** when H0: Δ ≥ −δ is rejected (worse than the margin allows);
+- **superior** (one hypothesis, success pooled over the target families: those the candidate's
+  takeovers came from, else every family) when H0: Δ ≤ 0 is rejected.
+
+Error control. Each side (promotion: non-inferiority and superiority; rejection: inferiority)
+gets ``alpha``. Across looks it is spent by the Lan–DeMets O'Brien–Fleming-type function
+(:func:`orchestrator.stats.obf_spending`): look k may spend α(t_k) − α(t_{k−1}), t_k the share
+of the budget driven. Within a look, Holm's procedure runs over every family × metric (and
+the superiority hypothesis on the promotion side) at that increment. Holm controls the
+family-wise error of each look at its increment whatever the dependence between the tests,
+and the union bound over looks adds the increments up to ``alpha``: the chance that any
+false claim is made, at any look, is at most ``alpha`` per side. A decision, once made, stands.
+
+Verdict: **reject** as soon as any family × metric is inferior (the report names each, with
+the effect and its interval); **promote** when every one is non-inferior and the candidate is
+superior on the target families; **inconclusive** otherwise, at the budget: never promoted.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import time
+import xml.etree.ElementTree as ET
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any, Callable
+
+from corevla.config import CorevlaConfig
+from corevla.episode.evaluate import EpisodePool
+from corevla.errors import BadInputError, ExitCode
+from corevla.registry_api import CHAMPION, GateAnnotation, GateVerdict, Registry
+from corevla.scenarios.suite import ScenarioSuite
+from orchestrator.bench import ResolvedPolicy, Suite
+from orchestrator.stats import bootstrap_mean, holm, obf_spending, paired_mean_p, paired_success_p
+
+METRICS = ("success", "driving_score")
+EXIT_CODES = {GateVerdict.PROMOTE: ExitCode.OK, GateVerdict.REJECT: ExitCode.FAILED,
+              GateVerdict.INCONCLUSIVE: ExitCode.GATE_INCONCLUSIVE}
+Say = Callable[[str], None]
+
+
+@dataclass
+class Cell:
+    """One family × metric of the gate, as it stands."""
+
+    family: str
+    metric: str
+    margin: float
+    decision: str = "open"  # non-inferior | inferior | open
+    look: int | None = None  # the look that decided it
+    n: int = 0  # pairs
+    candidate: float = math.nan  # mean of the metric
+    baseline: float = math.nan
+    delta: float = math.nan
+    low: float = math.nan  # interval of delta (two-sided 1 − 2·alpha)
+    high: float = math.nan
+    p_noninferior: float = 1.0
+    p_inferior: float = 1.0
+
+    @property
+    def name(self) -> str:
+        return f"{self.family}/{self.metric}"
+
+    def describe(self) -> str:
+        return (f"{self.family} {self.metric}: Δ {self.delta:+.3f} [{self.low:+.3f}, {self.high:+.3f}] over {self.n} "
+                f"pairs (candidate {self.candidate:.3f}, baseline {self.baseline:.3f}; margin {self.margin:g})")
+
+
+@dataclass
+class Superiority:
+    families: list[str]
+    decided: bool = False
+    look: int | None = None
+    n: int = 0
+    delta: float = math.nan
+    low: float = math.nan
+    high: float = math.nan
+    p: float = 1.0
+
+
+@dataclass
+class GateResult:
+    verdict: GateVerdict
+    candidate: str
+    baseline: str
+    suite: Suite
+    cells: list[Cell]
+    superiority: Superiority
+    looks: list[dict] = field(default_factory=list)
+    episodes: int = 0  # episodes driven, both policies
+    wall_s: float = 0.0
+    reasons: list[str] = field(default_factory=list)
+    report: str | None = None  # where the Markdown report was written
+    promoted: str | None = None  # the alias move, when --promote moved champion
+
+    @property
+    def exit_code(self) -> int:
+        return int(EXIT_CODES[self.verdict])
+
+    def to_json(self) -> dict[str, Any]:
+        return {"verdict": self.verdict.value, "exit_code": self.exit_code, "candidate": self.candidate,
+                "baseline": self.baseline, "episodes": self.episodes, "wall_s": self.wall_s,
+                "reasons": self.reasons, "cells": [asdict(c) for c in self.cells],
+                "superiority": asdict(self.superiority), "looks": self.looks,
+                "suite": self.suite.model_dump(mode="json"), "report": self.report, "promoted": self.promoted}
+
+
+def _metric(row: dict, metric: str) -> float:
+    return float(row["success"]) if metric == "success" else float(row["metrics"][metric])
+
+
+def _update_cell(cell: Cell, pairs: list[tuple[dict, dict]], alpha: float, resamples: int) -> None:
+    """Means, effect, interval and the two p-values of ``cell`` on ``pairs`` (candidate, baseline)."""
+    cand = [_metric(c, cell.metric) for c, _ in pairs]
+    base = [_metric(b, cell.metric) for _, b in pairs]
+    diffs = [a - b for a, b in zip(cand, base)]
+    cell.n = len(pairs)
+    cell.candidate, cell.baseline = sum(cand) / len(cand), sum(base) / len(base)
+    cell.delta, cell.low, cell.high = bootstrap_mean(diffs, 1 - 2 * alpha, resamples=resamples)
+    if cell.metric == "success":
+        wins = sum(a > b for a, b in zip(cand, base))
+        losses = sum(a < b for a, b in zip(cand, base))
+        cell.p_noninferior = paired_success_p(wins, losses, cell.n, cell.margin, alternative="greater")
+        cell.p_inferior = paired_success_p(wins, losses, cell.n, cell.margin, alternative="less")
+    else:
+        cell.p_noninferior = paired_mean_p(diffs, -cell.margin, alternative="greater", resamples=resamples)
+        cell.p_inferior = paired_mean_p(diffs, -cell.margin, alternative="less", resamples=resamples)
+
+
+def _update_superiority(sup: Superiority, pairs: list[tuple[dict, dict]], alpha: float, resamples: int) -> None:
+    wins = sum(c["success"] and not b["success"] for c, b in pairs)
+    losses = sum(b["success"] and not c["success"] for c, b in pairs)
+    sup.n = len(pairs)
+    sup.delta, sup.low, sup.high = bootstrap_mean([float(c["success"]) - float(b["success"]) for c, b in pairs],
+                                                  1 - 2 * alpha, resamples=resamples)
+    sup.p = paired_success_p(wins, losses, sup.n, 0.0, alternative="greater")
+
+
+def target_families(candidate: ResolvedPolicy, suite: Suite, scenarios: ScenarioSuite) -> list[str]:
+    """The families the candidate must improve: the suite's ``gate.targets``, else those its
+    takeovers came from (its lineage), else every family of the suite."""
+    names = suite.family_names(scenarios)
+    if suite.gate.targets:
+        return list(suite.gate.targets)
+    if candidate.record is not None:
+        taken = {t.get("family") for t in candidate.record.data_manifest.get("takeovers", []) if isinstance(t, dict)}
+        found = [n for n in names if n in taken]
+        if found:
+            return found
+    return names
+
+
+def check_comparable(candidate: ResolvedPolicy, baseline: ResolvedPolicy, scenarios: ScenarioSuite) -> None:
+    """Refuse, before any episode, policies that do not observe alike or do not fit the scenarios."""
+    from corevla.policy.network import PolicySpec, check_spec
+
+    if candidate.observation and baseline.observation and candidate.observation != baseline.observation:
+        raise BadInputError(f"the candidate {candidate.label} observes {candidate.observation}, the baseline "
+                            f"{baseline.label} {baseline.observation}: their episodes would not be comparable")
+    for p in (candidate, baseline):
+        if p.ref.spec is not None:
+            check_spec(PolicySpec.model_validate(p.ref.spec), scenarios)
+
+
+def run_gate(cfg: CorevlaConfig, candidate: ResolvedPolicy, baseline: ResolvedPolicy, suite: Suite, *,
+             say: Say | None = None, progress: Callable[[str, int, int], None] | None = None,
+             baseline_seed_offset: int = 0) -> GateResult:
+    """Drive the gate to a verdict (see the module docstring).
+
+    Args:
+        progress: called with (look label, episodes done, episodes of the look).
+        baseline_seed_offset: drive the baseline on seeds this far along the seed set instead of
+            the candidate's (the pairing is then broken: for measuring the gate's error rates
+            with a policy against itself, never for a real decision).
+    """
+    say = say or (lambda m: None)
+    scenarios = ScenarioSuite.default(cfg.scenarios.extra)
+    check_comparable(candidate, baseline, scenarios)
+    g = suite.gate
+    families = suite.family_names(scenarios)
+    targets = target_families(candidate, suite, scenarios)
+    cells = [Cell(f, m, getattr(g.margins, m)) for f in families for m in METRICS]
+    sup = Superiority(families=targets)
+    pairs: dict[str, list[tuple[dict, dict]]] = {f: [] for f in families}
+    looks: list[dict] = []
+    t0 = time.perf_counter()
+    looks_n = math.ceil(g.max_seeds / g.look_seeds)
+    spent = 0.0
+    verdict = None
+    with EpisodePool({"candidate": candidate.ref, "baseline": baseline.ref}, processes=cfg.learner.processes,
+                     extra_families=cfg.scenarios.extra, detectors=cfg.detectors.model_dump(mode="json")) as pool:
+        for k in range(1, looks_n + 1):
+            open_families = [f for f in families if any(c.decision == "open" for c in cells if c.family == f)
+                             or (not sup.decided and f in targets)]
+            if not open_families:
+                break
+            lo, hi = (k - 1) * g.look_seeds, min(k * g.look_seeds, g.max_seeds)
+            tasks = []
+            for f in open_families:
+                seeds = list(scenarios.get(f).seeds.of(suite.seed_set))
+                for i in range(lo, hi):
+                    tasks += [("candidate", f, int(seeds[i])),
+                              ("baseline", f, int(seeds[(i + baseline_seed_offset) % len(seeds)]))]
+            say(f"look {k}/{looks_n}: seeds {lo}–{hi - 1} of {len(open_families)} family(ies), {len(tasks)} episodes")
+            rows = pool.run(tasks, progress=(lambda d, t, k=k: progress(f"look {k}", d, t)) if progress else None)
+            for i in range(0, len(rows), 2):
+                pairs[rows[i]["family"]].append((rows[i], rows[i + 1]))
+            t = hi / g.max_seeds
+            increment = obf_spending(t, g.alpha) - spent
+            spent += increment
+            for c in cells:
+                if c.decision == "open":
+                    _update_cell(c, pairs[c.family], g.alpha, g.bootstrap)
+            if not sup.decided:
+                _update_superiority(sup, [p for f in targets for p in pairs[f]], g.alpha, g.bootstrap)
+            # Holm over every hypothesis of a side at this look's increment; decided ones stand.
+            ni_p = [0.0 if c.decision == "non-inferior" else (1.0 if c.decision == "inferior" else c.p_noninferior)
+                    for c in cells] + [0.0 if sup.decided else sup.p]
+            inf_p = [0.0 if c.decision == "inferior" else (1.0 if c.decision == "non-inferior" else c.p_inferior)
+                     for c in cells]
+            ni, inf = holm(ni_p, increment), holm(inf_p, increment)
+            for c, yes_ni, yes_inf in zip(cells, ni, inf):
+                if c.decision == "open" and yes_inf:
+                    c.decision, c.look = "inferior", k
+                elif c.decision == "open" and yes_ni:
+                    c.decision, c.look = "non-inferior", k
+            if not sup.decided and ni[-1]:
+                sup.decided, sup.look = True, k
+            looks.append({"look": k, "seeds": hi, "families": open_families, "episodes": len(tasks),
+                          "alpha_spent": spent, "alpha_increment": increment,
+                          "decided": sum(c.decision != "open" for c in cells), "superior": sup.decided})
+            if any(c.decision == "inferior" for c in cells):
+                verdict = GateVerdict.REJECT
+                break
+    episodes = sum(look["episodes"] for look in looks)
+    reasons: list[str] = []
+    if verdict is None:
+        if all(c.decision == "non-inferior" for c in cells) and sup.decided:
+            verdict = GateVerdict.PROMOTE
+            reasons.append(f"non-inferior on every family and metric, and better on {', '.join(targets)} "
+                           f"(success Δ {sup.delta:+.3f} [{sup.low:+.3f}, {sup.high:+.3f}])")
+        else:
+            verdict = GateVerdict.INCONCLUSIVE
+            open_cells = [c.name for c in cells if c.decision != "non-inferior"]
+            if open_cells:
+                reasons.append(f"not shown non-inferior within the budget of {g.max_seeds} seeds: "
+                               + ", ".join(open_cells))
+            if not sup.decided:
+                reasons.append(f"not shown better on {', '.join(targets)} (success Δ {sup.delta:+.3f} "
+                               f"[{sup.low:+.3f}, {sup.high:+.3f}] over {sup.n} pairs)")
+    else:
+        reasons += [f"worse than the margin: {c.describe()}" for c in cells if c.decision == "inferior"]
+    return GateResult(verdict=verdict, candidate=candidate.label, baseline=baseline.label, suite=suite, cells=cells,
+                      superiority=sup, looks=looks, episodes=episodes, wall_s=time.perf_counter() - t0,
+                      reasons=reasons)
+
+
+# -- reports ------------------------------------------------------------------------------------
+def render_markdown(res: GateResult) -> str:
+    g = res.suite.gate
+    head = {GateVerdict.PROMOTE: "✅ PROMOTE", GateVerdict.REJECT: "❌ REJECT",
+            GateVerdict.INCONCLUSIVE: "⚠️ INCONCLUSIVE"}[res.verdict]
+    lines = [f"# Gate: {res.candidate} against {res.baseline} — {head}", "",
+             *[f"- {r}" for r in res.reasons], "",
+             f"{res.episodes} episodes in {len(res.looks)} look(s), {res.wall_s:.0f} s; suite `{res.suite.name}` "
+             f"({res.suite.seed_set} seeds, at most {g.max_seeds} per family, {g.look_seeds} per look), "
+             f"alpha {g.alpha:g} per side, margins success {g.margins.success:g}, driving score "
+             f"{g.margins.driving_score:g}. Intervals: paired bootstrap, {1 - 2 * g.alpha:.0%} two-sided.", "",
+             "| family | metric | pairs | candidate | baseline | Δ [interval] | decision | look |",
+             "|---|---|---|---|---|---|---|---|"]
+    for c in res.cells:
+        lines.append(f"| {c.family} | {c.metric} | {c.n} | {c.candidate:.3f} | {c.baseline:.3f} | "
+                     f"{c.delta:+.3f} [{c.low:+.3f}, {c.high:+.3f}] | {c.decision} | {c.look or '-'} |")
+    s = res.superiority
+    lines += ["", f"Better on {', '.join(s.families)} (success, pooled): Δ {s.delta:+.3f} [{s.low:+.3f}, "
+                  f"{s.high:+.3f}] over {s.n} pairs, p {s.p:.4f}: {'shown' if s.decided else 'not shown'}"
+                  + (f" at look {s.look}" if s.look else "") + "."]
+    return "\n".join(lines) + "\n"
+
+
+def render_junit(res: GateResult) -> bytes:
+    """JUnit XML: one test case per family × metric (a failure carries the effect and its
+    interval), and the promotion's superiority case in a suite of its own."""
+    root = ET.Element("testsuites", name="corevla-gate")
+    cells = ET.SubElement(root, "testsuite", name="corevla-gate", tests=str(len(res.cells)),
+                          failures=str(sum(c.decision == "inferior" for c in res.cells)),
+                          skipped=str(sum(c.decision == "open" for c in res.cells)), time=f"{res.wall_s:.1f}")
+    for c in res.cells:
+        case = ET.SubElement(cells, "testcase", classname=f"gate.{c.family}", name=c.metric)
+        if c.decision == "inferior":
+            ET.SubElement(case, "failure", message=f"worse than the margin: {c.describe()}", type="regression")
+        elif c.decision == "open":
+            ET.SubElement(case, "skipped", message=f"not decided when the gate stopped (look {len(res.looks)}): "
+                                                   f"{c.describe()}")
+    promo = ET.SubElement(root, "testsuite", name="corevla-gate-promotion", tests="1",
+                          failures="0" if res.superiority.decided else "1")
+    case = ET.SubElement(promo, "testcase", classname="gate.promotion", name="better-on-targets")
+    if not res.superiority.decided:
+        s = res.superiority
+        ET.SubElement(case, "failure", type="no-improvement",
+                      message=f"not shown better on {', '.join(s.families)}: success Δ {s.delta:+.3f} "
+                              f"[{s.low:+.3f}, {s.high:+.3f}] over {s.n} pairs")
+    return ET.tostring(root, encoding="utf-8", xml_declaration=True)
+
+
+def writable_folder(path: Path, what: str) -> Path:
+    """``path`` created and writable, or a clear error (checked before any episode runs)."""
+    path = Path(path)
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+        probe = path / f".corevla-probe-{os.getpid()}"
+        probe.write_bytes(b"")
+        probe.unlink()
+    except OSError as exc:
+        raise BadInputError(f"{what} {path}: cannot be written ({exc.strerror or exc})") from None
+    return path
+
+
+def write_reports(res: GateResult, report_dir: Path | None, junit: Path | None) -> None:
+    """The Markdown and JSON report, the JUnit file, and the step summary of a CI job
+    (``$GITHUB_STEP_SUMMARY``, appended to, when set)."""
+    from corevla.durable import write_file_atomic
+
+    md = render_markdown(res)
+    if report_dir is not None:
+        res.report = str(Path(report_dir) / "gate.md")
+        write_file_atomic(Path(report_dir) / "gate.md", md.encode())
+        write_file_atomic(Path(report_dir) / "gate.json", json.dumps(res.to_json(), indent=1, default=str).encode())
+    if junit is not None:
+        write_file_atomic(junit, render_junit(res))
+    summary = os.environ.get("GITHUB_STEP_SUMMARY")
+    if summary:
+        with open(summary, "a", encoding="utf-8") as fh:
+            fh.write(md + "\n")
+
+
+def record_verdict(res: GateResult, registry: Registry, candidate: ResolvedPolicy, baseline: ResolvedPolicy, *,
+                   promote: bool, expect: str | None) -> None:
+    """Attach the verdict to the candidate's version; with ``promote``, move ``champion`` to it
+    through the promotion path (compare-and-set against ``expect``, its target when the gate began)."""
+    if candidate.record is None:
+        return
+    detail = {"baseline": res.baseline, "episodes": res.episodes, "reasons": res.reasons,
+              "cells": {c.name: c.decision for c in res.cells}, "superior": res.superiority.decided}
+    registry.annotate_gate(candidate.record.label, GateAnnotation(verdict=res.verdict, report=res.report or "",
+                                                                  at=time.time(), detail=detail))
+    if promote and res.verdict == GateVerdict.PROMOTE:
+        move = registry.set_alias(CHAMPION, candidate.record.label, expect=expect or "none", via_promotion=True,
+                                  by="corevla gate", why=f"gate: promote over {res.baseline} ({res.episodes} episodes)")
+        res.promoted = f"{move.name}@{move.alias}: {move.from_version} → {move.to_version}"
