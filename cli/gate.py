@@ -50,11 +50,22 @@ def _registry_if_needed(cfg, connect, refs: list[str], needed: bool = False) -> 
     """The registry, opened only when a reference is neither a built-in nor a checkpoint folder."""
     from orchestrator.wiring import open_registry
 
-    if needed or any(r not in BUILTIN_POLICIES and not Path(r).exists() for r in refs):
-        with open_registry(cfg, connect, create=False) as reg:
-            yield reg
-    else:
+    from corevla.errors import BadInputError, NotFoundError
+
+    others = [r for r in refs if r not in BUILTIN_POLICIES and not Path(r).exists()]
+    if not (needed or others):
         yield None
+        return
+    try:
+        ctx = open_registry(cfg, connect, create=False)
+        reg = ctx.__enter__()
+    except NotFoundError as exc:
+        raise BadInputError(f"{', '.join(others) or 'the candidate'}: not a built-in policy ({', '.join(BUILTIN_POLICIES)}) "
+                            f"nor a checkpoint folder, so a registry reference; but {exc}") from None
+    try:
+        yield reg
+    finally:
+        ctx.__exit__(None, None, None)
 
 
 def _ci(d: dict, fmt: str = "{:.2f}") -> str:

@@ -1,0 +1,249 @@
+"""The benchmark and the regression gate: the statistics on their own, then real gates on real
+episodes (a small pre-stage network, its perturbed copy, the built-in policies) through the CLI."""
+
+from __future__ import annotations
+
+import json
+import math
+import xml.etree.ElementTree as ET
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+import yaml
+
+from corevla.config import load_config
+from corevla.episode.metrics import PENALTY, comfort_share, infractions
+from corevla.errors import ConfigError, ExitCode
+from corevla.policy.checkpoint import weights_bytes
+from corevla.policy.network import PolicySpec, build_policy
+from corevla.registry_api import VersionDraft, load_policy
+from corevla.scenarios import ScenarioSuite
+from corevla.schemas import Detection, FailureReason
+from orchestrator.bench import Suite, dump_suite, load_suite
+from orchestrator.stats import bootstrap_mean, holm, obf_spending, paired_mean_p, paired_success_p, wilson
+from registry.store import RegistryStore
+from tests.conftest import REPO, squash
+
+SMALL = ["learner.dagger_rounds=1", "learner.dagger_episodes=4", "learner.pretrain_epochs=4", "learner.eval_seeds=0"]
+FAST = ["--set", "learner.processes=2"]
+
+
+# -- the statistics ---------------------------------------------------------------------------
+def test_wilson_holm_and_spending():
+    lo, hi = wilson(8, 10)
+    assert (round(lo, 3), round(hi, 3)) == (0.490, 0.943)  # the textbook Wilson interval
+    assert wilson(0, 0) == (0.0, 1.0)
+    assert holm([0.01, 0.04, 0.03], 0.05) == [True, False, False]
+    assert holm([0.01, 0.02, 0.04], 0.06) == [True, True, True]
+    assert obf_spending(0.0, 0.05) == 0.0 and obf_spending(1.0, 0.05) == pytest.approx(0.05)
+    spent = [obf_spending(k / 3, 0.05) for k in range(1, 4)]
+    assert spent == sorted(spent) and spent[0] < 0.001  # little at the first look, all of it at the last
+    mean, lo, hi = bootstrap_mean([1, 2, 3, 4, 10])
+    assert mean == 4.0 and lo < mean < hi
+    assert bootstrap_mean([0.5] * 7) == (0.5, 0.5, 0.5)
+
+
+def test_the_exact_paired_test_keeps_its_size_whatever_the_discordance():
+    rng = np.random.default_rng(0)
+    for p_loss in (0.12, 0.3, 0.5):  # on the boundary Δ = −0.1 of the non-inferiority null
+        draws = rng.multinomial(30, [p_loss - 0.1, p_loss, 1.1 - 2 * p_loss], size=200)
+        rejections = sum(paired_success_p(w, l, 30, 0.1, alternative="greater", grid=40) <= 0.05 for w, l, _ in draws)
+        assert rejections / 200 <= 0.05 + 0.03, p_loss  # at most alpha, up to Monte Carlo noise
+    assert paired_success_p(0, 0, 60, 0.1, alternative="greater") < 0.002  # 60 identical pairs: within 10 points
+    assert paired_success_p(0, 0, 20, 0.1, alternative="greater") > 0.1  # 20 are not enough to say so
+    assert paired_success_p(0, 18, 20, 0.1, alternative="less") < 1e-4  # clearly worse
+    assert paired_success_p(15, 1, 30, 0.0, alternative="greater") < 1e-3  # clearly better
+    with pytest.raises(ValueError, match="alternative"):
+        paired_success_p(1, 1, 2, 0.1, alternative="two-sided")
+
+
+def test_the_paired_bootstrap_p_value():
+    worse = [-0.5, -0.4, -0.6, -0.45] * 5
+    assert paired_mean_p(worse, -0.1, alternative="less") < 1e-6
+    assert paired_mean_p(worse, -0.1, alternative="greater") > 0.99
+    assert paired_mean_p([0.0] * 10, -0.1, alternative="greater") == 0.0  # no spread: decided by the mean
+    noisy = np.random.default_rng(1).normal(0.0, 0.3, 40)
+    assert 0.01 < paired_mean_p(noisy, 0.0, alternative="greater") < 0.99
+
+
+# -- the scores -------------------------------------------------------------------------------
+def _det(reason, **detail):
+    return Detection(reason=reason, step=1, time=0.5, severity=0.5, score=1.0, detail=detail)
+
+
+def test_infractions_and_their_penalties():
+    assert PENALTY == {"vehicle": 0.60, "obstacle": 0.65, "offroad": 0.70, "deadlock": 0.70, "timeout": 0.70,
+                       "near_miss": 0.90}
+    found = infractions([_det(FailureReason.NEAR_MISS), _det(FailureReason.COLLISION, **{"with": "obstacle"})], True)
+    assert found == ["near_miss", "obstacle"]
+    assert infractions([], completed=False) == ["timeout"]  # the route was not finished in time
+    assert infractions([_det(FailureReason.DEADLOCK)], completed=False) == ["deadlock"]  # no double count
+
+
+def test_comfort_bounds():
+    t = np.arange(100) / 15.0
+    cruise = comfort_share(t, np.full(100, 25.0), np.zeros(100))
+    brake = comfort_share(t, np.maximum(25.0 - 8.0 * t, 0.0), np.zeros(100))  # −8 m/s², past −4.05
+    swerve = comfort_share(t, np.full(100, 25.0), 0.3 * np.sin(2 * np.pi * t))  # yaw rate up to 1.9 rad/s
+    assert cruise == 1.0 and brake < 0.5 and swerve < 0.5
+
+
+# -- suites -----------------------------------------------------------------------------------
+def test_the_default_suite_file_holds_the_defaults():
+    doc = yaml.safe_load((REPO / "configs" / "suite.yaml").read_text())
+    assert doc == yaml.safe_load(dump_suite(Suite()))
+    assert load_suite(REPO / "configs" / "suite.yaml", ScenarioSuite.default()) == Suite()
+
+
+def test_a_bad_suite_is_refused_with_every_problem(tmp_path):
+    bad = tmp_path / "suite.yaml"
+    bad.write_text("families: [cut-in, cutin]\nseed_set: evaluation\ngate: {max_seeds: 5000, margins: {speed: 1}}\n")
+    with pytest.raises(ConfigError) as info:
+        load_suite(bad, ScenarioSuite.default())
+    text = str(info.value)
+    assert "seed_set" in text and "'collection', 'gate' or 'report'" in text
+    assert "margins.speed: unknown key" in text and "success, driving_score" in text
+    ok_set = tmp_path / "ok.yaml"
+    ok_set.write_text("families: [cut-in, cutin]\ngate: {max_seeds: 5000}\n")
+    with pytest.raises(ConfigError) as info:
+        load_suite(ok_set, ScenarioSuite.default())
+    assert "unknown scenario family 'cutin'" in str(info.value)
+    assert "gate.max_seeds: 5000 seeds of family 'cut-in', its gate set has 100" in str(info.value)
+
+
+# -- real gates -------------------------------------------------------------------------------
+@pytest.fixture(scope="module")
+def champion(tmp_path_factory):
+    """A workdir whose registry holds a small pre-stage clone (v1, champion) and a copy of it with
+    its weights perturbed until it crashes often on highway-dense (v2): its output layer is pushed
+    towards FASTER, a little more each try, so it rear-ends the traffic."""
+    from corevla.config import CorevlaConfig
+    from corevla.episode.rollout import run_episode
+    from corevla.policy.builtin import NetworkPolicy
+    from learner.pretrain import run_pretrain
+
+    wd = tmp_path_factory.mktemp("gate")
+    cfg = load_config(None, [f"run.workdir={wd}", *SMALL])
+    with RegistryStore(cfg.registry.store_root(wd)) as store:
+        run_pretrain(cfg, store, episodes=6)
+        net, rec = load_policy(store, "@champion")
+        fam = ScenarioSuite.default().get("highway-dense")
+        from corevla.policy.builtin import FASTER
+
+        for scale in (2.0, 4.0, 8.0, 16.0):
+            state = {k: v.clone() for k, v in net.state_dict().items()}
+            state["head.2.bias"][FASTER] += scale
+            bad = build_policy(net.spec)
+            bad.load_state_dict(state)
+            policy = NetworkPolicy(bad, "perturbed", "perturbed")
+            fails = sum(not run_episode(fam, s, policy, CorevlaConfig().detectors).success for s in fam.seeds.gate[:6])
+            if fails >= 4:
+                break
+        assert fails >= 4, "perturbing the clone did not make it crash"
+        v2 = store.publish(weights_bytes(bad), rec.spec, VersionDraft(producer="import", parents=[rec.label],
+                                                                       tags={"perturbed": f"{scale:g}"}))
+    return {"workdir": wd, "v1": rec.label, "v2": v2.label}
+
+
+SMALL_SUITE = {"families": ["highway-dense"], "gate": {"look_seeds": 10, "max_seeds": 30}}
+
+
+def _gate(cli, wd, *args, timeout=600, env=None):
+    suite = Path(wd) / "small-suite.yaml"
+    if not suite.exists():
+        suite.write_text(yaml.safe_dump(SMALL_SUITE))
+    return cli("gate", "--workdir", wd, "--suite", suite, *FAST, *args, timeout=timeout, env=env)
+
+
+def test_a_clearly_worse_candidate_is_rejected_and_the_champion_against_itself_is_not(cli, champion, tmp_path):
+    wd = champion["workdir"]
+    rep, junit = tmp_path / "rep", tmp_path / "out" / "gate.xml"
+    summary = tmp_path / "step-summary.md"
+    worse = _gate(cli, wd, "--candidate", champion["v2"], "--report", rep, "--junit", junit, "--json",
+                  env={"GITHUB_STEP_SUMMARY": str(summary)})
+    assert worse.returncode == ExitCode.FAILED, worse.stderr
+    doc = json.loads(worse.stdout)
+    assert doc["verdict"] == "reject" and any("highway-dense" in r for r in doc["reasons"])
+    assert "highway-dense" in (rep / "gate.md").read_text() and json.loads((rep / "gate.json").read_text())["verdict"] == "reject"
+    cases = ET.parse(junit).getroot().find("testsuite[@name='corevla-gate']").findall("testcase")
+    assert sorted((c.get("classname"), c.get("name")) for c in cases) == [
+        ("gate.highway-dense", "driving_score"), ("gate.highway-dense", "success")]
+    failed = [c for c in cases if c.find("failure") is not None]
+    assert failed and all("Δ" in c.find("failure").get("message") for c in failed)  # the effect and its interval
+    assert "REJECT" in summary.read_text()
+    with RegistryStore(Path(wd) / "registry") as store:  # the verdict is on the candidate, champion unmoved
+        assert store.resolve(champion["v2"]).gate.verdict == "reject"
+        assert store.resolve("@champion").label == champion["v1"]
+    same = _gate(cli, wd, "--candidate", "@champion", "--json")
+    assert same.returncode == ExitCode.GATE_INCONCLUSIVE, same.stderr  # never rejected, never promoted
+    assert json.loads(same.stdout)["verdict"] == "inconclusive"
+
+
+def test_better_on_its_families_but_worse_on_another_is_rejected_naming_that_family(cli, tmp_path):
+    """`random` beats `constant` on sudden-obstacle (its "takeover family") and loses on highway-dense."""
+    suite = tmp_path / "suite.yaml"
+    suite.write_text(yaml.safe_dump({"families": ["sudden-obstacle", "highway-dense"],
+                                     "gate": {"targets": ["sudden-obstacle"], "look_seeds": 20, "max_seeds": 40}}))
+    r = cli("gate", "--candidate", "random", "--baseline", "constant", "--suite", suite, "--json",
+            "--workdir", tmp_path, *FAST, timeout=600)
+    assert r.returncode == ExitCode.FAILED, r.stderr
+    doc = json.loads(r.stdout)
+    inferior = [c for c in doc["cells"] if c["decision"] == "inferior"]
+    assert inferior and {c["family"] for c in inferior} == {"highway-dense"}
+    assert all("highway-dense" in reason for reason in doc["reasons"])
+
+
+def test_promote_moves_champion_only_through_the_gate(cli, champion, tmp_path):
+    import shutil
+
+    wd = tmp_path / "wd"
+    shutil.copytree(Path(champion["workdir"]) / "registry", wd / "registry")
+    with RegistryStore(wd / "registry") as store:  # the perturbed copy is the champion now
+        store.set_alias("champion", champion["v2"], expect=champion["v1"], force=True, why="test")
+    r = _gate(cli, wd, "--candidate", champion["v1"], "--promote", "--json")
+    assert r.returncode == 0, r.stderr + r.stdout
+    doc = json.loads(r.stdout)
+    assert doc["verdict"] == "promote" and doc["promoted"].endswith(f"{champion['v2']} → {champion['v1']}")
+    with RegistryStore(wd / "registry") as store:
+        assert store.resolve("@champion").label == champion["v1"]
+        last = store.alias_history("champion")[-1]
+        assert last.via_promotion and not last.forced and last.by == "corevla gate"
+        assert store.resolve(champion["v1"]).gate.verdict == "promote"
+
+
+def test_bad_input_is_refused_before_any_episode(cli, champion, tmp_path):
+    wd = champion["workdir"]
+    unknown = _gate(cli, wd, "--candidate", "v9")
+    assert unknown.returncode == 2 and "unknown reference 'policy@v9'" in squash(unknown.stderr)
+    family = _gate(cli, wd, "--candidate", champion["v2"], "--family", "nowhere")
+    assert family.returncode == 2 and "unknown scenario family 'nowhere'" in squash(family.stderr)
+    blocked = tmp_path / "file"
+    blocked.write_text("not a folder")
+    report = _gate(cli, wd, "--candidate", champion["v2"], "--report", blocked / "sub")
+    assert report.returncode == 2 and "--report" in report.stderr and "cannot be written" in squash(report.stderr)
+    with RegistryStore(Path(wd) / "registry") as store:
+        three = PolicySpec(frames=3)
+        v3 = store.publish(weights_bytes(build_policy(three, seed=0)), three.model_dump(mode="json"),
+                           VersionDraft(producer="import"))
+    spec = _gate(cli, wd, "--candidate", v3.label)
+    assert spec.returncode == 2 and "would not be comparable" in squash(spec.stderr)
+    for r in (unknown, family, report, spec):
+        assert "look 1" not in r.stderr and "Traceback" not in r.stderr  # refused before any episode
+
+
+def test_bench_scores_a_policy_per_family_with_intervals(cli, tmp_path):
+    r = cli("bench", "idm", "--family", "highway-dense", "--family", "hard-brake", "--seeds", "4", "--json",
+            *FAST, timeout=300)
+    assert r.returncode == 0, r.stderr
+    doc = json.loads(r.stdout)
+    assert doc["episodes"] == 8 and set(doc["table"]) == {"highway-dense", "hard-brake", "overall"}
+    hd = doc["table"]["highway-dense"]
+    assert hd["episodes"] == 4 and 0 <= hd["success"]["low"] <= hd["success"]["rate"] <= hd["success"]["high"] <= 1
+    for key in ("driving_score", "route_completion", "efficiency", "comfort", "min_ttc"):
+        row = hd[key]
+        assert row["low"] <= row["mean"] <= row["high"] or math.isnan(row["mean"]), key
+    assert doc["table"]["overall"]["episodes"] == 8
+    bad = cli("bench", "nothing-like-this", "--workdir", tmp_path, *FAST)
+    assert bad.returncode == 2 and "nothing-like-this" in squash(bad.stderr) and "no registry" in squash(bad.stderr)
