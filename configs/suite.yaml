@@ -6,6 +6,7 @@ families: []
 seeds: 30
 gate:
   alpha: 0.05
+  spending: pocock
   margins:
     success: 0.1
     driving_score: 0.1

@@ -48,6 +48,7 @@ class Margins(_Frozen):
 
 class GateSettings(_Frozen):
     alpha: float = Field(0.05, gt=0, lt=0.5, description="error rate of each decision: promoting a worse candidate, rejecting one that is not worse")
+    spending: Literal["pocock", "obrien-fleming"] = Field("pocock", description="how alpha is spent over the looks: pocock (more early: clear cases stop sooner) or obrien-fleming (more at the end)")
     margins: Margins = Margins()
     look_seeds: int = Field(20, ge=1, description="seeds per family added at each look of the sequential gate")
     max_seeds: int = Field(60, ge=1, description="the gate's budget: seeds per family at most")

@@ -14,9 +14,9 @@ metric's margin δ:
   takeovers came from, else every family) when H0: Δ ≤ 0 is rejected.
 
 Error control. Each side (promotion: non-inferiority and superiority; rejection: inferiority)
-gets ``alpha``. Across looks it is spent by the Lan–DeMets O'Brien–Fleming-type function
-(:func:`orchestrator.stats.obf_spending`): look k may spend α(t_k) − α(t_{k−1}), t_k the share
-of the budget driven. Within a look, Holm's procedure runs over every family × metric (and
+gets ``alpha``. Across looks it is spent by a Lan–DeMets spending function (``gate.spending``:
+Pocock-type by default, or O'Brien–Fleming-type; :data:`orchestrator.stats.SPENDING`): look k
+may spend α(t_k) − α(t_{k−1}), t_k the share of the budget driven. Within a look, Holm's procedure runs over every family × metric (and
 the superiority hypothesis on the promotion side) at that increment. Holm controls the
 family-wise error of each look at its increment whatever the dependence between the tests,
 and the union bound over looks adds the increments up to ``alpha``: the chance that any
@@ -44,7 +44,7 @@ from corevla.errors import BadInputError, ExitCode
 from corevla.registry_api import CHAMPION, GateAnnotation, GateVerdict, Registry
 from corevla.scenarios.suite import ScenarioSuite
 from orchestrator.bench import ResolvedPolicy, Suite
-from orchestrator.stats import bootstrap_mean, holm, obf_spending, paired_mean_p, paired_success_p
+from orchestrator.stats import SPENDING, bootstrap_mean, holm, paired_mean_p, paired_success_p
 
 METRICS = ("success", "driving_score")
 EXIT_CODES = {GateVerdict.PROMOTE: ExitCode.OK, GateVerdict.REJECT: ExitCode.FAILED,
@@ -177,14 +177,15 @@ def check_comparable(candidate: ResolvedPolicy, baseline: ResolvedPolicy, scenar
 
 def run_gate(cfg: CorevlaConfig, candidate: ResolvedPolicy, baseline: ResolvedPolicy, suite: Suite, *,
              say: Say | None = None, progress: Callable[[str, int, int], None] | None = None,
-             baseline_seed_offset: int = 0) -> GateResult:
+             seed_offset: int = 0, baseline_seed_offset: int = 0) -> GateResult:
     """Drive the gate to a verdict (see the module docstring).
 
     Args:
         progress: called with (look label, episodes done, episodes of the look).
-        baseline_seed_offset: drive the baseline on seeds this far along the seed set instead of
-            the candidate's (the pairing is then broken: for measuring the gate's error rates
-            with a policy against itself, never for a real decision).
+        seed_offset: start this far into each family's seed set (0: its first seeds).
+        baseline_seed_offset: drive the baseline on seeds this far along the seed set from the
+            candidate's (the pairing is then broken: for measuring the gate's error rates with a
+            policy against itself on independent episodes, never for a real decision).
     """
     say = say or (lambda m: None)
     scenarios = ScenarioSuite.default(cfg.scenarios.extra)
@@ -211,15 +212,15 @@ def run_gate(cfg: CorevlaConfig, candidate: ResolvedPolicy, baseline: ResolvedPo
             tasks = []
             for f in open_families:
                 seeds = list(scenarios.get(f).seeds.of(suite.seed_set))
-                for i in range(lo, hi):
-                    tasks += [("candidate", f, int(seeds[i])),
+                for i in range(seed_offset + lo, seed_offset + hi):
+                    tasks += [("candidate", f, int(seeds[i % len(seeds)])),
                               ("baseline", f, int(seeds[(i + baseline_seed_offset) % len(seeds)]))]
             say(f"look {k}/{looks_n}: seeds {lo}–{hi - 1} of {len(open_families)} family(ies), {len(tasks)} episodes")
             rows = pool.run(tasks, progress=(lambda d, t, k=k: progress(f"look {k}", d, t)) if progress else None)
             for i in range(0, len(rows), 2):
                 pairs[rows[i]["family"]].append((rows[i], rows[i + 1]))
             t = hi / g.max_seeds
-            increment = obf_spending(t, g.alpha) - spent
+            increment = SPENDING[g.spending](t, g.alpha) - spent
             spent += increment
             for c in cells:
                 if c.decision == "open":

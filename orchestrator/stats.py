@@ -10,7 +10,8 @@
 - :func:`paired_mean_p`: the p-value of a one-sided hypothesis on a mean paired difference,
   from the paired bootstrap's standard error.
 - :func:`holm`: Holm's step-down rejections at a family-wise error rate.
-- :func:`obf_spending`: the Lan–DeMets O'Brien–Fleming-type alpha-spending function.
+- :func:`pocock_spending`, :func:`obf_spending`: the Lan–DeMets Pocock-type and
+  O'Brien–Fleming-type alpha-spending functions (:data:`SPENDING` by name).
 """
 
 from __future__ import annotations
@@ -138,6 +139,17 @@ def holm(pvalues: Sequence[float], alpha: float) -> list[bool]:
     return out
 
 
+def pocock_spending(t: float, alpha: float) -> float:
+    """The alpha spent by information fraction ``t`` ∈ [0, 1] (Lan–DeMets, Pocock type):
+    ``alpha · ln(1 + (e − 1) t)``; more of it early than O'Brien–Fleming, so clear cases stop sooner."""
+    if t <= 0:
+        return 0.0
+    return float(alpha * math.log(1.0 + (math.e - 1.0) * min(t, 1.0)))
+
+
+SPENDING = {}  # filled below: name -> function
+
+
 def obf_spending(t: float, alpha: float) -> float:
     """The alpha spent by information fraction ``t`` ∈ [0, 1] (Lan–DeMets, O'Brien–Fleming
     type, one-sided): ``2 (1 − Φ(z_{1−α/2} / √t))``; 0 at t = 0 and ``alpha`` at t = 1."""
@@ -145,3 +157,6 @@ def obf_spending(t: float, alpha: float) -> float:
         return 0.0
     t = min(t, 1.0)
     return float(2.0 * (1.0 - stats.norm.cdf(stats.norm.ppf(1.0 - alpha / 2.0) / math.sqrt(t))))
+
+
+SPENDING.update({"pocock": pocock_spending, "obrien-fleming": obf_spending})
