@@ -2,11 +2,12 @@
 
 from __future__ import annotations
 
+import contextlib
 import functools
 import json
 import sys
 from pathlib import Path
-from typing import Annotated, Any, Optional
+from typing import Annotated, Any, Iterator, Optional
 
 import typer
 from rich.console import Console
@@ -41,6 +42,27 @@ def emit_json(doc: Any) -> None:
 def say_to(as_json: bool):
     """Progress lines: to stdout normally, to stderr when stdout carries JSON."""
     return (lambda m: err.print(m, highlight=False)) if as_json else (lambda m: out.print(m, highlight=False))
+
+
+@contextlib.contextmanager
+def progress_bars(as_json: bool, console: Console | None = None) -> Iterator:
+    """A rich progress bar per phase, called as ``(phase, done, total)``; None with ``--json``."""
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+
+    if as_json:
+        yield None
+        return
+    bars = Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
+                    console=console or out, transient=False)
+    tasks: dict[str, int] = {}
+
+    def update(phase: str, done: int, total: int) -> None:
+        if phase not in tasks:
+            tasks[phase] = bars.add_task(phase, total=total)
+        bars.update(tasks[phase], completed=done, total=total)
+
+    with bars:
+        yield update
 
 
 def handle_errors(fn):

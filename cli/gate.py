@@ -8,11 +8,10 @@ from pathlib import Path
 from typing import Annotated, Iterator, Optional
 
 import typer
-from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 from rich.table import Table
 
 from cli.common import (ConfigOpt, ConnectOpt, JsonOpt, SetOpt, WorkdirOpt, emit_json, err, handle_errors, load_cfg,
-                        out, say_to)
+                        out, progress_bars, say_to)
 from corevla.policy.builtin import BUILTIN_POLICIES
 
 SuiteOpt = Annotated[Optional[Path], typer.Option("--suite", help="Suite YAML: families, seed set, seeds, the gate's margins and budget (default: configs/suite.yaml).")]
@@ -25,24 +24,6 @@ def _suite(cfg, path: Path | None, families: list[str] | None, *sets: str):
 
     extra = [f"families={list(families)}"] if families else []
     return load_suite(path, suite_of(cfg), [*extra, *sets])
-
-
-@contextlib.contextmanager
-def _progress(as_json: bool) -> Iterator:
-    if as_json:
-        yield None
-        return
-    bars = Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
-                    console=err, transient=False)
-    tasks: dict[str, int] = {}
-
-    def update(label: str, done: int, total: int) -> None:
-        if label not in tasks:
-            tasks[label] = bars.add_task(label, total=total)
-        bars.update(tasks[label], completed=done, total=total)
-
-    with bars:
-        yield update
 
 
 @contextlib.contextmanager
@@ -92,7 +73,7 @@ def bench(ref: Annotated[str, typer.Argument(metavar="REF", help="idm, constant,
         policy = resolve_policy(ref, reg)
     say_to(as_json)(f"bench {policy.label}: {len(suite.families) or 'every'} family(ies) × {suite.seeds} "
                     f"{suite.seed_set} seeds, {cfg.learner.processes} processes")
-    with _progress(as_json) as progress:
+    with progress_bars(as_json, err) as progress:
         res = run_bench(cfg, policy, suite, progress=(lambda d, t: progress("episodes", d, t)) if progress else None)
     if as_json:
         emit_json(res.to_json())
@@ -141,7 +122,7 @@ def gate(candidate: Annotated[str, typer.Option(help="The candidate: a registry 
             raise BadInputError(f"--promote: the candidate {cand.label} is not a registry version")
         say(f"gate {cand.label} against {base.label}: {len(suite.families) or 'every'} family(ies), "
             f"{suite.gate.look_seeds} seeds per look up to {suite.gate.max_seeds}, alpha {suite.gate.alpha:g}")
-        with _progress(as_json) as progress:
+        with progress_bars(as_json, err) as progress:
             res = run_gate(cfg, cand, base, suite, say=say, progress=progress)
         write_reports(res, report, junit)
         if reg is not None:

@@ -10,13 +10,12 @@ from __future__ import annotations
 
 import contextlib
 from pathlib import Path
-from typing import Annotated, Iterator, Optional
+from typing import Annotated, Optional
 
 import typer
-from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
 from cli.common import (ConfigOpt, ConnectOpt, JsonOpt, SetOpt, WorkdirOpt, emit_json, err, handle_errors, load_cfg,
-                        out, say_to)
+                        out, progress_bars, say_to)
 from corevla.config import Method
 from corevla.errors import BadInputError
 from orchestrator.wiring import open_queue, open_registry, run_learner_role
@@ -31,25 +30,6 @@ def _cfg(config, set_, workdir, device):
     return load_cfg(config, set_, workdir, *([f"learner.device={device}"] if device is not None else []))
 
 
-@contextlib.contextmanager
-def _progress(as_json: bool) -> Iterator:
-    """A rich progress bar per phase, called as ``(phase, done, total)``."""
-    if as_json:
-        yield None
-        return
-    bars = Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
-                    console=out, transient=False)
-    tasks: dict[str, int] = {}
-
-    def update(phase: str, done: int, total: int) -> None:
-        if phase not in tasks:
-            tasks[phase] = bars.add_task(phase, total=total)
-        bars.update(tasks[phase], completed=done, total=total)
-
-    with bars:
-        yield update
-
-
 def pretrain(episodes: Annotated[Optional[int], typer.Option(help="Demonstration episodes (default learner.demo_episodes).")] = None,
              device: DeviceOpt = None, connect: ConnectOpt = None, config: ConfigOpt = None, set_: SetOpt = None,
              workdir: WorkdirOpt = None, as_json: JsonOpt = False) -> None:
@@ -58,7 +38,7 @@ def pretrain(episodes: Annotated[Optional[int], typer.Option(help="Demonstration
     from learner.pretrain import run_pretrain
 
     cfg = _cfg(config, set_, workdir, device)
-    with open_registry(cfg, connect) as registry, _progress(as_json) as progress:
+    with open_registry(cfg, connect) as registry, progress_bars(as_json) as progress:
         res = run_pretrain(cfg, registry, episodes=episodes, say=say_to(as_json), progress=progress).to_json()
     if as_json:
         emit_json(res)

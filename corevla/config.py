@@ -285,9 +285,10 @@ def _partial(data: dict) -> tuple[ScenariosSection | None, str | None]:
     return scenarios, policy if isinstance(policy, str) else None
 
 
-def load_config(path: str | Path | None = None, sets: list[str] | tuple[str, ...] = (),
-                workdir: str | Path | None = None) -> CorevlaConfig:
-    """Load and validate a config: defaults ← YAML file ← ``--set`` overrides ← ``--workdir``."""
+def read_yaml(path: str | Path | None, sets: list[str] | tuple[str, ...], option: str) -> tuple[dict, list[str]]:
+    """The mapping of a YAML file (``{}`` when None) with ``--set KEY.PATH=VALUE`` overrides
+    applied; the problems of the overrides, to report with the validation's. An unreadable or
+    non-mapping file is a :class:`ConfigError` at once (``option`` names it)."""
     problems: list[str] = []
     data: dict = {}
     if path is not None:
@@ -295,11 +296,11 @@ def load_config(path: str | Path | None = None, sets: list[str] | tuple[str, ...
         try:
             loaded = yaml.safe_load(p.read_text()) or {}
         except OSError as exc:
-            raise ConfigError([f"--config {str(p)!r}: cannot read ({exc.strerror})"]) from exc
+            raise ConfigError([f"{option} {str(p)!r}: cannot read ({exc.strerror})"]) from exc
         except yaml.YAMLError as exc:
-            raise ConfigError([f"--config {str(p)!r}: not valid YAML ({exc})"]) from exc
+            raise ConfigError([f"{option} {str(p)!r}: not valid YAML ({exc})"]) from exc
         if not isinstance(loaded, dict):
-            raise ConfigError([f"--config {str(p)!r}: expected a mapping at the top, got {type(loaded).__name__}"])
+            raise ConfigError([f"{option} {str(p)!r}: expected a mapping at the top, got {type(loaded).__name__}"])
         data = loaded
     for item in sets:
         try:
@@ -307,6 +308,13 @@ def load_config(path: str | Path | None = None, sets: list[str] | tuple[str, ...
             _apply(data, keys, value)
         except ValueError as exc:
             problems.append(str(exc))
+    return data, problems
+
+
+def load_config(path: str | Path | None = None, sets: list[str] | tuple[str, ...] = (),
+                workdir: str | Path | None = None) -> CorevlaConfig:
+    """Load and validate a config: defaults ← YAML file ← ``--set`` overrides ← ``--workdir``."""
+    data, problems = read_yaml(path, sets, "--config")
     try:
         cfg = CorevlaConfig.model_validate(data)
     except pydantic.ValidationError as exc:

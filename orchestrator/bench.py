@@ -80,27 +80,9 @@ class Suite(_Frozen):
 def load_suite(path: str | Path | None, scenarios: ScenarioSuite, sets: Sequence[str] = ()) -> Suite:
     """A suite from YAML (None: the default), checked against the scenario suite: every problem
     (unknown keys or families, a seed set, budgets beyond a seed set) reported at once."""
-    from corevla.config import _apply, _parse_set, describe_error
+    from corevla.config import describe_error, read_yaml
 
-    data: dict = {}
-    if path is not None:
-        p = Path(path)
-        try:
-            loaded = yaml.safe_load(p.read_text()) or {}
-        except OSError as exc:
-            raise ConfigError([f"--suite {str(p)!r}: cannot read ({exc.strerror})"]) from exc
-        except yaml.YAMLError as exc:
-            raise ConfigError([f"--suite {str(p)!r}: not valid YAML ({exc})"]) from exc
-        if not isinstance(loaded, dict):
-            raise ConfigError([f"--suite {str(p)!r}: expected a mapping at the top, got {type(loaded).__name__}"])
-        data = loaded
-    problems = []
-    for item in sets:
-        try:
-            keys, value = _parse_set(item)
-            _apply(data, keys, value)
-        except ValueError as exc:
-            problems.append(str(exc))
+    data, problems = read_yaml(path, sets, "--suite")
     try:
         suite = Suite.model_validate(data)
     except pydantic.ValidationError as exc:

@@ -95,40 +95,65 @@ def worker_state() -> dict[str, Any]:
     return _WORKER
 
 
+class WorkerPool:
+    """Spawned worker processes that each build the policy (or the policies, by name), the
+    scenario suite and the detectors once (:func:`worker_state`), kept alive across calls of
+    :meth:`map`; with ``processes`` 1 everything runs in this process.
+    """
+
+    def __init__(self, policy: PolicyRef | dict[str, PolicyRef] | None, *, processes: int = os.cpu_count() or 1,
+                 extra_families: Iterable[str] = (), detectors: dict | None = None) -> None:
+        self.processes = max(1, int(processes))
+        self.args = (policy, tuple(extra_families), detectors)
+        self._pool: ProcessPoolExecutor | None = None
+
+    def __enter__(self):
+        if self.processes > 1:
+            self._pool = ProcessPoolExecutor(max_workers=self.processes, mp_context=mp.get_context("spawn"),
+                                             initializer=_init_worker, initargs=self.args)
+        return self
+
+    def __exit__(self, *exc) -> None:
+        if self._pool is not None:
+            self._pool.shutdown(wait=True, cancel_futures=True)
+            self._pool = None
+
+    def map(self, fn: Callable, tasks: Sequence, progress: Progress | None = None) -> list:
+        """``[fn(task) for task in tasks]`` on the workers, in task order."""
+        tasks = list(tasks)
+        out: list = [None] * len(tasks)
+        if self._pool is None:
+            saved = dict(_WORKER)
+            try:
+                _init_worker(*self.args, one_thread=False)
+                for i, t in enumerate(tasks):
+                    out[i] = fn(t)
+                    if progress:
+                        progress(i + 1, len(tasks))
+            finally:
+                _WORKER.clear()
+                _WORKER.update(saved)
+            return out
+        futures = {self._pool.submit(fn, t): i for i, t in enumerate(tasks)}
+        for done, fut in enumerate(as_completed(futures), 1):
+            out[futures[fut]] = fut.result()
+            if progress:
+                progress(done, len(tasks))
+        return out
+
+
 def run_pool(fn: Callable, tasks: Sequence, *, policy: PolicyRef | None, processes: int,
              extra_families: Iterable[str] = (), detectors: dict | None = None,
              progress: Progress | None = None) -> list:
     """``[fn(task) for task in tasks]`` over ``processes`` spawned workers, in task order.
 
     Each worker builds ``policy``, the scenario suite and the detectors once
-    (:func:`worker_state`); with ``processes`` 1 everything runs in this process.
+    (:func:`worker_state`); with ``processes`` 1 (or one task) everything runs in this process.
     """
     tasks = list(tasks)
-    extra = tuple(extra_families)
-    out: list = [None] * len(tasks)
-    if processes <= 1 or len(tasks) <= 1:
-        saved = dict(_WORKER)
-        try:
-            _init_worker(policy, extra, detectors, one_thread=False)
-            for i, t in enumerate(tasks):
-                out[i] = fn(t)
-                if progress:
-                    progress(i + 1, len(tasks))
-        finally:
-            _WORKER.clear()
-            _WORKER.update(saved)
-        return out
-    ctx = mp.get_context("spawn")
-    with ProcessPoolExecutor(max_workers=min(processes, len(tasks)), mp_context=ctx, initializer=_init_worker,
-                             initargs=(policy, extra, detectors)) as pool:
-        futures = {pool.submit(fn, t): i for i, t in enumerate(tasks)}
-        done = 0
-        for fut in as_completed(futures):
-            out[futures[fut]] = fut.result()
-            done += 1
-            if progress:
-                progress(done, len(tasks))
-    return out
+    with WorkerPool(policy, processes=min(processes, len(tasks)), extra_families=extra_families,
+                    detectors=detectors) as pool:
+        return pool.map(fn, tasks, progress)
 
 
 # -- evaluation -------------------------------------------------------------------------------
@@ -156,9 +181,9 @@ def _named_episode(task: tuple[str, str, int]) -> dict:
             "metrics": res.metrics}
 
 
-class EpisodePool:
-    """Worker processes that hold several policies (by name) and drive episodes of any of them,
-    kept alive across calls (the sequential gate asks for one batch per look).
+class EpisodePool(WorkerPool):
+    """A :class:`WorkerPool` whose workers hold several policies by name and drive episodes of any
+    of them (the gate's candidate and baseline, one batch per look).
 
     Example:
         >>> with EpisodePool({"a": PolicyRef.builtin("idm"), "b": PolicyRef.builtin("constant")}, processes=2) as pool:
@@ -167,43 +192,11 @@ class EpisodePool:
 
     def __init__(self, policies: dict[str, PolicyRef], *, processes: int = os.cpu_count() or 1,
                  extra_families: Iterable[str] = (), detectors: dict | None = None) -> None:
-        self.policies, self.processes = dict(policies), max(1, int(processes))
-        self.args = (self.policies, tuple(extra_families), detectors)
-        self._pool: ProcessPoolExecutor | None = None
-
-    def __enter__(self) -> EpisodePool:
-        if self.processes > 1:
-            self._pool = ProcessPoolExecutor(max_workers=self.processes, mp_context=mp.get_context("spawn"),
-                                             initializer=_init_worker, initargs=self.args)
-        return self
-
-    def __exit__(self, *exc) -> None:
-        if self._pool is not None:
-            self._pool.shutdown(wait=True, cancel_futures=True)
-            self._pool = None
+        super().__init__(dict(policies), processes=processes, extra_families=extra_families, detectors=detectors)
 
     def run(self, tasks: Sequence[tuple[str, str, int]], progress: Progress | None = None) -> list[dict]:
         """One result per (policy name, family, seed), in task order (see :func:`evaluate`), with ``policy``."""
-        tasks = list(tasks)
-        out: list = [None] * len(tasks)
-        if self._pool is None:
-            saved = dict(_WORKER)
-            try:
-                _init_worker(*self.args, one_thread=False)
-                for i, t in enumerate(tasks):
-                    out[i] = _named_episode(t)
-                    if progress:
-                        progress(i + 1, len(tasks))
-            finally:
-                _WORKER.clear()
-                _WORKER.update(saved)
-            return out
-        futures = {self._pool.submit(_named_episode, t): i for i, t in enumerate(tasks)}
-        for done, fut in enumerate(as_completed(futures), 1):
-            out[futures[fut]] = fut.result()
-            if progress:
-                progress(done, len(tasks))
-        return out
+        return self.map(_named_episode, tasks, progress)
 
 
 def evaluate(policy: PolicyRef, tasks: Sequence[tuple[str, int]], *, processes: int = os.cpu_count() or 1,
