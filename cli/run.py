@@ -2,13 +2,14 @@
 
 from __future__ import annotations
 
+import contextlib
 import sys
-from typing import Annotated, Optional
+from typing import Annotated, Iterator, Optional
 
 import typer
 from rich.table import Table
 
-from cli.common import ConfigOpt, JsonOpt, SetOpt, WorkdirOpt, emit_json, err, handle_errors, load_cfg, out
+from cli.common import ConfigOpt, ConnectOpt, JsonOpt, SetOpt, WorkdirOpt, emit_json, err, handle_errors, load_cfg, out
 from corevla.config import dump_config
 
 scenarios_app = typer.Typer(no_args_is_help=True, help="The scenario suite.")
@@ -17,25 +18,102 @@ config_app = typer.Typer(no_args_is_help=True, help="The run configuration.")
 
 @handle_errors
 def run(config: ConfigOpt = None, set_: SetOpt = None, workdir: WorkdirOpt = None,
+        rounds: Annotated[Optional[int], typer.Option(help="Rounds of the loop (overrides loop.rounds; 0: until stopped).")] = None,
         actors: Annotated[Optional[int], typer.Option(help="Actor processes (overrides actor.count).")] = None,
-        episodes: Annotated[Optional[int], typer.Option(help="Episodes per actor (overrides actor.episodes).")] = None,
-        serial: Annotated[bool, typer.Option("--serial", help="Every role in this one process, no zenoh (run.serial): for debugging and fast tests.")] = False,
-        as_json: JsonOpt = False) -> None:
-    """Run the main job on the embedded default: every role on this machine, over loopback zenoh.
+        collect_only: Annotated[bool, typer.Option("--collect-only", help="Only the Collect half: actors drive actor.policy for actor.episodes each, the oracle answers what they flag (no learner, no gate).")] = False,
+        episodes: Annotated[Optional[int], typer.Option(help="--collect-only: episodes per actor (overrides actor.episodes).")] = None,
+        serial: Annotated[bool, typer.Option("--serial", help="--collect-only, with every role in this one process and no zenoh (run.serial): for debugging and fast tests.")] = False,
+        connect: ConnectOpt = None, as_json: JsonOpt = False) -> None:
+    """The main job: the unattended Collect-and-Refine loop on the embedded default.
 
-    Today this starts the Collect half: the takeover queue, its oracle workers and N actor processes that drive the policy in closed loop on the scenario mix and flag failures into the queue. The Refine half runs as `corevla pretrain` and `corevla learn --from-queue` on the same workdir; the gate and the unattended loop join them in a later release.
+    Starts, on this machine, a zenoh router on loopback, the takeover queue and registry services, the learner, the oracle workers and the actors, supervised (a crashed or hung role is restarted), and the controller: an empty registry is bootstrapped by the pre-stage; then each round collects the champion's failures until loop.takeovers are answered, learns a candidate from them, gates it against the champion and promotes it only on the gate's word. The round's state is durable: stop it (Ctrl-C) or kill it, run it again, and it resumes. With --connect, only the controller runs, against roles started elsewhere.
     """
+    extra = ([f"actor.count={actors}"] * (actors is not None) + [f"actor.episodes={episodes}"] * (episodes is not None)
+             + [f"loop.rounds={rounds}"] * (rounds is not None) + ["run.serial=true"] * serial)
+    cfg = load_cfg(config, set_, workdir, *extra)
+    if collect_only or serial:
+        return _collect(cfg, as_json)
+    if connect:
+        return _controller_alone(cfg, list(connect), as_json)
+    from orchestrator.launch import run_loop
+
+    say = (lambda m: err.print(m, highlight=False)) if as_json else (lambda m: out.print(m, highlight=False))
+    if not as_json:
+        out.print(f"[bold]corevla run[/] — the Collect-and-Refine loop, run [cyan]{cfg.run.name}[/], workdir "
+                  f"[cyan]{cfg.run.workdir}[/]; {cfg.loop.rounds or 'endless'} round(s): collect "
+                  f"{cfg.loop.takeovers} answered takeovers, learn ({cfg.learner.method.value}), gate, promote or "
+                  f"reject. {cfg.actor.count} actor(s), {cfg.takeover.workers} oracle worker(s). Ctrl-C stops; "
+                  "running it again resumes the round.")
+    with _live(as_json) as tick:
+        report = run_loop(cfg, say=say, on_tick=tick)
+    if not as_json and not out.is_terminal:
+        out.print()
+    if as_json:
+        emit_json(report.to_json())
+        return
+    for r in report.rounds:
+        out.print(f"round {r.number}: {r.verdict or r.phase.value} — candidate {r.candidate or '-'} against "
+                  f"{r.champion}" + (f"; {r.promoted}" if r.promoted else "")
+                  + (f"; report {r.report}" if r.report else ""), highlight=False)
+    out.print(f"{report.episodes} episodes in {report.wall_s:.0f} s; logs in {report.run_dir / 'logs'}; the loop's "
+              f"record in {cfg.run.workdir}/loop/", highlight=False)
+
+
+@contextlib.contextmanager
+def _live(as_json: bool) -> Iterator:
+    """A live view of the loop (rich), refreshed by the launcher about once a second."""
+    if as_json:
+        yield None
+        return
+    from rich.live import Live
+
+    live = Live(console=out, refresh_per_second=2, transient=False)
+
+    def tick(status, roles: dict) -> None:
+        live.update(_status_view(status, roles))
+
+    with live:
+        yield tick
+
+
+def _status_view(status, roles: dict):
+    from rich.console import Group
+
+    c = status.controller
+    phase = c.get("phase", "starting")
+    line = f"[bold]round {c.get('round') or '-'}[/] · phase [cyan]{phase}[/] · champion [cyan]{c.get('champion') or '-'}[/]"
+    if phase == "collect" and "wanted" in c:
+        line += f" · answered {c.get('answered', 0)}/{c['wanted']} · {c.get('collect_s', 0):.0f} s"
+    if c.get("gate"):
+        line += f" · {c['gate']}"
+    if c.get("learner"):
+        job = c["learner"]
+        line += f" · learner: {job.get('job', 'round')} {job.get('state', 'running')}"
+    if c.get("depth"):
+        line += " · queue " + ", ".join(f"{k} {v}" for k, v in c["depth"].items() if v)
+    actors = Table(box=None, show_header=True, header_style="bold")
+    for col in ("actor", "episodes", "steps/s", "failures", "policy"):
+        actors.add_column(col)
+    for name, a in sorted(status.actors.items()):
+        actors.add_row(name, str(a["episodes"]), f"{a['steps'] / max(a['wall_s'], 1e-9):.1f}", str(a["failures"]),
+                       a["policy"])
+    parts = []
+    for name, r in roles.items():
+        note = ("" if r["alive"] else " (down)") + (f" ×{r['restarts']} restarts" if r["restarts"] else "")
+        parts.append(name + note)
+    rs = ", ".join(parts)
+    verdicts = " · ".join(f"round {n}: {cand} {v}" for n, cand, v in c.get("verdicts", [])) or "no verdict yet"
+    return Group(line, actors, f"[dim]roles: {rs}[/]", f"verdicts: {verdicts}")
+
+
+def _collect(cfg, as_json: bool) -> None:
+    """The Collect half alone (``--collect-only``): actors, the queue and its oracle workers."""
     from corevla.scenarios.suite import ScenarioSuite
     from orchestrator.launch import run_embedded
 
-    extra = [f"actor.count={actors}"] * (actors is not None) + [f"actor.episodes={episodes}"] * (episodes is not None)
-    cfg = load_cfg(config, set_, workdir, *extra, *(["run.serial=true"] if serial else []))
     mix = cfg.scenarios.mix or {n: 1.0 for n in ScenarioSuite.default(cfg.scenarios.extra).names()}
     if not as_json:
-        out.print(f"[bold]corevla run[/] — run [cyan]{cfg.run.name}[/], workdir [cyan]{cfg.run.workdir}[/]")
-        out.print("Plan: the Collect-and-Refine loop. This command runs Collect — actors, the takeover queue and "
-                  "its oracle workers. Refine runs on the same workdir: `corevla pretrain`, then `corevla learn "
-                  "--from-queue`. Coming: the regression gate and the unattended loop.")
+        out.print(f"[bold]corevla run --collect-only[/] — run [cyan]{cfg.run.name}[/], workdir [cyan]{cfg.run.workdir}[/]")
         where = ("every role in this process (serial mode)" if cfg.run.serial
                  else "a zenoh router on loopback; each role in a process of its own")
         out.print(f"This run: {where}; {cfg.actor.count} actor(s) × {cfg.actor.episodes} episode(s), policy "
@@ -75,6 +153,31 @@ def run(config: ConfigOpt = None, set_: SetOpt = None, workdir: WorkdirOpt = Non
         for actor_id, msg in report.actor_errors.items():
             err.print(f"[bold red]{actor_id} failed:[/] {msg}", highlight=False)
         raise typer.Exit(1)
+
+
+def _controller_alone(cfg, connect: list[str], as_json: bool) -> None:
+    """The controller as a role of its own, against a router where the other roles run."""
+    from corevla.learner_api import LearnerClient
+    from corevla.queue_client import QueueClient
+    from corevla.registry_client import RemoteRegistry
+    from orchestrator.controller import Controller
+    from orchestrator.wiring import client_session, keys_of, stop_on_signals
+
+    say = (lambda m: err.print(m, highlight=False)) if as_json else (lambda m: out.print(m, highlight=False))
+    session = client_session(cfg, connect)
+    try:
+        keys = keys_of(cfg)
+        queue = QueueClient(session, keys, timeout=cfg.queue.timeout)
+        learner = LearnerClient(session, keys, timeout=cfg.registry.timeout)
+        queue.wait_ready(60.0)
+        learner.wait_ready(60.0)
+        registry = RemoteRegistry(session, keys, timeout=cfg.registry.timeout,
+                                  chunk_bytes=cfg.registry.chunk_kib * 1024)
+        rounds = Controller(cfg, registry, queue, learner, say=say).run(stop=stop_on_signals())
+    finally:
+        session.close()
+    if as_json:
+        emit_json([r.model_dump(mode="json") for r in rounds])
 
 
 @scenarios_app.command("list")

@@ -90,3 +90,13 @@ learner:
   retention_episodes: 16
   trigger_takeovers: 8
   poll_s: 5.0
+loop:
+  rounds: 1
+  takeovers: 8
+  collect_s: 900.0
+  bootstrap: true
+  gate_families: []
+  gate_look_seeds: 10
+  gate_max_seeds: 30
+  hang_s: 300.0
+  restart_max_s: 30.0

@@ -176,6 +176,20 @@ class LearnerSection(_Frozen):
     poll_s: float = Field(5.0, gt=0, description="[s] how often the learner worker looks at the queue")
 
 
+class LoopSection(_Frozen):
+    """The unattended Collect-and-Refine loop of ``corevla run`` (see :mod:`orchestrator.controller`)."""
+
+    rounds: int = Field(1, ge=0, description="rounds to run (0: until stopped)")
+    takeovers: int = Field(8, ge=1, description="answered takeovers that end a round's collection")
+    collect_s: float = Field(900.0, gt=0, description="[s] collect at most this long, then learn from what was answered (at least one)")
+    bootstrap: bool = Field(True, description="an empty registry is bootstrapped by the pre-stage")
+    gate_families: list[str] = Field(default_factory=list, description="families the round's gate drives (empty: those of the round's takeovers and the nominal ones)")
+    gate_look_seeds: int = Field(10, ge=1, description="the round's gate: seeds per family per look")
+    gate_max_seeds: int = Field(30, ge=1, description="the round's gate: seeds per family at most")
+    hang_s: float = Field(300.0, gt=0, description="[s] a role whose progress heartbeat is this late is restarted")
+    restart_max_s: float = Field(30.0, gt=0, description="[s] the longest wait before restarting a crashed role (backoff from 1 s)")
+
+
 class CorevlaConfig(_Frozen):
     """The whole configuration of a run."""
 
@@ -188,6 +202,7 @@ class CorevlaConfig(_Frozen):
     queue: QueueSection = QueueSection()
     takeover: TakeoverSection = TakeoverSection()
     learner: LearnerSection = LearnerSection()
+    loop: LoopSection = LoopSection()
 
     def with_workdir(self, workdir: Path | str | None) -> CorevlaConfig:
         if workdir is None:
@@ -274,6 +289,17 @@ def semantic_problems(scenarios: ScenariosSection | None, policy: str | None) ->
     return problems
 
 
+def _loop_problems(cfg: CorevlaConfig) -> list[str]:
+    from corevla.scenarios.suite import ScenarioSuite
+
+    try:
+        names = ScenarioSuite.default(cfg.scenarios.extra).names()
+    except ConfigError:
+        return []  # reported by semantic_problems
+    return [f"loop.gate_families.{f}: unknown scenario family; known: {', '.join(names)}"
+            for f in cfg.loop.gate_families if f not in names]
+
+
 def _partial(data: dict) -> tuple[ScenariosSection | None, str | None]:
     """The parts the semantic checks need, from a config that failed type validation."""
     try:
@@ -323,6 +349,7 @@ def load_config(path: str | Path | None = None, sets: list[str] | tuple[str, ...
         raise ConfigError(problems) from None
     cfg = cfg.with_workdir(workdir)
     problems += semantic_problems(cfg.scenarios, cfg.actor.policy)
+    problems += _loop_problems(cfg)
     if problems:
         raise ConfigError(problems)
     return cfg

@@ -11,9 +11,12 @@ published again.
 :class:`~corevla.registry_api.Registry` (zenoh clients in a deployment; the wiring builds them,
 :mod:`orchestrator.wiring`); :meth:`LearnerWorker.serve` adds its zenoh face.
 
-RPC ops on ``P/learner/rpc/<op>``: ``ping {}``, ``status {}`` (the last rounds, the one
-running), ``round RoundRequest {method?, base?}`` (queue a round now; answered at once, the
-round runs in the background).
+RPC ops on ``P/learner/rpc/<op>``: ``ping {}``, ``status {}`` (the last jobs, the one
+running, the queued ones), ``round RoundRequest {method?, base?, ids?, request_id?}`` (queue a
+round now, on the answered takeovers or on exactly the items ``ids``), ``pretrain
+PretrainRequest {request_id?}`` (the pre-stage). Both are answered at once and run in the
+background; a ``request_id`` makes a request idempotent (asking again returns the job, queued,
+running or done), which is how the loop's controller survives its own restart.
 """
 
 from __future__ import annotations
@@ -29,31 +32,41 @@ from typing import Any, Callable
 from corevla.config import CorevlaConfig, Method
 from corevla.errors import CorevlaError, ServiceUnavailable
 from corevla.registry_api import Registry
-from corevla.rpc import Empty, Request, RpcServer, op
-from corevla.takeover import TakeoverQueue
+from corevla.learner_api import PretrainRequest, RoundRequest
+from corevla.rpc import Empty, RpcServer, op
+from corevla.takeover import AnsweredTakeover, TakeoverQueue
 from corevla.transport import Heartbeat, Keys
 from learner.rounds import pending_rounds, resume_round, run_round, takeovers_from_queue
 
 log = logging.getLogger(__name__)
 
 
-class RoundRequest(Request):
-    method: Method | None = None
-    base: str | None = None
+def takeovers_by_id(queue: TakeoverQueue, ids: list[str]) -> list[AnsweredTakeover]:
+    """The answered takeovers of ``ids``, in that order, whether still answered or already consumed
+    (a round rerun after a crash finds the same set, hence the same round id)."""
+    out = []
+    for item_id in ids:
+        item = queue.show(item_id)
+        if item.report is not None and item.record is not None:
+            out.append(AnsweredTakeover(report=item.report, record=item.record))
+    return out
 
 
 class LearnerWorker:
     """Rounds on demand and on a takeover count; see the module docstring."""
 
     def __init__(self, cfg: CorevlaConfig, queue: TakeoverQueue, registry: Registry, *,
-                 method: Method | str | None = None, say: Callable[[str], None] | None = None) -> None:
+                 method: Method | str | None = None, say: Callable[[str], None] | None = None,
+                 auto: bool = True, ident: str | None = None) -> None:
         self.cfg, self.queue, self.registry = cfg, queue, registry
         self.method = Method(method or cfg.learner.method)
         self.say = say or log.info
+        self.auto = auto  # run a round on its own when learner.trigger_takeovers answered takeovers wait
         self.requests: queue_mod.Queue = queue_mod.Queue()
+        self.queued: dict[str, dict[str, Any]] = {}  # request id -> request, until it runs
         self.history: list[dict[str, Any]] = []
         self.running: dict[str, Any] | None = None
-        self.ident = f"learner-{os.getpid()}"
+        self.ident = ident or f"learner-{os.getpid()}"
         self._refused: frozenset[str] | None = None  # the takeover set the last triggered round could not use
         self.heartbeat: Heartbeat | None = None
         self.rpc: RpcServer | None = None
@@ -64,14 +77,30 @@ class LearnerWorker:
         self.rpc = RpcServer(session, keys.learner, {
             "ping": op(Empty, lambda r: {"id": self.ident, "method": self.method.value}),
             "status": op(Empty, lambda r: {"running": self.running, "rounds": self.history[-20:],
-                                           "requests": self.requests.qsize()}),
+                                           "requests": self.requests.qsize(), "queued": list(self.queued.values())}),
             "round": op(RoundRequest, self._request),
+            "pretrain": op(PretrainRequest, lambda r: self._enqueue({"job": "pretrain", "request_id": r.request_id})),
         }, workers=2, name="learner-rpc")
 
     def _request(self, r: RoundRequest) -> dict:
         method, base = r.method or self.method, r.base or self.cfg.learner.base
-        self.requests.put({"method": method.value, "base": base, "at": time.time()})
-        return {"queued": True, "method": method.value, "base": base, "position": self.requests.qsize()}
+        return self._enqueue({"job": "round", "method": method.value, "base": base, "ids": r.ids,
+                              "request_id": r.request_id})
+
+    def _enqueue(self, req: dict) -> dict:
+        """Queue a job; a request id already seen returns that job instead of a second one."""
+        rid = req.get("request_id")
+        if rid:
+            for entry in self.history:
+                if entry.get("request_id") == rid:
+                    return {"queued": False, "done": True, **entry}
+            if self.running and self.running.get("request_id") == rid:
+                return {"queued": False, "running": True, **self.running}
+            if rid in self.queued:
+                return {"queued": True, **self.queued[rid]}
+            self.queued[rid] = req
+        self.requests.put({**req, "at": time.time()})
+        return {"queued": True, **req, "position": self.requests.qsize()}
 
     def resume(self) -> None:
         """Rerun the unfinished rounds of this workdir."""
@@ -81,11 +110,20 @@ class LearnerWorker:
                       {"round_dir": str(d), "resume": True})
 
     def step(self) -> bool:
-        """Run a round if one was asked for or enough takeovers wait. True when a round ran."""
+        """Run a job if one was asked for, or a round when enough takeovers wait (``auto``). True when one ran."""
         try:
             req = self.requests.get_nowait()
         except queue_mod.Empty:
             req = None
+        if req is not None and req.get("job") == "pretrain":
+            from learner.pretrain import run_pretrain
+
+            self._run(lambda: run_pretrain(self.cfg, self.registry, say=self.say,
+                                           progress=lambda phase, d, t: self._beat(state="pretrain", phase=phase,
+                                                                                   done=d, total=t)), req)
+            return True
+        if req is None and not self.auto:
+            return False
         if req is None:
             try:
                 waiting = self.queue.stats().depth.get("answered", 0)
@@ -94,26 +132,32 @@ class LearnerWorker:
                 return False
             if waiting < self.cfg.learner.trigger_takeovers:
                 return False
-            req = {"method": self.method.value, "base": self.cfg.learner.base, "trigger": f"{waiting} answered"}
-        takeovers = takeovers_from_queue(self.queue)
+            req = {"job": "round", "method": self.method.value, "base": self.cfg.learner.base,
+                   "trigger": f"{waiting} answered"}
+        takeovers = (takeovers_by_id(self.queue, req["ids"]) if req.get("ids") is not None
+                     else takeovers_from_queue(self.queue))
         ids = frozenset(t.episode_id for t in takeovers)
         if "trigger" in req and ids == self._refused:
             return False  # nothing new since that set gave no round
         self.say(f"round requested ({req.get('trigger', 'asked')}): {req['method']} on {len(takeovers)} takeovers "
                  f"against {req['base']}")
         ok = self._run(lambda: run_round(self.cfg, self.registry, takeovers, base=req["base"], method=req["method"],
-                                         queue=self.queue, say=self.say, source="queue"), req)
+                                         queue=self.queue, say=self.say, source="queue",
+                                         on_epoch=lambda row: self._beat(state="round", epoch=row["epoch"])), req)
         self._refused = None if ok else ids
         return True
 
     def _run(self, fn, what: dict) -> bool:
         self.running = {**what, "started_at": time.time()}
+        self.queued.pop(what.get("request_id") or "", None)  # after running is set: a status call always finds it
         self._beat(state="round", **{k: v for k, v in what.items() if isinstance(v, (str, int, float))})
         try:
             res = fn()
-            entry = {**what, "ok": True, "version": res.version, "round": res.round, "consumed": len(res.consumed),
+            doc = res.to_json() if hasattr(res, "to_json") else {}
+            entry = {**what, "ok": True, "version": doc.get("version", getattr(res, "version", None)),
+                     "round": getattr(res, "round", None), "consumed": len(getattr(res, "consumed", [])),
                      "finished_at": time.time()}
-            self.say(f"round done: {res.version}")
+            self.say(f"{what.get('job', 'round')} done: {entry['version']}")
         except CorevlaError as exc:  # no data, bad base, divergence: reported, the worker goes on
             entry = {**what, "ok": False, "error": str(exc), "finished_at": time.time()}
             self.say(f"round not published: {exc}")

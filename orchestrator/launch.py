@@ -156,8 +156,39 @@ def _run_serial(cfg: CorevlaConfig, run_dir: Path, progress, say: Say) -> RunRep
 
 
 # -- processes: each role in its own, over zenoh ------------------------------------------------
-def _role_main(target: str, cfg_doc: dict, log_path: str, kwargs: dict) -> None:
+def _die_with_parent() -> None:
+    """Ask the kernel to kill this process when its parent dies (Linux; elsewhere a watchdog thread):
+    a launcher killed with SIGKILL leaves no role behind holding a store's lock. (Linux signals
+    when the parent *thread* ends: the launcher starts every role from its main thread.)"""
+    import signal
+    import threading
+
+    try:
+        import ctypes
+
+        libc = ctypes.CDLL(None, use_errno=True)
+        if libc.prctl(1, signal.SIGKILL, 0, 0, 0) == 0:  # PR_SET_PDEATHSIG
+            return
+    except (OSError, AttributeError):
+        pass
+    parent = os.getppid()
+
+    def watch() -> None:
+        while os.getppid() == parent:
+            time.sleep(1.0)
+        os._exit(1)
+
+    threading.Thread(target=watch, daemon=True, name="parent-watch").start()
+
+
+def _role_main(target: str, cfg_doc: dict, log_path: str, kwargs: dict, nice: int = 0) -> None:
     """A role process: its output to its log file, then the role's function of :mod:`orchestrator.wiring`."""
+    import signal
+
+    _die_with_parent()
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # a Ctrl-C in the terminal is the launcher's: it stops the roles
+    if nice:
+        os.nice(nice)
     fd = os.open(log_path, os.O_WRONLY | os.O_CREAT | os.O_APPEND, 0o644)
     os.dup2(fd, 1)
     os.dup2(fd, 2)
@@ -172,21 +203,85 @@ def _role_main(target: str, cfg_doc: dict, log_path: str, kwargs: dict) -> None:
         sys.exit(int(exc.exit_code))
 
 
-class _Roles:
-    """The role processes of one run, with their logs."""
+@dataclass
+class _Role:
+    name: str
+    target: str
+    kwargs: dict
+    heartbeat: tuple[str, str] | None  # (role, id) of its progress heartbeat
+    nice: int = 0
+    process: mp.Process | None = None
+    started_at: float = 0.0
+    restarts: int = 0
+    next_start: float = 0.0  # when a crashed role may start again (backoff)
+    backoff_s: float = 1.0
 
-    def __init__(self, cfg: CorevlaConfig, logs: Path) -> None:
+
+class _Roles:
+    """The role processes of one run, with their logs, and their supervision: a role that exits
+    is started again after a backoff (1 s, doubling to ``loop.restart_max_s``); one that is alive
+    but whose progress heartbeat is ``loop.hang_s`` late is killed, then started again."""
+
+    def __init__(self, cfg: CorevlaConfig, logs: Path, say: Say | None = None) -> None:
+        self.cfg = cfg
         self.cfg_doc = cfg.model_dump(mode="json")
         self.logs = logs
-        self.procs: dict[str, mp.Process] = {}
+        self.roles: dict[str, _Role] = {}
         self.ctx = mp.get_context("spawn")
+        self.beats: dict[tuple[str, str], float] = {}
+        self.say = say or log.info
+        self.stopping = False
+        self.events: list[str] = []  # restarts, as they happened
 
-    def start(self, name: str, target: str, **kwargs) -> mp.Process:
-        p = self.ctx.Process(target=_role_main, name=f"corevla-{name}",
-                             args=(target, self.cfg_doc, str(self.logs / f"{name}.log"), kwargs))
-        p.start()
-        self.procs[name] = p
-        return p
+    @property
+    def procs(self) -> dict[str, mp.Process]:
+        return {name: r.process for name, r in self.roles.items()}
+
+    def start(self, name: str, target: str, *, heartbeat: tuple[str, str] | None = None, nice: int = 0,
+              **kwargs) -> mp.Process:
+        role = self.roles.get(name) or _Role(name, target, kwargs, heartbeat, nice)
+        self.roles[name] = role
+        role.process = self.ctx.Process(target=_role_main, name=f"corevla-{name}",
+                                        args=(target, self.cfg_doc, str(self.logs / f"{name}.log"), kwargs, nice))
+        role.process.start()
+        role.started_at = time.monotonic()
+        return role.process
+
+    def beat(self, role: str, ident: str) -> None:
+        self.beats[(role, ident)] = time.monotonic()
+
+    def supervise(self) -> None:
+        """Restart what crashed (after its backoff) and what hangs."""
+        if self.stopping:
+            return
+        now = time.monotonic()
+        for r in self.roles.values():
+            p = r.process
+            if p is None:
+                continue
+            if p.exitcode is not None:
+                if r.next_start == 0.0:
+                    r.next_start = now + r.backoff_s
+                    self._event(f"{r.name} exited (code {p.exitcode}): {self.tail(r.name, 2)}; restarting in "
+                                f"{r.backoff_s:.0f} s")
+                elif now >= r.next_start:
+                    r.restarts += 1
+                    r.backoff_s = min(r.backoff_s * 2, self.cfg.loop.restart_max_s)
+                    r.next_start = 0.0
+                    self.start(r.name, r.target, heartbeat=r.heartbeat, nice=r.nice, **r.kwargs)
+                continue
+            if r.heartbeat is not None:
+                last = max(self.beats.get(r.heartbeat, 0.0), r.started_at)
+                if now - last > self.cfg.loop.hang_s:
+                    self._event(f"{r.name} is alive but its progress heartbeat is {now - last:.0f} s late: killing it")
+                    p.kill()
+                    p.join(timeout=5)
+            if now - r.started_at > 2 * self.cfg.loop.restart_max_s:  # it ran a while: forgive earlier crashes
+                r.backoff_s = 1.0
+
+    def _event(self, line: str) -> None:
+        self.events.append(line)
+        self.say(line)
 
     def tail(self, name: str, n: int = 5) -> str:
         try:
@@ -195,17 +290,25 @@ class _Roles:
             return ""
         return " | ".join(lines[-n:])
 
-    def stop(self, names: list[str]) -> None:
+    def stop(self, names: list[str] | None = None) -> None:
+        self.stopping = True
+        names = list(self.roles) if names is None else names
         for name in names:
-            p = self.procs[name]
-            if p.is_alive():
+            p = self.roles[name].process
+            if p is not None and p.is_alive():
                 p.terminate()
         for name in names:
-            p = self.procs[name]
+            p = self.roles[name].process
+            if p is None:
+                continue
             p.join(timeout=15)
             if p.is_alive():
                 p.kill()
                 p.join(timeout=5)
+
+    def summary(self) -> dict[str, dict]:
+        return {name: {"alive": bool(r.process and r.process.is_alive()), "restarts": r.restarts,
+                       "pid": r.process.pid if r.process else None} for name, r in self.roles.items()}
 
 
 def _run_processes(cfg: CorevlaConfig, run_dir: Path, progress, say: Say) -> RunReport:
@@ -230,7 +333,7 @@ def _run_processes(cfg: CorevlaConfig, run_dir: Path, progress, say: Say) -> Run
     total = cfg.actor.count * cfg.actor.episodes
     logs = run_dir / "logs"
     logs.mkdir(exist_ok=True)
-    roles = _Roles(cfg, logs)
+    roles = _Roles(cfg, logs, say)
     services: list[str] = []
     actors: list[str] = []
     client = None
@@ -346,4 +449,169 @@ def _drain(inbox: queue.Queue, report: RunReport, progress, total: int, timeout:
             return
 
 
-__all__ = ["RunReport", "run_embedded"]
+# -- the loop: every role, supervised, and the controller ----------------------------------------
+@dataclass
+class LoopReport:
+    """What a run of the loop did."""
+
+    run_dir: Path
+    endpoint: str
+    rounds: list  # RoundState of every round in the workdir's record
+    roles: dict[str, dict]
+    restarts: list[str]
+    episodes: int = 0
+    wall_s: float = 0.0
+
+    def to_json(self) -> dict:
+        return {"run_dir": str(self.run_dir), "endpoint": self.endpoint, "episodes": self.episodes,
+                "wall_s": self.wall_s, "roles": self.roles, "restarts": self.restarts,
+                "rounds": [r.model_dump(mode="json") for r in self.rounds]}
+
+
+class LoopStatus:
+    """What the live view shows: per actor episodes, steps/s and failures; the controller's status;
+    the roles and their restarts."""
+
+    def __init__(self) -> None:
+        self.actors: dict[str, dict] = {}
+        self.controller: dict = {}
+        self.started = time.monotonic()
+
+    def episode(self, ep: EpisodeSummary) -> None:
+        a = self.actors.setdefault(ep.sender, {"episodes": 0, "steps": 0, "wall_s": 0.0, "failures": 0,
+                                               "policy": ep.policy_version})
+        a["episodes"] += 1
+        a["steps"] += ep.steps
+        a["wall_s"] += ep.wall_s
+        a["failures"] += int(not ep.success)
+        a["policy"] = ep.policy_version
+
+
+def _loop_roles(cfg: CorevlaConfig, endpoint: str) -> list[tuple[str, str, dict, tuple | None, int]]:
+    """(name, wiring function, arguments, heartbeat, niceness) of every role the loop supervises,
+    services first; the actors and the oracle workers yield the CPU to the learner and the gate."""
+    conn = {"connect": [endpoint]}
+    specs = [("queue", "serve_queue", conn, ("queue", "queue-0"), 0),
+             ("registry", "serve_registry", conn, ("registry", "registry-0"), 0),
+             ("learner", "run_learner_role", {**conn, "auto": False, "ident": "learner-0"},
+              ("learner", "learner-0"), 0)]
+    specs += [(f"oracle-{i}", "run_worker_role", {"kind": WorkerKind.ORACLE.value, "ident": f"oracle-{i}", **conn},
+               ("takeover", f"oracle-{i}"), 5) for i in range(cfg.takeover.workers)]
+    return specs
+
+
+def _actor_specs(cfg: CorevlaConfig, endpoint: str) -> list[tuple[str, str, dict, tuple | None, int]]:
+    return [(f"actor-{i}", "run_actor_role", {"ident": f"actor-{i}", "index": i, "connect": [endpoint],
+                                             "episodes": None}, ("actor", f"actor-{i}"), 10)
+            for i in range(cfg.actor.count)]
+
+
+def run_loop(cfg: CorevlaConfig, *, say: Say | None = None, on_tick: Callable[[LoopStatus, dict], None] | None = None,
+             stop=None) -> LoopReport:
+    """The unattended loop on the embedded default: a loopback router, the queue and registry
+    services, the learner, the oracle workers and the actors (on ``registry:@champion``), all
+    supervised, and the controller (:mod:`orchestrator.controller`) in this process. Every second
+    ``<run dir>/status.json`` says how the roles (pids, restarts), the actors and the round stand.
+
+    Args:
+        on_tick: called about once a second with the live status and the roles' summary.
+        stop: an event that ends the run (SIGINT/SIGTERM set it too).
+    """
+    import threading
+
+    from corevla.learner_api import LearnerClient
+    from corevla.queue_client import QueueClient
+    from corevla.registry_client import RemoteRegistry
+    from corevla.transport import concrete_endpoints, open_session
+    from orchestrator.controller import Controller
+
+    say = say or (lambda msg: log.info(msg))
+    stop = stop or wiring.stop_on_signals()
+    t0 = time.monotonic()
+    cfg = cfg.model_copy(update={"actor": cfg.actor.model_copy(update={"policy": "registry:@champion"})})
+    cfg, run_dir = _new_run_dir(cfg)
+    listen = concrete_endpoints(cfg.zenoh.listen)
+    session = open_session("router", listen=listen, scouting=cfg.zenoh.scouting)
+    endpoint = listen[0]
+    cfg = cfg.model_copy(update={"zenoh": cfg.zenoh.model_copy(update={"connect": [endpoint]})})
+    keys = wiring.keys_of(cfg)
+    status = LoopStatus()
+    inbox: queue.Queue = queue.Queue()
+    logs = run_dir / "logs"
+    logs.mkdir(exist_ok=True)
+    roles = _Roles(cfg, logs, say)
+    subs = [session.declare_subscriber(keys.episode(), lambda s: inbox.put(("episode", s.payload.to_bytes()))),
+            session.declare_subscriber(keys.heartbeat(), lambda s: inbox.put(("beat", s.payload.to_bytes())))]
+    episodes = 0
+    controller_error: list[BaseException] = []
+    try:
+        for name, target, kwargs, beat, nice in _loop_roles(cfg, endpoint):
+            roles.start(name, target, heartbeat=beat, nice=nice, **kwargs)
+        registry = RemoteRegistry(session, keys, timeout=cfg.registry.timeout, chunk_bytes=cfg.registry.chunk_kib * 1024)
+        queue_client = QueueClient(session, keys, timeout=cfg.queue.timeout)
+        learner = LearnerClient(session, keys, timeout=cfg.registry.timeout)
+        queue_client.wait_ready(60.0)
+        learner.wait_ready(120.0)
+        say(f"services up on {endpoint}: queue, registry, learner, {cfg.takeover.workers} oracle worker(s)")
+        controller = Controller(cfg, registry, queue_client, learner, say=say,
+                                on_status=lambda st: setattr(status, "controller", dict(st)))
+        champion_ready = threading.Event()
+
+        def drive() -> None:
+            try:
+                controller.bootstrap(stop)
+                champion_ready.set()  # the main thread starts the actors (a role's parent must outlive it)
+                if not stop.is_set():
+                    controller.run(stop=stop)
+            except BaseException as exc:  # reported by the launcher
+                controller_error.append(exc)
+            finally:
+                stop.set()
+
+        thread = threading.Thread(target=drive, name="controller", daemon=True)
+        thread.start()
+        while not stop.is_set():
+            deadline = time.monotonic() + 1.0
+            while time.monotonic() < deadline:
+                try:
+                    kind, data = inbox.get(timeout=max(deadline - time.monotonic(), 0.01))
+                except queue.Empty:
+                    break
+                try:
+                    if kind == "episode":
+                        status.episode(decode(data, EpisodeSummary))
+                        episodes += 1
+                    else:
+                        beat = json.loads(data)
+                        roles.beat(str(beat["role"]), str(beat["id"]))
+                except (WireError, ValueError, KeyError, TypeError) as exc:
+                    log.warning("ignored a malformed %s message: %s", kind, exc)
+            if stop.is_set():
+                break
+            if champion_ready.is_set() and not any(n.startswith("actor-") for n in roles.roles):
+                for name, target, kwargs, beat, nice in _actor_specs(cfg, endpoint):
+                    roles.start(name, target, heartbeat=beat, nice=nice, **kwargs)
+                say(f"{cfg.actor.count} actor(s) drive registry:@champion")
+            roles.supervise()
+            summary = roles.summary()
+            write_file_atomic(run_dir / "status.json", json.dumps(
+                {"at": time.time(), "roles": summary, "controller": status.controller, "actors": status.actors,
+                 "restarts": roles.events}, default=str).encode())
+            if on_tick:
+                on_tick(status, summary)
+        thread.join(timeout=5 if controller_error else 1)
+    finally:
+        roles.stop()
+        for s in subs:
+            s.undeclare()
+        session.close()
+    if controller_error:
+        raise controller_error[0]
+    rounds = Controller.load_state(cfg).rounds
+    report = LoopReport(run_dir=run_dir, endpoint=endpoint, rounds=rounds, roles=roles.summary(),
+                        restarts=roles.events, episodes=episodes, wall_s=time.monotonic() - t0)
+    write_file_atomic(run_dir / "summary.json", json.dumps(report.to_json(), indent=1, default=str).encode())
+    return report
+
+
+__all__ = ["LoopReport", "RunReport", "run_embedded", "run_loop"]

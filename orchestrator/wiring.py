@@ -234,11 +234,12 @@ def build_worker(cfg: CorevlaConfig, queue: TakeoverQueue, kind: WorkerKind | st
 
 
 def build_learner(cfg: CorevlaConfig, queue: TakeoverQueue, registry: Registry, *, method=None,
-                  say: Say | None = None):
-    """The learner worker on ``queue`` and ``registry``."""
+                  say: Say | None = None, auto: bool = True, ident: str | None = None):
+    """The learner worker on ``queue`` and ``registry`` (``auto`` off: rounds only when asked, as
+    the loop's controller does)."""
     from learner.worker import LearnerWorker
 
-    return LearnerWorker(cfg, queue, registry, method=method, say=say)
+    return LearnerWorker(cfg, queue, registry, method=method, say=say, auto=auto, ident=ident)
 
 
 # -- role processes ---------------------------------------------------------------------------
@@ -323,14 +324,15 @@ def run_worker_role(cfg: CorevlaConfig, kind: WorkerKind | str, ident: str, conn
 
 
 def run_learner_role(cfg: CorevlaConfig, connect: list[str] | None, *, method=None, once: bool = False,
-                     stop: threading.Event | None = None, say: Say | None = None) -> list[dict]:
+                     stop: threading.Event | None = None, say: Say | None = None, auto: bool = True,
+                     ident: str | None = None) -> list[dict]:
     """The learner worker process over zenoh: rounds until ``stop`` (or a signal); returns them."""
     stop = stop or stop_on_signals()
     say = say or log.info
     session = client_session(cfg, connect)
     try:
         with open_queue(cfg, session=session, wait_s=60.0) as queue, open_registry(cfg, session=session) as registry:
-            worker = build_learner(cfg, queue, registry, method=method, say=say)
+            worker = build_learner(cfg, queue, registry, method=method, say=say, auto=auto, ident=ident)
             worker.serve(session, keys_of(cfg))
             try:
                 say(f"learner worker {worker.ident}: method {worker.method.value}, base {cfg.learner.base}, a round "

@@ -217,7 +217,7 @@ def test_replay_of_a_missing_file(cli, tmp_path):
 
 # -- the embedded run ---------------------------------------------------------------------------
 def _run_args(workdir: Path, port: int, episodes: int) -> list:
-    return ["run", "--actors", "2", "--episodes", episodes, "--workdir", workdir, "--json",
+    return ["run", "--collect-only", "--actors", "2", "--episodes", episodes, "--workdir", workdir, "--json",
             "--set", f"zenoh.listen=[tcp/127.0.0.1:{port}]", "--set", "scenarios.mix={hard-brake: 1.0}",
             "--set", "actor.policy=constant"]
 

@@ -563,7 +563,7 @@ def test_learner_worker_runs_a_round_when_takeovers_arrive(trained, tmp_path):
         # asked over zenoh: a worker whose trigger is out of reach runs a round on request
         from corevla.errors import WireError
         from corevla.rpc import Request, RpcClient
-        from learner.worker import RoundRequest
+        from corevla.learner_api import RoundRequest
 
         class Raw(Request):  # a request the worker's own model would refuse to build
             method: str
@@ -638,7 +638,7 @@ def test_embedded_run_drives_the_champion_then_learn_from_the_workdir_queue(trai
     database itself, the round publishes v2 and consumes what the run's oracle answered."""
     _copy_workdir(trained["workdir"], tmp_path)
     common = ["--workdir", tmp_path]
-    run = _run(["run", "--actors", "1", "--episodes", "3", "--json", *common, "--set", "actor.policy=registry:@champion",
+    run = _run(["run", "--collect-only", "--actors", "1", "--episodes", "3", "--json", *common, "--set", "actor.policy=registry:@champion",
                 "--set", "scenarios.mix={cut-in: 1}", "--set", "actor.record=false"], tmp_path, timeout=600)
     assert run.returncode == 0, run.stderr
     doc = json.loads(run.stdout)

@@ -1,0 +1,333 @@
+"""The loop's controller: Collect → Learn → Gate → promote or reject, round after round, unattended.
+
+A round, as phases of a durable record (``<workdir>/loop/state.json``, written atomically at
+every transition, so a controller killed at any point resumes where it stopped):
+
+1. **bootstrap** (once, when the registry has no champion): the learner runs the pre-stage
+   (``P/learner/rpc/pretrain``); its v1 becomes the champion.
+2. **collect**: actors drive ``registry:@champion``; the oracle workers answer what they flag;
+   the phase ends when ``loop.takeovers`` takeovers are answered, or after ``loop.collect_s``
+   with at least one. The answered takeovers are then fixed in the record (their ids).
+3. **learn**: the learner runs a round on exactly those ids against the champion
+   (``P/learner/rpc/round`` with a request id). Asking again after a restart is harmless: the
+   request id finds the job, and the learner's round id (base, method, hyper-parameters,
+   takeovers) finds a candidate already published; consuming is idempotent. So no takeover is
+   lost or consumed twice.
+4. **gate**: :func:`orchestrator.gate.run_gate`, the candidate against the champion, on the
+   round's takeover families and the nominal ones; the verdict goes on the candidate's version,
+   and a promote moves ``champion`` through the promotion path (compare-and-set against the
+   champion the round began with: a repeat after a restart is a no-op). Actors swap to the new
+   champion between episodes.
+5. **done**: the round report (Markdown and JSON under ``<workdir>/loop/round-<n>/``).
+
+The controller speaks only zenoh (the registry and queue clients, the learner's RPC); the
+embedded launcher hosts it beside the roles it starts (:mod:`orchestrator.launch`), and
+``corevla run --connect ENDPOINT`` runs it alone against a router.
+"""
+
+from __future__ import annotations
+
+import enum
+import hashlib
+import json
+import logging
+import threading
+import time
+from pathlib import Path
+from typing import Any, Callable
+
+from pydantic import BaseModel, ConfigDict, Field
+
+from corevla.config import CorevlaConfig
+from corevla.durable import write_file_atomic
+from corevla.errors import CorevlaError, NotFoundError, ServiceUnavailable
+from corevla.learner_api import LearnerClient, PretrainRequest, RoundRequest
+from corevla.registry_api import CHAMPION, AliasConflictError, Registry
+from corevla.scenarios.suite import FamilyKind, ScenarioSuite
+from corevla.takeover import ItemState, TakeoverQueue, all_answered
+
+log = logging.getLogger(__name__)
+
+Say = Callable[[str], None]
+
+
+class Phase(enum.StrEnum):
+    BOOTSTRAP = "bootstrap"
+    COLLECT = "collect"
+    LEARN = "learn"
+    GATE = "gate"
+    DONE = "done"
+
+
+class RoundState(BaseModel):
+    """One round of the loop, as it stands (persisted at every transition)."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    number: int
+    phase: Phase = Phase.COLLECT
+    champion: str = ""  # the champion the round started from
+    started_at: float = Field(default_factory=time.time)
+    phase_started_at: float = Field(default_factory=time.time)
+    timings: dict[str, float] = {}  # phase -> seconds
+    takeovers: list[str] = []  # fixed when collection ends
+    families: dict[str, int] = {}  # takeovers per family
+    request_id: str = ""
+    candidate: str | None = None
+    learner: dict[str, Any] = {}  # the learner's job entry (metrics come from the candidate's record)
+    verdict: str | None = None  # promote | reject | inconclusive | failed
+    reasons: list[str] = []
+    promoted: str | None = None
+    report: str | None = None
+    error: str | None = None
+
+
+class LoopState(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+    schema_: str = Field("corevla.loop/1", alias="schema")
+    bootstrapped: str | None = None  # the version the pre-stage published, when the loop ran it
+    rounds: list[RoundState] = []
+
+
+class Controller:
+    """The loop (see the module docstring).
+
+    Args:
+        cfg: the run config (``loop``, ``learner``, ``scenarios``).
+        registry, queue: the registry and the takeover queue (zenoh clients in a run).
+        learner: the learner worker's client.
+        say: a line per transition.
+        on_status: called with the current status dict whenever it changes (for the live view).
+    """
+
+    def __init__(self, cfg: CorevlaConfig, registry: Registry, queue: TakeoverQueue, learner: LearnerClient, *,
+                 say: Say | None = None, on_status: Callable[[dict], None] | None = None,
+                 poll_s: float = 1.0) -> None:
+        self.cfg, self.registry, self.queue, self.learner = cfg, registry, queue, learner
+        self.say = say or log.info
+        self.on_status = on_status
+        self.poll_s = poll_s
+        self.dir = Path(cfg.run.workdir) / "loop"
+        self.path = self.dir / "state.json"
+        self.state = self.load()
+        self.status: dict[str, Any] = {}
+        self.scenarios = ScenarioSuite.default(cfg.scenarios.extra)
+
+    # -- the durable record -----------------------------------------------------------------
+    @staticmethod
+    def load_state(cfg: CorevlaConfig) -> LoopState:
+        """The loop record of ``cfg``'s workdir (empty when there is none)."""
+        path = Path(cfg.run.workdir) / "loop" / "state.json"
+        if not path.is_file():
+            return LoopState()
+        try:
+            return LoopState.model_validate_json(path.read_bytes())
+        except ValueError as exc:
+            raise CorevlaError(f"{path}: not a loop record this version can read ({exc}); move it aside to "
+                               "start the loop afresh") from exc
+
+    def load(self) -> LoopState:
+        return self.load_state(self.cfg)
+
+    def save(self) -> None:
+        self.dir.mkdir(parents=True, exist_ok=True)
+        write_file_atomic(self.path, self.state.model_dump_json(by_alias=True, indent=1).encode())
+
+    def _enter(self, r: RoundState, phase: Phase) -> None:
+        now = time.time()
+        r.timings[r.phase.value] = r.timings.get(r.phase.value, 0.0) + now - r.phase_started_at
+        r.phase, r.phase_started_at = phase, now
+        self.save()
+        self.say(f"round {r.number}: {phase.value}")
+        self._status(r)
+
+    def _status(self, r: RoundState | None, **extra) -> None:
+        self.status = {"round": r.number if r else None, "phase": r.phase.value if r else "idle",
+                       "champion": r.champion if r else None, "candidate": r.candidate if r else None,
+                       "verdicts": [(x.number, x.candidate, x.verdict) for x in self.state.rounds if x.verdict][-5:],
+                       **extra}
+        if self.on_status:
+            self.on_status(self.status)
+
+    # -- the loop -------------------------------------------------------------------------------
+    def run(self, rounds: int | None = None, stop: threading.Event | None = None) -> list[RoundState]:
+        """Run rounds until ``rounds`` more are done (``loop.rounds``; 0: until ``stop``)."""
+        stop = stop or threading.Event()
+        target = self.cfg.loop.rounds if rounds is None else rounds
+        done_before = sum(r.phase == Phase.DONE for r in self.state.rounds)
+        for r in self.state.rounds:  # a round that ended just before a crash gets its report
+            if r.phase == Phase.DONE and not (self.dir / f"round-{r.number}" / "round.md").is_file():
+                self.finish(r)
+        self.bootstrap(stop)
+        while not stop.is_set() and (target == 0 or sum(r.phase == Phase.DONE for r in self.state.rounds)
+                                     - done_before < target):
+            r = self.current() or self.new_round()
+            self.step(r, stop)
+        return self.state.rounds
+
+    def current(self) -> RoundState | None:
+        return self.state.rounds[-1] if self.state.rounds and self.state.rounds[-1].phase != Phase.DONE else None
+
+    def new_round(self) -> RoundState:
+        champion = self.registry.resolve(f"@{CHAMPION}").label
+        r = RoundState(number=len(self.state.rounds) + 1, champion=champion)
+        self.state.rounds.append(r)
+        self.save()
+        self.say(f"round {r.number}: collect, champion {champion}")
+        self._status(r)
+        return r
+
+    def bootstrap(self, stop: threading.Event) -> None:
+        """Ask the learner for the pre-stage when the registry has no champion (and wait for it)."""
+        try:
+            self.registry.resolve(f"@{CHAMPION}")
+            return
+        except NotFoundError:
+            if not self.cfg.loop.bootstrap:
+                raise CorevlaError("the registry has no champion and loop.bootstrap is off: run `corevla pretrain` "
+                                   "first, or set loop.bootstrap=true") from None
+        t0 = time.time()
+        self.say("bootstrap: the registry has no champion; the learner runs the pre-stage")
+        self._status(None, phase="bootstrap")
+        rid = "bootstrap"
+        while not stop.is_set():
+            self.learner.pretrain(PretrainRequest(request_id=rid))
+            try:
+                entry = self.learner.wait_job(rid, stop=stop, poll_s=self.poll_s,
+                                              on_wait=lambda running: self._status(None, phase="bootstrap",
+                                                                                   learner=running))
+            except CorevlaError as exc:  # the learner restarted and lost the job: ask again
+                self.say(f"bootstrap: {exc}; asking again")
+                continue
+            if not entry.get("ok"):
+                raise CorevlaError(f"the pre-stage failed: {entry.get('error')}")
+            self.state.bootstrapped = entry.get("version")
+            self.save()
+            self.say(f"bootstrap: {entry.get('version')} is the champion ({time.time() - t0:.0f} s)")
+            return
+
+    def step(self, r: RoundState, stop: threading.Event) -> None:
+        """Advance ``r`` by one phase (or wait a poll in collect)."""
+        if r.phase == Phase.COLLECT:
+            self.collect(r, stop)
+        elif r.phase == Phase.LEARN:
+            self.learn(r, stop)
+        elif r.phase == Phase.GATE:
+            self.gate(r)
+        if r.phase == Phase.DONE:
+            self.finish(r)
+
+    # -- the phases -----------------------------------------------------------------------------
+    def collect(self, r: RoundState, stop: threading.Event) -> None:
+        lc = self.cfg.loop
+        while not stop.is_set():
+            try:
+                stats = self.queue.stats()
+            except ServiceUnavailable as exc:
+                self.say(f"queue unavailable: {exc}")
+                stop.wait(self.poll_s)
+                continue
+            answered = stats.depth.get(ItemState.ANSWERED, 0)
+            waited = time.time() - r.phase_started_at
+            self._status(r, answered=answered, wanted=lc.takeovers, depth=stats.depth, collect_s=waited)
+            if answered >= lc.takeovers or (waited >= lc.collect_s and answered >= 1):
+                taken = all_answered(self.queue, limit=lc.takeovers if answered >= lc.takeovers else None)
+                r.takeovers = [t.episode_id for t in taken]
+                r.families = {}
+                for t in taken:
+                    fam = t.report.replay_key.family
+                    r.families[fam] = r.families.get(fam, 0) + 1
+                digest = hashlib.sha256(json.dumps([r.champion, sorted(r.takeovers)]).encode()).hexdigest()[:12]
+                r.request_id = f"round-{r.number}-{digest}"
+                self.say(f"round {r.number}: {len(r.takeovers)} takeovers "
+                         f"({', '.join(f'{k} {v}' for k, v in sorted(r.families.items()))})")
+                self._enter(r, Phase.LEARN)
+                return
+            stop.wait(self.poll_s)
+
+    def learn(self, r: RoundState, stop: threading.Event) -> None:
+        req = RoundRequest(base=r.champion, ids=r.takeovers, request_id=r.request_id)
+        while not stop.is_set():
+            try:
+                self.learner.round(req)  # idempotent by request id
+                entry = self.learner.wait_job(r.request_id, stop=stop, poll_s=self.poll_s,
+                                              on_wait=lambda running: self._status(r, learner=running))
+            except ServiceUnavailable as exc:
+                self.say(f"learner unavailable: {exc}")
+                stop.wait(self.poll_s)
+                continue
+            except CorevlaError as exc:
+                if stop.is_set():
+                    return
+                self.say(f"round {r.number}: {exc}; asking again")
+                continue
+            r.learner = {k: v for k, v in entry.items() if k in ("ok", "version", "round", "consumed", "error")}
+            if not entry.get("ok"):
+                r.verdict, r.error = "failed", str(entry.get("error"))
+                self.say(f"round {r.number}: the learner published nothing: {r.error}")
+                self._enter(r, Phase.DONE)
+                return
+            r.candidate = entry["version"]
+            self.say(f"round {r.number}: candidate {r.candidate}")
+            self._enter(r, Phase.GATE)
+            return
+
+    def gate_suite(self, r: RoundState):
+        from orchestrator.bench import load_suite
+
+        lc = self.cfg.loop
+        families = list(lc.gate_families) or sorted(
+            set(r.families) | {f.name for f in self.scenarios.by_kind(FamilyKind.NOMINAL)},
+            key=self.scenarios.names().index)
+        return load_suite(None, self.scenarios, [f"name=loop-round-{r.number}", f"families={families}",
+                                                 f"gate.look_seeds={lc.gate_look_seeds}",
+                                                 f"gate.max_seeds={lc.gate_max_seeds}"])
+
+    def gate(self, r: RoundState) -> None:
+        from orchestrator.bench import resolve_policy
+        from orchestrator.gate import record_verdict, run_gate, write_reports
+
+        suite = self.gate_suite(r)
+        cand, base = resolve_policy(r.candidate, self.registry), resolve_policy(r.champion, self.registry)
+        report = self.dir / f"round-{r.number}"
+        report.mkdir(parents=True, exist_ok=True)
+        self.say(f"round {r.number}: gate {cand.label} against {base.label} on {', '.join(suite.families)}")
+        res = run_gate(self.cfg, cand, base, suite, say=self.say,
+                       progress=lambda label, d, t: self._status(r, gate=f"{label}: {d}/{t} episodes"))
+        write_reports(res, report, None)
+        try:
+            record_verdict(res, self.registry, cand, base, promote=True, expect=r.champion)
+        except AliasConflictError as exc:  # someone moved champion during the round: theirs stands
+            res.reasons.append(f"not promoted: {exc}")
+        r.verdict, r.reasons, r.promoted = res.verdict.value, res.reasons, res.promoted
+        r.report = res.report
+        self.say(f"round {r.number}: {res.verdict.value}" + (f" — {res.promoted}" if res.promoted else ""))
+        self._enter(r, Phase.DONE)
+
+    def finish(self, r: RoundState) -> None:
+        """The round report: takeovers per family, the learner's metrics, the gate, time per phase."""
+        metrics = {}
+        if r.candidate:
+            try:
+                metrics = self.registry.resolve(r.candidate).metrics
+            except CorevlaError:
+                pass
+        doc = r.model_dump(mode="json") | {"learner_metrics": metrics}
+        folder = self.dir / f"round-{r.number}"
+        folder.mkdir(parents=True, exist_ok=True)
+        write_file_atomic(folder / "round.json", json.dumps(doc, indent=1, default=str).encode())
+        gate_md = (folder / "gate.md").read_text() if (folder / "gate.md").is_file() else "(no gate: nothing to judge)\n"
+        lines = [f"# Round {r.number}: {r.verdict or '-'}", "",
+                 f"- champion at the start: {r.champion}; candidate: {r.candidate or '-'}"
+                 + (f"; {r.promoted}" if r.promoted else ""),
+                 f"- takeovers: {len(r.takeovers)} ("
+                 + ", ".join(f"{k} {v}" for k, v in sorted(r.families.items())) + ")",
+                 "- time per phase: " + ", ".join(f"{k} {v:.0f} s" for k, v in r.timings.items()),
+                 *([f"- error: {r.error}"] if r.error else []), "",
+                 "## Learner", "",
+                 *[f"- {k}: {v:.4g}" if isinstance(v, float) else f"- {k}: {v}" for k, v in sorted(metrics.items())
+                   if k.split("/")[0] in ("data", "pairs", "retention", "time") or k in ("train/loss",)], "",
+                 "## Gate", "", gate_md]
+        write_file_atomic(folder / "round.md", "\n".join(lines).encode())
+        self._status(r)

@@ -1,0 +1,165 @@
+"""The unattended loop, end to end: `corevla run` with the test profile, as a real process tree
+(router, services, learner, oracle worker, actor, controller), killed and restarted."""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import signal
+import subprocess
+import time
+from collections import Counter
+from pathlib import Path
+
+import pytest
+
+from corevla.takeover import ItemState
+from registry.store import RegistryStore
+from takeover.queue_store import QueueStore
+from tests.conftest import COREVLA, REPO, _cli_env
+
+PROFILE = REPO / "configs" / "test-profile.yaml"
+
+
+@pytest.fixture(scope="module")
+def bootstrapped(tmp_path_factory):
+    """A workdir with the test profile's pre-stage v1 as champion (and its demonstrations)."""
+    wd = tmp_path_factory.mktemp("loop")
+    r = subprocess.run([COREVLA, "pretrain", "--config", PROFILE, "--workdir", wd, "--json"], capture_output=True,
+                       text=True, timeout=300, env=_cli_env())
+    assert r.returncode == 0, r.stderr
+    return wd
+
+
+def _workdir(bootstrapped: Path, tmp_path: Path) -> Path:
+    wd = tmp_path / "wd"
+    shutil.copytree(bootstrapped / "registry", wd / "registry")
+    shutil.copytree(bootstrapped / "learner" / "demos", wd / "learner" / "demos")
+    return wd
+
+
+def _start(wd: Path, *args: str) -> subprocess.Popen:
+    return subprocess.Popen([COREVLA, "run", "--config", PROFILE, "--workdir", wd, *args], stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True, env=_cli_env())
+
+
+def _state(wd: Path) -> dict:
+    try:
+        return json.loads((wd / "loop" / "state.json").read_text())
+    except (OSError, ValueError):
+        return {}
+
+
+def _status(wd: Path) -> dict:
+    runs = sorted((wd / "runs").glob("*/status.json")) if (wd / "runs").is_dir() else []
+    try:
+        return json.loads(runs[-1].read_text()) if runs else {}
+    except (OSError, ValueError):
+        return {}
+
+
+def _wait(what, timeout: float, proc: subprocess.Popen | None = None, poll: float = 0.2):
+    deadline = time.time() + timeout
+    while time.time() < deadline:
+        got = what()
+        if got:
+            return got
+        if proc is not None and proc.poll() is not None:
+            raise AssertionError(f"the run ended first (exit {proc.returncode}): {proc.stderr.read()[-3000:]}")
+        time.sleep(poll)
+    raise AssertionError("timed out")
+
+
+def test_a_bootstrap_and_one_round_publish_a_gated_candidate(tmp_path):
+    """From an empty workdir: the pre-stage, a round, a verdict on the candidate; champion moves only on promote."""
+    wd = tmp_path / "wd"
+    r = subprocess.run([COREVLA, "run", "--config", PROFILE, "--workdir", wd, "--json"], capture_output=True,
+                       text=True, timeout=600, env=_cli_env())
+    assert r.returncode == 0, r.stderr[-3000:]
+    doc = json.loads(r.stdout)
+    [rnd] = doc["rounds"]
+    assert rnd["phase"] == "done" and rnd["verdict"] in ("promote", "reject", "inconclusive"), rnd
+    assert rnd["champion"] == "policy@v1" and rnd["candidate"] == "policy@v2" and len(rnd["takeovers"]) >= 2
+    assert set(rnd["timings"]) == {"collect", "learn", "gate"}
+    with RegistryStore(wd / "registry") as store:
+        v2 = store.resolve("policy@v2")
+        assert v2.parents == ["policy@v1"] and v2.gate is not None and v2.gate.verdict == rnd["verdict"]
+        assert store.resolve("@champion").label == ("policy@v2" if rnd["verdict"] == "promote" else "policy@v1")
+    report = (wd / "loop" / "round-1" / "round.md").read_text()
+    assert "# Round 1" in report and "## Gate" in report and "takeovers" in report
+    assert json.loads((wd / "loop" / "round-1" / "round.json").read_text())["learner_metrics"]["data/takeovers"] >= 1
+    with QueueStore(wd / "queue" / "queue.db") as q:  # the round's takeovers were consumed, by round 1
+        for item_id in rnd["takeovers"]:
+            assert q.show(item_id).state == ItemState.CONSUMED and q.show(item_id).consumed_round == 1
+
+
+def test_kill9_of_the_controller_mid_round_then_a_restart_completes_it_consuming_each_takeover_once(bootstrapped,
+                                                                                                   tmp_path):
+    wd = _workdir(bootstrapped, tmp_path)
+    first = _start(wd)
+    try:
+        _wait(lambda: (_state(wd).get("rounds") or [{}])[-1].get("phase") in ("learn", "gate"), 300, first)
+        os.kill(first.pid, signal.SIGKILL)  # the controller, with the launcher it lives in
+        first.wait(timeout=10)
+    finally:
+        if first.poll() is None:
+            first.kill()
+    killed_in = _state(wd)["rounds"][-1]["phase"]
+    # Its roles die with it: nothing holds the queue's database any more.
+    _wait(lambda: _opens(wd / "queue" / "queue.db"), 30)
+    again = subprocess.run([COREVLA, "run", "--config", PROFILE, "--workdir", wd, "--json"], capture_output=True,
+                           text=True, timeout=600, env=_cli_env())
+    assert again.returncode == 0, again.stderr[-3000:]
+    [rnd] = json.loads(again.stdout)["rounds"]
+    assert rnd["phase"] == "done" and rnd["verdict"], (killed_in, rnd)
+    with QueueStore(wd / "queue" / "queue.db") as q:
+        consumed = Counter()
+        for item in q.ls(limit=10_000):
+            for h in q.show(item.id).history:
+                if h["state"] == "consumed":
+                    consumed[item.id] += 1
+    assert consumed and max(consumed.values()) == 1  # no takeover consumed twice
+    assert set(consumed) == set(rnd["takeovers"])  # and none lost: exactly the round's
+    with RegistryStore(wd / "registry") as store:  # one candidate for the round, not two
+        assert [v.label for v in store.versions() if v.producer == "learner"] == [rnd["candidate"]]
+
+
+def _opens(db: Path) -> bool:
+    try:
+        QueueStore(db).close()
+        return True
+    except Exception:
+        return False
+
+
+def test_a_killed_actor_and_a_killed_worker_are_restarted(bootstrapped, tmp_path):
+    wd = _workdir(bootstrapped, tmp_path)
+    run = _start(wd, "--set", "loop.takeovers=1000", "--set", "loop.restart_max_s=2")  # stays in collect
+    try:
+        pids = _wait(lambda: _alive(_status(wd), "actor-0", "oracle-0"), 120, run)
+        for name in ("actor-0", "oracle-0"):
+            os.kill(pids[name], signal.SIGKILL)
+        restarted = _wait(lambda: _restarted(_status(wd), pids), 60, run)
+        assert restarted == {"actor-0": 1, "oracle-0": 1}
+        assert any("actor-0 exited" in e for e in _status(wd)["restarts"])
+        run.send_signal(signal.SIGINT)  # Ctrl-C: a clean stop
+        run.wait(timeout=60)
+        assert run.returncode == 0, run.stderr.read()[-3000:]
+    finally:
+        if run.poll() is None:
+            run.kill()
+
+
+def _alive(status: dict, *names: str) -> dict | None:
+    roles = status.get("roles", {})
+    if all(roles.get(n, {}).get("alive") for n in names):
+        return {n: roles[n]["pid"] for n in names}
+    return None
+
+
+def _restarted(status: dict, old: dict) -> dict | None:
+    roles = status.get("roles", {})
+    if all(roles.get(n, {}).get("alive") and roles[n]["pid"] != pid for n, pid in old.items()):
+        return {n: roles[n]["restarts"] for n in old}
+    return None
