@@ -116,11 +116,12 @@ def learn(method: Annotated[Method, typer.Option(help="dpo (with anchor and KL),
 def serve(connect: ConnectOpt = None,
           method: Annotated[Optional[Method], typer.Option(help="Round method (default learner.method).")] = None,
           once: Annotated[bool, typer.Option("--once", help="Run one round when enough takeovers wait, then exit.")] = False,
+          on_request: Annotated[bool, typer.Option("--on-request", help="Run rounds only when asked (as the loop's controller does), never on the takeover count.")] = False,
           device: DeviceOpt = None, config: ConfigOpt = None, set_: SetOpt = None, workdir: WorkdirOpt = None) -> None:
     """The learner worker: over zenoh, consume answered takeovers, run a round when asked or when
     learner.trigger_takeovers wait, publish the candidate to the registry service."""
     cfg = _cfg(config, set_, workdir, device)
     if not (connect or cfg.zenoh.connect):
         raise BadInputError("the learner worker talks to the queue and registry services: give --connect ENDPOINT")
-    run_learner_role(cfg, list(connect or cfg.zenoh.connect), method=method, once=once,
+    run_learner_role(cfg, list(connect or cfg.zenoh.connect), method=method, once=once, auto=not on_request,
                      say=lambda m: err.print(m, highlight=False))

@@ -77,20 +77,31 @@ def _live(as_json: bool) -> Iterator:
 
 
 def _status_view(status, roles: dict):
+    """The live view: the round and its phase (a bar for collection and for the gate), the
+    champion and the last verdicts, the queue by state, the actors, the roles and their restarts."""
     from rich.console import Group
+    from rich.progress_bar import ProgressBar
+    from rich.table import Table as Grid
 
     c = status.controller
     phase = c.get("phase", "starting")
-    line = f"[bold]round {c.get('round') or '-'}[/] · phase [cyan]{phase}[/] · champion [cyan]{c.get('champion') or '-'}[/]"
+    head = f"[bold]round {c.get('round') or '-'}[/] · [cyan]{phase}[/] · champion [cyan]{c.get('champion') or '-'}[/]"
+    if c.get("candidate"):
+        head += f" · candidate [cyan]{c['candidate']}[/]"
+    detail = ""
     if phase == "collect" and "wanted" in c:
-        line += f" · answered {c.get('answered', 0)}/{c['wanted']} · {c.get('collect_s', 0):.0f} s"
-    if c.get("gate"):
-        line += f" · {c['gate']}"
-    if c.get("learner"):
+        detail = f"answered {c.get('answered', 0)}/{c['wanted']} takeovers, {c.get('collect_s', 0):.0f} s"
+    elif phase == "gate" and c.get("gate"):
+        detail = c["gate"]
+    elif c.get("learner"):
         job = c["learner"]
-        line += f" · learner: {job.get('job', 'round')} {job.get('state', 'running')}"
-    if c.get("depth"):
-        line += " · queue " + ", ".join(f"{k} {v}" for k, v in c["depth"].items() if v)
+        detail = f"learner: {job.get('job', 'round')}" + (f", epoch {job['epoch']}" if "epoch" in job else "")
+    bar = Grid.grid(padding=(0, 1))
+    bar.add_column(width=40)
+    bar.add_column()
+    total = c.get("total") or 0
+    bar.add_row(ProgressBar(total=max(total, 1), completed=c.get("done", 0) if total else 0, width=40), detail)
+    queue = "queue: " + (", ".join(f"{k} {v}" for k, v in status.queue.items()) or "-")
     actors = Table(box=None, show_header=True, header_style="bold")
     for col in ("actor", "episodes", "steps/s", "failures", "policy"):
         actors.add_column(col)
@@ -101,9 +112,8 @@ def _status_view(status, roles: dict):
     for name, r in roles.items():
         note = ("" if r["alive"] else " (down)") + (f" ×{r['restarts']} restarts" if r["restarts"] else "")
         parts.append(name + note)
-    rs = ", ".join(parts)
     verdicts = " · ".join(f"round {n}: {cand} {v}" for n, cand, v in c.get("verdicts", [])) or "no verdict yet"
-    return Group(line, actors, f"[dim]roles: {rs}[/]", f"verdicts: {verdicts}")
+    return Group(head, bar, queue, actors, f"[dim]roles: {', '.join(parts)}[/]", f"verdicts: {verdicts}")
 
 
 def _collect(cfg, as_json: bool) -> None:

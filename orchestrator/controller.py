@@ -87,6 +87,7 @@ class LoopState(BaseModel):
 
     schema_: str = Field("corevla.loop/1", alias="schema")
     bootstrapped: str | None = None  # the version the pre-stage published, when the loop ran it
+    bootstrap_s: float | None = None  # how long the pre-stage took [s]
     rounds: list[RoundState] = []
 
 
@@ -203,6 +204,7 @@ class Controller:
             if not entry.get("ok"):
                 raise CorevlaError(f"the pre-stage failed: {entry.get('error')}")
             self.state.bootstrapped = entry.get("version")
+            self.state.bootstrap_s = time.time() - t0
             self.save()
             self.say(f"bootstrap: {entry.get('version')} is the champion ({time.time() - t0:.0f} s)")
             return
@@ -230,7 +232,8 @@ class Controller:
                 continue
             answered = stats.depth.get(ItemState.ANSWERED, 0)
             waited = time.time() - r.phase_started_at
-            self._status(r, answered=answered, wanted=lc.takeovers, depth=stats.depth, collect_s=waited)
+            self._status(r, answered=answered, wanted=lc.takeovers, depth=stats.depth, collect_s=waited,
+                         done=min(answered, lc.takeovers), total=lc.takeovers)
             if answered >= lc.takeovers or (waited >= lc.collect_s and answered >= 1):
                 taken = all_answered(self.queue, limit=lc.takeovers if answered >= lc.takeovers else None)
                 r.takeovers = [t.episode_id for t in taken]
@@ -294,12 +297,15 @@ class Controller:
         report.mkdir(parents=True, exist_ok=True)
         self.say(f"round {r.number}: gate {cand.label} against {base.label} on {', '.join(suite.families)}")
         res = run_gate(self.cfg, cand, base, suite, say=self.say,
-                       progress=lambda label, d, t: self._status(r, gate=f"{label}: {d}/{t} episodes"))
+                       progress=lambda label, d, t: self._status(r, gate=f"{label}: {d}/{t} episodes", done=d,
+                                                                  total=t))
         write_reports(res, report, None)
+        t0 = time.time()
         try:
             record_verdict(res, self.registry, cand, base, promote=True, expect=r.champion)
         except AliasConflictError as exc:  # someone moved champion during the round: theirs stands
             res.reasons.append(f"not promoted: {exc}")
+        r.timings["promote"] = time.time() - t0
         r.verdict, r.reasons, r.promoted = res.verdict.value, res.reasons, res.promoted
         r.report = res.report
         self.say(f"round {r.number}: {res.verdict.value}" + (f" — {res.promoted}" if res.promoted else ""))

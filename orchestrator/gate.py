@@ -16,11 +16,19 @@ metric's margin δ:
 Error control. Each side (promotion: non-inferiority and superiority; rejection: inferiority)
 gets ``alpha``. Across looks it is spent by a Lan–DeMets spending function (``gate.spending``:
 Pocock-type by default, or O'Brien–Fleming-type; :data:`orchestrator.stats.SPENDING`): look k
-may spend α(t_k) − α(t_{k−1}), t_k the share of the budget driven. Within a look, Holm's procedure runs over every family × metric (and
-the superiority hypothesis on the promotion side) at that increment. Holm controls the
-family-wise error of each look at its increment whatever the dependence between the tests,
-and the union bound over looks adds the increments up to ``alpha``: the chance that any
-false claim is made, at any look, is at most ``alpha`` per side. A decision, once made, stands.
+may spend α(t_k) − α(t_{k−1}), t_k the share of the budget driven, and the union bound over
+looks adds the increments up to ``alpha``. Within a look:
+
+- rejection needs only one inferior family × metric (a union of tests): Holm's procedure runs
+  over all of them at the look's increment, which keeps the family-wise error of the look at
+  the increment whatever the dependence between the tests. So a candidate that is not worse
+  is rejected with probability at most ``alpha``;
+- promotion needs every family × metric non-inferior *and* the candidate better (an
+  intersection-union test, Berger 1982): the promotion is wrong only if one of those claims is,
+  and each is tested at the increment, so a worse candidate is promoted with probability at most
+  ``alpha`` without any adjustment (Holm here would only cost power).
+
+A decision, once made, stands.
 
 Verdict: **reject** as soon as any family × metric is inferior (the report names each, with
 the effect and its interval); **promote** when every one is non-inferior and the candidate is
@@ -227,12 +235,13 @@ def run_gate(cfg: CorevlaConfig, candidate: ResolvedPolicy, baseline: ResolvedPo
                     _update_cell(c, pairs[c.family], g.alpha, g.bootstrap)
             if not sup.decided:
                 _update_superiority(sup, [p for f in targets for p in pairs[f]], g.alpha, g.bootstrap)
-            # Holm over every hypothesis of a side at this look's increment; decided ones stand.
-            ni_p = [0.0 if c.decision == "non-inferior" else (1.0 if c.decision == "inferior" else c.p_noninferior)
-                    for c in cells] + [0.0 if sup.decided else sup.p]
+            # Rejection side: Holm over every family x metric at this look's increment (any one inferior
+            # cell rejects, a union of tests). Promotion side: every cell must be non-inferior and the
+            # candidate better, an intersection-union test: each at the increment, unadjusted.
             inf_p = [0.0 if c.decision == "inferior" else (1.0 if c.decision == "non-inferior" else c.p_inferior)
                      for c in cells]
-            ni, inf = holm(ni_p, increment), holm(inf_p, increment)
+            inf = holm(inf_p, increment)
+            ni = [c.p_noninferior <= increment for c in cells] + [sup.p <= increment]
             for c, yes_ni, yes_inf in zip(cells, ni, inf):
                 if c.decision == "open" and yes_inf:
                     c.decision, c.look = "inferior", k

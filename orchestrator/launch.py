@@ -475,6 +475,7 @@ class LoopStatus:
     def __init__(self) -> None:
         self.actors: dict[str, dict] = {}
         self.controller: dict = {}
+        self.queue: dict[str, int] = {}  # items per state
         self.started = time.monotonic()
 
     def episode(self, ep: EpisodeSummary) -> None:
@@ -570,6 +571,7 @@ def run_loop(cfg: CorevlaConfig, *, say: Say | None = None, on_tick: Callable[[L
 
         thread = threading.Thread(target=drive, name="controller", daemon=True)
         thread.start()
+        last_stats = 0.0
         while not stop.is_set():
             deadline = time.monotonic() + 1.0
             while time.monotonic() < deadline:
@@ -588,6 +590,12 @@ def run_loop(cfg: CorevlaConfig, *, say: Say | None = None, on_tick: Callable[[L
                     log.warning("ignored a malformed %s message: %s", kind, exc)
             if stop.is_set():
                 break
+            if time.monotonic() - last_stats >= 2.0:
+                last_stats = time.monotonic()
+                try:
+                    status.queue = dict(queue_client.stats().depth)
+                except CorevlaError:
+                    pass
             if champion_ready.is_set() and not any(n.startswith("actor-") for n in roles.roles):
                 for name, target, kwargs, beat, nice in _actor_specs(cfg, endpoint):
                     roles.start(name, target, heartbeat=beat, nice=nice, **kwargs)
@@ -596,7 +604,7 @@ def run_loop(cfg: CorevlaConfig, *, say: Say | None = None, on_tick: Callable[[L
             summary = roles.summary()
             write_file_atomic(run_dir / "status.json", json.dumps(
                 {"at": time.time(), "roles": summary, "controller": status.controller, "actors": status.actors,
-                 "restarts": roles.events}, default=str).encode())
+                 "queue": status.queue, "restarts": roles.events}, default=str).encode())
             if on_tick:
                 on_tick(status, summary)
         thread.join(timeout=5 if controller_error else 1)

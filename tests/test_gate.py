@@ -247,3 +247,23 @@ def test_bench_scores_a_policy_per_family_with_intervals(cli, tmp_path):
     assert doc["table"]["overall"]["episodes"] == 8
     bad = cli("bench", "nothing-like-this", "--workdir", tmp_path, *FAST)
     assert bad.returncode == 2 and "nothing-like-this" in squash(bad.stderr) and "no registry" in squash(bad.stderr)
+
+
+def test_the_target_families_come_from_the_candidates_takeovers(tmp_path):
+    """`better on the families this round's takeovers came from`: read from the version's lineage."""
+    from orchestrator.bench import resolve_policy
+    from orchestrator.gate import target_families
+
+    scenarios = ScenarioSuite.default()
+    spec = PolicySpec()
+    with RegistryStore(tmp_path / "registry") as store:
+        rec = store.publish(weights_bytes(build_policy(spec, seed=0)), spec.model_dump(mode="json"), VersionDraft(
+            producer="learner", data_manifest={"takeovers": [{"id": "a", "family": "cut-in"},
+                                                             {"id": "b", "family": "jam-tail"}]}))
+        cand = resolve_policy(rec.label, store)
+    suite = Suite.model_validate({"families": ["highway-dense", "cut-in", "jam-tail"]})
+    assert target_families(cand, suite, scenarios) == ["cut-in", "jam-tail"]
+    only = Suite.model_validate({"families": ["highway-dense"]})  # none of them gated: every family
+    assert target_families(cand, only, scenarios) == ["highway-dense"]
+    told = Suite.model_validate({"families": ["highway-dense", "cut-in"], "gate": {"targets": ["highway-dense"]}})
+    assert target_families(cand, told, scenarios) == ["highway-dense"]

@@ -81,7 +81,7 @@ def test_a_bootstrap_and_one_round_publish_a_gated_candidate(tmp_path):
     [rnd] = doc["rounds"]
     assert rnd["phase"] == "done" and rnd["verdict"] in ("promote", "reject", "inconclusive"), rnd
     assert rnd["champion"] == "policy@v1" and rnd["candidate"] == "policy@v2" and len(rnd["takeovers"]) >= 2
-    assert set(rnd["timings"]) == {"collect", "learn", "gate"}
+    assert set(rnd["timings"]) == {"collect", "learn", "gate", "promote"}
     with RegistryStore(wd / "registry") as store:
         v2 = store.resolve("policy@v2")
         assert v2.parents == ["policy@v1"] and v2.gate is not None and v2.gate.verdict == rnd["verdict"]
