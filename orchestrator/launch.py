@@ -455,6 +455,8 @@ def run_loop(cfg: CorevlaConfig, *, say: Say | None = None, on_tick: Callable[[L
             if on_tick:
                 on_tick(status, summary)
         thread.join(timeout=5 if controller_error else 1)
+        if on_tick:  # the last frame shows how the run ended
+            on_tick(status, roles.summary())
     finally:
         roles.stop()
         for s in subs:
