@@ -153,8 +153,7 @@ class LearnerWorker:
         self._beat(state="round", **{k: v for k, v in what.items() if isinstance(v, (str, int, float))})
         try:
             res = fn()
-            doc = res.to_json() if hasattr(res, "to_json") else {}
-            entry = {**what, "ok": True, "version": doc.get("version", getattr(res, "version", None)),
+            entry = {**what, "ok": True, "version": res.version,  # a RoundResult or a PretrainResult
                      "round": getattr(res, "round", None), "consumed": len(getattr(res, "consumed", [])),
                      "finished_at": time.time()}
             self.say(f"{what.get('job', 'round')} done: {entry['version']}")

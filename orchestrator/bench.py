@@ -16,7 +16,7 @@ from __future__ import annotations
 import math
 import time
 from collections import Counter
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable, Literal, Sequence
 
@@ -194,10 +194,10 @@ class BenchResult:
     rows: list[dict]
     table: dict[str, dict]
     wall_s: float
-    episodes: int = field(init=False)
 
-    def __post_init__(self) -> None:
-        self.episodes = len(self.rows)
+    @property
+    def episodes(self) -> int:
+        return len(self.rows)
 
     def to_json(self, episodes: bool = False) -> dict[str, Any]:
         doc = {"policy": self.policy, "suite": self.suite.model_dump(mode="json"), "episodes": self.episodes,

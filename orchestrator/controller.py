@@ -190,13 +190,13 @@ class Controller:
                                    "first, or set loop.bootstrap=true") from None
         t0 = time.time()
         self.say("bootstrap: the registry has no champion; the learner runs the pre-stage")
-        self._status(None, phase="bootstrap")
+        self._status(None, phase=Phase.BOOTSTRAP.value)
         rid = "bootstrap"
         while not stop.is_set():
             self.learner.pretrain(PretrainRequest(request_id=rid))
             try:
                 entry = self.learner.wait_job(rid, stop=stop, poll_s=self.poll_s,
-                                              on_wait=lambda running: self._status(None, phase="bootstrap",
+                                              on_wait=lambda running: self._status(None, phase=Phase.BOOTSTRAP.value,
                                                                                    learner=running))
             except CorevlaError as exc:  # the learner restarted and lost the job: ask again
                 self.say(f"bootstrap: {exc}; asking again")

@@ -323,7 +323,6 @@ class LoopStatus:
         self.actors: dict[str, dict] = {}
         self.controller: dict = {}
         self.queue: dict[str, int] = {}  # items per state
-        self.started = time.monotonic()
 
     def episode(self, ep: EpisodeSummary) -> None:
         a = self.actors.setdefault(ep.sender, {"episodes": 0, "steps": 0, "wall_s": 0.0, "failures": 0,
