@@ -22,7 +22,7 @@ def run(config: ConfigOpt = None, set_: SetOpt = None, workdir: WorkdirOpt = Non
         actors: Annotated[Optional[int], typer.Option(help="Actor processes (overrides actor.count).")] = None,
         collect_only: Annotated[bool, typer.Option("--collect-only", help="Only the Collect half: actors drive actor.policy for actor.episodes each, the oracle answers what they flag (no learner, no gate).")] = False,
         episodes: Annotated[Optional[int], typer.Option(help="--collect-only: episodes per actor (overrides actor.episodes).")] = None,
-        serial: Annotated[bool, typer.Option("--serial", help="--collect-only, with every role in this one process and no zenoh (run.serial): for debugging and fast tests.")] = False,
+        serial: Annotated[bool, typer.Option("--serial", help="Every role in this one process, no zenoh (run.serial): the loop's actors drive one episode at a time in the collect phase (with --collect-only: the Collect half). For benchmarks, debugging and fast tests.")] = False,
         connect: ConnectOpt = None, as_json: JsonOpt = False) -> None:
     """The main job: the unattended Collect-and-Refine loop on the embedded default.
 
@@ -31,11 +31,11 @@ def run(config: ConfigOpt = None, set_: SetOpt = None, workdir: WorkdirOpt = Non
     extra = ([f"actor.count={actors}"] * (actors is not None) + [f"actor.episodes={episodes}"] * (episodes is not None)
              + [f"loop.rounds={rounds}"] * (rounds is not None) + ["run.serial=true"] * serial)
     cfg = load_cfg(config, set_, workdir, *extra)
-    if collect_only or serial:
+    if collect_only:
         return _collect(cfg, as_json)
     if connect:
         return _controller_alone(cfg, list(connect), as_json)
-    from orchestrator.launch import run_loop
+    from orchestrator.launch import run_loop, run_loop_serial
 
     say = (lambda m: err.print(m, highlight=False)) if as_json else (lambda m: out.print(m, highlight=False))
     if not as_json:
@@ -45,7 +45,7 @@ def run(config: ConfigOpt = None, set_: SetOpt = None, workdir: WorkdirOpt = Non
                   f"reject. {cfg.actor.count} actor(s), {cfg.takeover.workers} oracle worker(s). Ctrl-C stops; "
                   "running it again resumes the round.")
     with _live(as_json) as tick:
-        report = run_loop(cfg, say=say, on_tick=tick)
+        report = (run_loop_serial if cfg.run.serial else run_loop)(cfg, say=say, on_tick=tick)
     if not as_json and not out.is_terminal:
         out.print()
     if as_json:

@@ -96,7 +96,7 @@ loop:
   collect_s: 900.0
   bootstrap: true
   gate_families: []
-  gate_look_seeds: 10
-  gate_max_seeds: 30
+  gate_look_seeds: 20
+  gate_max_seeds: 40
   hang_s: 300.0
   restart_max_s: 30.0

@@ -155,7 +155,7 @@ def fit_bc(net, data: TensorDict, *, epochs: int, lr: float, batch_size: int, se
             total += loss.detach() * len(ce)
             correct += (logits.detach().argmax(-1) == batch["action"]).sum()
             n += len(ce)
-        row = {"epoch": epoch, "loss": total.item() / n, "accuracy": correct.item() / n,
+        row = {"epoch": epoch, "loss": total.item() / n, "accuracy": correct.item() / n, "steps": b + 1,
                "wall_s": time.perf_counter() - t0}
         if holdout is not None and holdout.batch_size[0] > 0:
             row.update({f"holdout_{k}": v for k, v in bc_eval(net, holdout, device).items()})
@@ -256,7 +256,8 @@ def dpo_round(policy, reference, pairs, retention: TensorDict | None, hp: RoundP
             for k, v in parts.metrics().items():
                 sums[k] = sums[k] + v if k in sums else v
             n_batches += 1
-        out = {"epoch": epoch, **{k: (v / n_batches).item() for k, v in sums.items()}, "wall_s": time.perf_counter() - t0}
+        out = {"epoch": epoch, **{k: (v / n_batches).item() for k, v in sums.items()}, "steps": n_batches,
+               "wall_s": time.perf_counter() - t0}
         history.append(out)
         if on_epoch:
             on_epoch(out)

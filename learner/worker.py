@@ -78,16 +78,16 @@ class LearnerWorker:
             "ping": op(Empty, lambda r: {"id": self.ident, "method": self.method.value}),
             "status": op(Empty, lambda r: {"running": self.running, "rounds": self.history[-20:],
                                            "requests": self.requests.qsize(), "queued": list(self.queued.values())}),
-            "round": op(RoundRequest, self._request),
-            "pretrain": op(PretrainRequest, lambda r: self._enqueue({"job": "pretrain", "request_id": r.request_id})),
+            "round": op(RoundRequest, self.request_round),
+            "pretrain": op(PretrainRequest, lambda r: self.enqueue({"job": "pretrain", "request_id": r.request_id})),
         }, workers=2, name="learner-rpc")
 
-    def _request(self, r: RoundRequest) -> dict:
+    def request_round(self, r: RoundRequest) -> dict:
         method, base = r.method or self.method, r.base or self.cfg.learner.base
-        return self._enqueue({"job": "round", "method": method.value, "base": base, "ids": r.ids,
+        return self.enqueue({"job": "round", "method": method.value, "base": base, "ids": r.ids,
                               "request_id": r.request_id})
 
-    def _enqueue(self, req: dict) -> dict:
+    def enqueue(self, req: dict) -> dict:
         """Queue a job; a request id already seen returns that job instead of a second one."""
         rid = req.get("request_id")
         if rid:
@@ -184,8 +184,43 @@ class LearnerWorker:
                 stop.wait(self.cfg.learner.poll_s)
         return self.history
 
+    def job(self, request_id: str) -> dict[str, Any] | None:
+        """The finished job ``request_id`` (its status entry), or None."""
+        return next((e for e in self.history if e.get("request_id") == request_id), None)
+
     def close(self) -> None:
         if self.rpc is not None:
             self.rpc.close()
         if self.heartbeat is not None:
             self.heartbeat.close()
+
+
+class LocalLearner:
+    """A :class:`LearnerWorker` in this process behind the face of
+    :class:`~corevla.learner_api.LearnerClient` (the serial loop): a job runs when it is waited for."""
+
+    def __init__(self, worker: LearnerWorker) -> None:
+        self.worker = worker
+
+    def ping(self) -> dict:
+        return {"id": self.worker.ident, "method": self.worker.method.value}
+
+    def wait_ready(self, timeout: float = 60.0) -> None:
+        return None
+
+    def status(self) -> dict[str, Any]:
+        return {"running": self.worker.running, "rounds": self.worker.history[-20:],
+                "requests": self.worker.requests.qsize(), "queued": list(self.worker.queued.values())}
+
+    def round(self, request: RoundRequest) -> dict[str, Any]:
+        return self.worker.request_round(request)
+
+    def pretrain(self, request: PretrainRequest) -> dict[str, Any]:
+        return self.worker.enqueue({"job": "pretrain", "request_id": request.request_id})
+
+    def wait_job(self, request_id: str, *, stop=None, poll_s: float = 1.0, on_wait=None) -> dict[str, Any]:
+        """Run the queued jobs up to ``request_id`` and return its entry."""
+        while self.worker.job(request_id) is None:
+            if not self.worker.step():
+                raise CorevlaError(f"the learner has no job {request_id}")
+        return self.worker.job(request_id)

@@ -100,15 +100,18 @@ class Controller:
         learner: the learner worker's client.
         say: a line per transition.
         on_status: called with the current status dict whenever it changes (for the live view).
+        collect_step: the serial loop's collection (one actor episode and the answers to what it
+            flagged), called in the collect phase instead of waiting a poll for actors elsewhere.
     """
 
     def __init__(self, cfg: CorevlaConfig, registry: Registry, queue: TakeoverQueue, learner: LearnerClient, *,
                  say: Say | None = None, on_status: Callable[[dict], None] | None = None,
-                 poll_s: float = 1.0) -> None:
+                 poll_s: float = 1.0, collect_step: Callable[[], None] | None = None) -> None:
         self.cfg, self.registry, self.queue, self.learner = cfg, registry, queue, learner
         self.say = say or log.info
         self.on_status = on_status
         self.poll_s = poll_s
+        self.collect_step = collect_step
         self.dir = Path(cfg.run.workdir) / "loop"
         self.path = self.dir / "state.json"
         self.state = self.load()
@@ -247,7 +250,10 @@ class Controller:
                          f"({', '.join(f'{k} {v}' for k, v in sorted(r.families.items()))})")
                 self._enter(r, Phase.LEARN)
                 return
-            stop.wait(self.poll_s)
+            if self.collect_step is not None:
+                self.collect_step()
+            else:
+                stop.wait(self.poll_s)
 
     def learn(self, r: RoundState, stop: threading.Event) -> None:
         req = RoundRequest(base=r.champion, ids=r.takeovers, request_id=r.request_id)

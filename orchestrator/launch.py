@@ -1,7 +1,9 @@
 """The embedded launcher: every role on one machine, from the builders of :mod:`orchestrator.wiring`.
 
 :func:`run_loop` is ``corevla run``: the unattended loop, every role in a supervised process
-(:mod:`orchestrator.supervisor`) and the controller (:mod:`orchestrator.controller`) here.
+(:mod:`orchestrator.supervisor`) and the controller (:mod:`orchestrator.controller`) here;
+:func:`run_loop_serial` (``corevla run --serial``) is the same loop with every role in this
+process, no zenoh.
 
 :func:`run_embedded` is ``corevla run --collect-only``, the Collect half, in two modes from the
 same builders:
@@ -470,4 +472,71 @@ def run_loop(cfg: CorevlaConfig, *, say: Say | None = None, on_tick: Callable[[L
     return report
 
 
-__all__ = ["LoopReport", "RunReport", "run_embedded", "run_loop"]
+def run_loop_serial(cfg: CorevlaConfig, *, say: Say | None = None,
+                    on_tick: Callable[[LoopStatus, dict], None] | None = None, stop=None) -> LoopReport:
+    """The loop with every role in this process and no zenoh (``run.serial``): the controller's
+    collect phase drives the actors one episode at a time (in turns, on ``registry:@champion``)
+    and has the oracle answer what each flagged; the learner runs its jobs when the controller
+    waits for them. The same controller, builders and durable record as :func:`run_loop` (a
+    workdir may be resumed in either mode); one process, one stack: for benchmarks that run
+    several loops side by side, for debugging and for fast tests. Every episode is a line of
+    ``<run dir>/episodes.jsonl`` with the round it collected for."""
+    from orchestrator.controller import Controller
+
+    say = say or (lambda msg: log.info(msg))
+    stop = stop or wiring.stop_on_signals()
+    t0 = time.monotonic()
+    cfg = cfg.model_copy(update={"actor": cfg.actor.model_copy(update={"policy": "registry:@champion"})})
+    cfg, run_dir = _new_run_dir(cfg)
+    status = LoopStatus()
+    store = wiring.open_queue_store(cfg)
+    registry = wiring.open_registry_store(cfg)
+    actors: list = []
+    turn = [0]
+    try:
+        learner = wiring.build_local_learner(cfg, store, registry, say=say)
+        worker = wiring.build_worker(cfg, store, WorkerKind.ORACLE, "oracle-serial", say=log.debug)
+
+        def publish(msg) -> None:  # every episode, with the round it collected for, in <run dir>/episodes.jsonl
+            if isinstance(msg, EpisodeSummary):
+                status.episode(msg)
+                with open(run_dir / "episodes.jsonl", "a") as f:
+                    f.write(json.dumps({"round": status.controller.get("round"), "episode_id": msg.episode_id,
+                                        "family": msg.family, "seed": msg.seed, "policy": msg.policy_version,
+                                        "success": msg.success, "flagged": msg.flagged,
+                                        "reason": msg.failure_reason.value if msg.failure_reason else None}) + "\n")
+
+        def collect_step() -> None:
+            if not actors:
+                actors.extend(wiring.build_actor(cfg, f"actor-{i}", i, queue=store, registry=registry,
+                                                 publish=publish) for i in range(cfg.actor.count))
+                say(f"{cfg.actor.count} actor(s) drive registry:@champion (in turns, in this process)")
+            actors[turn[0] % len(actors)].episode()
+            turn[0] += 1
+            worker.run(until_empty=True)
+            status.queue = dict(store.stats().depth)
+            if on_tick:
+                on_tick(status, {})
+
+        def on_status(st: dict) -> None:
+            status.controller = dict(st)
+            if on_tick:
+                on_tick(status, {})
+
+        controller = Controller(cfg, registry, store, learner, say=say, on_status=on_status,
+                                collect_step=collect_step)
+        controller.run(stop=stop)
+    finally:
+        for actor in actors:
+            actor.close()
+        store.close()
+        registry.close()
+    rounds = Controller.load_state(cfg).rounds
+    episodes = sum(a["episodes"] for a in status.actors.values())
+    report = LoopReport(run_dir=run_dir, endpoint="serial", rounds=rounds, roles={}, restarts=[],
+                        episodes=episodes, wall_s=time.monotonic() - t0)
+    write_file_atomic(run_dir / "summary.json", json.dumps(report.to_json(), indent=1, default=str).encode())
+    return report
+
+
+__all__ = ["LoopReport", "RunReport", "run_embedded", "run_loop", "run_loop_serial"]

@@ -242,6 +242,13 @@ def build_learner(cfg: CorevlaConfig, queue: TakeoverQueue, registry: Registry, 
     return LearnerWorker(cfg, queue, registry, method=method, say=say, auto=auto, ident=ident)
 
 
+def build_local_learner(cfg: CorevlaConfig, queue: TakeoverQueue, registry: Registry, *, say: Say | None = None):
+    """The learner worker in this process behind the learner client's face (the serial loop)."""
+    from learner.worker import LocalLearner
+
+    return LocalLearner(build_learner(cfg, queue, registry, say=say, auto=False, ident="learner-serial"))
+
+
 # -- role processes ---------------------------------------------------------------------------
 def stop_on_signals() -> threading.Event:
     """An event set by SIGINT or SIGTERM: a role stops cleanly (and exits 0) when asked to."""

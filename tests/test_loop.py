@@ -163,3 +163,35 @@ def _restarted(status: dict, old: dict) -> dict | None:
     if all(roles.get(n, {}).get("alive") and roles[n]["pid"] != pid for n, pid in old.items()):
         return {n: roles[n]["restarts"] for n in old}
     return None
+
+
+def test_the_serial_loop_runs_the_same_rounds_in_one_process_and_resumes(bootstrapped, tmp_path):
+    """`corevla run --serial`: the controller drives the actors and the oracle itself, the learner runs
+    in-process; two rounds, in two runs (the second resumes the record), each gated, each consuming
+    exactly its takeovers, every episode logged with the round it collected for."""
+    from corevla.config import load_config
+    from orchestrator.launch import run_loop_serial
+
+    wd = _workdir(bootstrapped, tmp_path)
+    cfg = load_config(PROFILE, ["run.serial=true", "loop.rounds=1"], wd)
+    first = run_loop_serial(cfg)
+    second = run_loop_serial(cfg)
+    assert first.endpoint == second.endpoint == "serial"
+    r1, r2 = second.rounds
+    assert [r.number for r in first.rounds] == [1] and (r1.number, r2.number) == (1, 2)
+    for r in (r1, r2):
+        assert r.phase.value == "done" and r.verdict in ("promote", "reject", "inconclusive") and r.candidate
+        assert set(r.timings) == {"collect", "learn", "gate", "promote"} and len(r.takeovers) >= 2
+    assert r2.champion == (r1.candidate if r1.verdict == "promote" else "policy@v1")
+    assert not set(r1.takeovers) & set(r2.takeovers)
+    with QueueStore(wd / "queue" / "queue.db") as q:  # consumed by the learner round of each candidate
+        with RegistryStore(wd / "registry") as store:
+            for r in (r1, r2):
+                assert {q.show(i).consumed_round for i in r.takeovers} == {store.resolve(r.candidate).round}
+                assert {q.show(i).state for i in r.takeovers} == {ItemState.CONSUMED}
+    rounds = Counter()
+    for f in sorted((wd / "runs").glob("*/episodes.jsonl")):
+        for line in f.read_text().splitlines():
+            rounds[json.loads(line)["round"]] += 1
+    assert set(rounds) == {1, 2} and first.episodes + second.episodes == sum(rounds.values())
+    assert (wd / "loop" / "round-2" / "round.md").is_file()

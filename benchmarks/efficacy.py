@@ -1,0 +1,676 @@
+"""Closed-loop efficacy of Collect-and-Refine, measured the way the paper does and further.
+
+Every method starts from the same pre-stage checkpoint (the default ``corevla pretrain``, v1,
+deterministic) and runs ``--rounds`` rounds of the real loop (:func:`orchestrator.launch.run_loop_serial`:
+the controller, the actors on ``registry:@champion``, the oracle worker, the learner and the
+sequential gate, each loop in a process of its own) with ``--takeovers`` takeovers a round,
+collecting on the *collected* long-tail families only, for each training seed. The *held-out*
+long-tail families are never collected, gated or tuned on. Then every round's candidate (and so
+the champion after every round) is driven on the report seeds of every family (never used for
+collection or gating) by the benchmark of :mod:`orchestrator.bench`, beside two reference rows:
+``idm`` (the demonstrator) and the lookahead oracle.
+
+Two more studies on the same pre-stage:
+
+- **budget sweep**: one round from v1 of the default method and of ``bc`` on the first N of a
+  pool of takeovers (dealt round-robin across the collected families), N in ``--budgets``;
+  nominal success at each budget shows whether the default collapses it.
+- **open loop** (the analogue of the paper's QA table): on the pool's takeover states (never
+  trained on by the loops' checkpoints), the agreement of each checkpoint's greedy action with
+  the takeover's action and the mean log-likelihood of the takeover actions, per family.
+
+Everything is cached under ``--work`` (a rerun picks up where it stopped); results go to
+``--out`` (``efficacy.json``, ``efficacy.md``, ``efficacy-success.png``, ``efficacy-score.png``,
+``efficacy-takeover-rate.png``).
+
+Usage:
+    python benchmarks/efficacy.py [--rounds 3] [--takeovers 20] [--seeds 0,1,2] [--jobs 2]
+        [--methods dpo,bc,dpo-no-anchor] [--report-seeds 20] [--budgets 20,60,150] [--work DIR]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import shutil
+import sys
+import time
+from collections import defaultdict
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from multiprocessing import get_context
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+
+RESULTS = Path(__file__).parent / "results"
+COLLECTED = ["stalled-reveal", "cut-in", "hard-brake", "construction-zone", "merge-aggressive"]
+# Held out: one collision family and one deadlock family, each with a cousin among the collected
+# (a stopped obstacle ahead: stalled-reveal; a queue to stop for: construction-zone).
+HELD_OUT = ["sudden-obstacle", "jam-tail"]
+NOMINAL = ["highway-dense", "merge-ramp"]
+GROUPS = {"collected": COLLECTED, "held-out": HELD_OUT, "nominal": NOMINAL}
+
+
+def _log(path: Path):
+    def say(msg: str) -> None:
+        with open(path, "a") as f:
+            f.write(f"{time.strftime('%H:%M:%S')} {msg}\n")
+    return say
+
+
+def _single_thread() -> None:
+    import torch
+
+    torch.set_num_threads(1)
+
+
+def _mix(families) -> str:
+    return "scenarios.mix={" + ", ".join(f"{f}: 1" for f in families) + "}"
+
+
+def _seed_workdir(base: Path, wd: Path) -> None:
+    """A workdir holding the base's registry (v1, the champion) and its demonstrations."""
+    if not (wd / "registry").is_dir():
+        wd.mkdir(parents=True, exist_ok=True)
+        shutil.copytree(base / "registry", wd / "registry")
+        shutil.copytree(base / "learner" / "demos", wd / "learner" / "demos")
+
+
+# -- jobs (each in a worker process) ------------------------------------------------------------
+def job_loop(base: str, wd: str, method: str, seed: int, rounds: int, takeovers: int, gate: tuple[int, int]) -> dict:
+    """R rounds of the loop for one method and training seed (resumes a workdir that has some)."""
+    from corevla.config import load_config
+    from orchestrator.controller import Controller, Phase
+    from orchestrator.launch import run_loop_serial
+
+    _single_thread()
+    wd_p = Path(wd)
+    _seed_workdir(Path(base), wd_p)
+    sets = [f"learner.method={method}", f"learner.seed={seed}", f"loop.takeovers={takeovers}", "learner.processes=1",
+            "actor.count=1", "actor.record=false", "run.serial=true", _mix(COLLECTED), f"loop.gate_look_seeds={gate[0]}",
+            f"loop.gate_max_seeds={gate[1]}"]
+    cfg = load_config(None, sets, wd_p)
+    done = sum(r.phase == Phase.DONE for r in Controller.load_state(cfg).rounds)
+    t0 = time.time()
+    if done < rounds:
+        cfg = load_config(None, sets + [f"loop.rounds={rounds - done}"], wd_p)
+        run_loop_serial(cfg, say=_log(wd_p / "loop.log"))
+    state = Controller.load_state(cfg)
+    return {"method": method, "seed": seed, "workdir": wd, "wall_s": time.time() - t0,
+            "rounds": [r.model_dump(mode="json") for r in state.rounds]}
+
+
+def job_eval(registry_root: str | None, label: str, seeds: int, out: str) -> dict:
+    """``label`` on the first ``seeds`` report seeds of every family (cached in ``out``)."""
+    out_p = Path(out)
+    if out_p.is_file():
+        return json.loads(out_p.read_text())
+    from corevla.config import load_config
+    from orchestrator.bench import Suite, resolve_policy, run_bench
+    from registry.store import RegistryStore
+
+    _single_thread()
+    cfg = load_config(None, ["learner.processes=1"])
+    registry = RegistryStore(registry_root, create=False) if registry_root else None
+    try:
+        policy = resolve_policy(label, registry)
+        res = run_bench(cfg, policy, Suite(name=f"report-{label}", seed_set="report", seeds=seeds))
+    finally:
+        if registry is not None:
+            registry.close()
+    doc = {"label": label, "registry": registry_root, "wall_s": res.wall_s,
+           "rows": [{k: r[k] for k in ("family", "seed", "success", "failure_reason", "metrics") if k in r}
+                    for r in res.rows]}
+    out_p.parent.mkdir(parents=True, exist_ok=True)
+    out_p.write_text(json.dumps(doc))
+    return doc
+
+
+def job_oracle(idm_eval: str, out: str) -> dict:
+    """The lookahead oracle on the report seeds ``idm`` failed (``idm``'s result stands elsewhere)."""
+    out_p = Path(out)
+    if out_p.is_file():
+        return json.loads(out_p.read_text())
+    from corevla.config import CorevlaConfig
+    from corevla.episode.rollout import run_episode
+    from corevla.scenarios import ScenarioSuite
+    from corevla.search import LookaheadPlanner
+
+    _single_thread()
+    suite, det = ScenarioSuite.default(), CorevlaConfig().detectors
+    idm = json.loads(Path(idm_eval).read_text())
+    rows, t0 = [], time.perf_counter()
+    for r in idm["rows"]:
+        if r["success"]:
+            rows.append({**r, "driver": "idm"})
+            continue
+        res = run_episode(suite.get(r["family"]), r["seed"], LookaheadPlanner(), det)
+        rows.append({"family": r["family"], "seed": r["seed"], "success": res.success, "driver": "oracle",
+                     "failure_reason": res.failure_reason.value if res.failure_reason else None,
+                     "metrics": res.metrics})
+    doc = {"label": "oracle", "wall_s": time.perf_counter() - t0, "rows": rows}
+    out_p.write_text(json.dumps(doc, default=float))
+    return doc
+
+
+def job_pool(base: str, wd: str, families: list[str], episodes: int, seed: int) -> dict:
+    """Takeovers of v1 on ``families`` (collection seeds of run seed ``seed``, which no loop uses)."""
+    from corevla.config import load_config
+    from orchestrator.launch import run_embedded
+
+    _single_thread()
+    wd_p = Path(wd)
+    if (wd_p / "pool.done").is_file():
+        return json.loads((wd_p / "pool.done").read_text())
+    _seed_workdir(Path(base), wd_p)
+    cfg = load_config(None, ["run.serial=true", f"run.seed={seed}", "actor.count=1", f"actor.episodes={episodes}",
+                             "actor.record=false", "actor.policy=registry:v1", _mix(families)], wd_p)
+    rep = run_embedded(cfg, say=_log(wd_p / "pool.log"))
+    doc = {"families": families, "episodes": len(rep.episodes),
+           "answered": rep.queue_stats.depth.get("answered", 0) if rep.queue_stats else 0}
+    (wd_p / "pool.done").write_text(json.dumps(doc))
+    return doc
+
+
+def pool_takeovers(wd: Path, families: list[str] | None = None) -> list:
+    """The pool's recovered takeovers, dealt round-robin across families (each family in id order)."""
+    from corevla.config import load_config
+    from corevla.takeover import TakeoverOutcome, all_answered
+    from orchestrator import wiring
+
+    store = wiring.open_queue_store(load_config(None, [], wd), create=False)
+    try:
+        taken = [t for t in all_answered(store) if t.record.outcome == TakeoverOutcome.RECOVERED]
+    finally:
+        store.close()
+    by_family: dict[str, list] = defaultdict(list)
+    for t in sorted(taken, key=lambda t: t.episode_id):
+        by_family[t.report.replay_key.family].append(t)
+    order = [f for f in (families or sorted(by_family)) if f in by_family]
+    dealt = []
+    while any(by_family[f] for f in order):
+        for f in order:
+            if by_family[f]:
+                dealt.append(by_family[f].pop(0))
+    return dealt
+
+
+def job_sweep(base: str, pool_wd: str, wd: str, method: str, budget: int, seeds: int) -> dict:
+    """One round from v1 on the pool's first ``budget`` takeovers, then its report evaluation."""
+    from corevla.config import load_config
+    from learner.rounds import run_round
+    from orchestrator import wiring
+
+    _single_thread()
+    wd_p = Path(wd)
+    done = wd_p / "sweep.json"
+    if done.is_file():
+        return json.loads(done.read_text())
+    _seed_workdir(Path(base), wd_p)
+    cfg = load_config(None, [f"learner.method={method}", "learner.processes=1"], wd_p)
+    takeovers = pool_takeovers(Path(pool_wd), COLLECTED)[:budget]
+    registry = wiring.open_registry_store(cfg)
+    try:
+        res = run_round(cfg, registry, takeovers, base="v1", method=method, say=_log(wd_p / "round.log"))
+    finally:
+        registry.close()
+    ev = job_eval(str(cfg.registry.store_root(cfg.run.workdir)), res.version, seeds, str(wd_p / "eval.json"))
+    doc = {"method": method, "budget": len(takeovers), "version": res.version, "wall_s": res.wall_s,
+           "metrics": res.metrics, "steps": _steps(res.history), "eval": str(wd_p / "eval.json"),
+           "eval_wall_s": ev["wall_s"]}
+    done.write_text(json.dumps(doc, default=float))
+    return doc
+
+
+def _steps(history: list[dict]) -> int | None:
+    """Optimiser steps of a round, from its epoch rows (None when they do not say)."""
+    steps = [row.get("steps") for row in history]
+    return int(sum(steps)) if steps and all(s is not None for s in steps) else None
+
+
+# -- statistics ----------------------------------------------------------------------------------
+def wilson(k: int, n: int, z: float = 1.96) -> tuple[float, float]:
+    if n == 0:
+        return math.nan, math.nan
+    p = k / n
+    d = 1 + z * z / n
+    c = (p + z * z / (2 * n)) / d
+    h = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / d
+    return max(0.0, c - h), min(1.0, c + h)
+
+
+def t_interval(values: list[float]) -> tuple[float, float, float]:
+    """Mean and 95% t-interval across training seeds."""
+    from scipy import stats
+
+    n = len(values)
+    mean = sum(values) / n
+    if n < 2:
+        return mean, math.nan, math.nan
+    sd = math.sqrt(sum((v - mean) ** 2 for v in values) / (n - 1))
+    h = stats.t.ppf(0.975, n - 1) * sd / math.sqrt(n)
+    return mean, mean - h, mean + h
+
+
+def group_stats(evals: list[dict]) -> dict:
+    """Per group: success and driving score over the pooled episodes of ``evals`` (one per training
+    seed), with the Wilson interval across episodes and the t-interval across seeds."""
+    out = {}
+    for group, fams in GROUPS.items():
+        per_seed, pooled = [], []
+        for ev in evals:
+            rows = [r for r in ev["rows"] if r["family"] in fams]
+            pooled += rows
+            per_seed.append(rows)
+        k, n = sum(bool(r["success"]) for r in pooled), len(pooled)
+        sr = [sum(bool(r["success"]) for r in rows) / len(rows) for rows in per_seed if rows]
+        ds = [sum(r["metrics"].get("driving_score", 0.0) for r in rows) / len(rows) for rows in per_seed if rows]
+        km = sum(max(r["metrics"].get("route_progress_m", 0.0), 0.0) for r in pooled) / 1000.0
+        coll = sum(1 for r in pooled for i in r["metrics"].get("infractions", []) if i in ("vehicle", "obstacle"))
+        mean = lambda key: (sum(r["metrics"].get(key) or 0.0 for r in pooled) / n) if n else math.nan  # noqa: E731
+        out[group] = {"episodes": n, "successes": k, "success": k / n if n else math.nan,
+                      "success_episodes_ci": wilson(k, n), "success_seeds": sr,
+                      "success_seeds_ci": t_interval(sr)[1:] if sr else (math.nan, math.nan),
+                      "driving_score": sum(ds) / len(ds) if ds else math.nan, "driving_score_seeds": ds,
+                      "driving_score_seeds_ci": t_interval(ds)[1:] if ds else (math.nan, math.nan),
+                      "efficiency": mean("efficiency"), "comfort": mean("comfort"),
+                      "collisions_per_km": coll / km if km > 0 else None}
+    per_family = {}
+    for fam in [f for fams in GROUPS.values() for f in fams]:
+        rows = [r for ev in evals for r in ev["rows"] if r["family"] == fam]
+        per_family[fam] = {"successes": sum(bool(r["success"]) for r in rows), "episodes": len(rows)}
+    out["families"] = per_family
+    return out
+
+
+# -- open loop -----------------------------------------------------------------------------------
+def open_loop(pool_wds: list[Path], checkpoints: dict[str, tuple[str, str]]) -> dict:
+    """Agreement with the takeover actions and their mean log-likelihood, per family and checkpoint."""
+    import torch
+
+    from corevla.registry_api import load_policy
+    from learner.pairs import build_pairs
+    from registry.store import RegistryStore
+
+    takeovers = [t for wd in pool_wds for t in pool_takeovers(wd)]
+    if not takeovers:
+        return {}
+    first_root, first_label = next(iter(checkpoints.values()))
+    reg = RegistryStore(first_root, create=False)
+    try:
+        ref, _ = load_policy(reg, first_label)
+    finally:
+        reg.close()
+    pairs = build_pairs(takeovers, ref, trajectory_pairs=False, processes=2)
+    anchor = pairs.anchor[pairs.anchor["weight"] > 0]
+    fam_of = [e["family"] for e in pairs.manifest["takeovers"]]
+    fams = torch.tensor([list(GROUPS["collected"] + GROUPS["held-out"]).index(fam_of[int(k)])
+                         if fam_of[int(k)] in GROUPS["collected"] + GROUPS["held-out"] else -1
+                         for k in anchor["takeover"]])
+    out: dict[str, dict] = {"states": {}, "checkpoints": {}}
+    names = GROUPS["collected"] + GROUPS["held-out"]
+    for i, f in enumerate(names):
+        out["states"][f] = int((fams == i).sum())
+    for key, (root, label) in checkpoints.items():
+        reg = RegistryStore(root, create=False)
+        try:
+            net, _ = load_policy(reg, label)
+        finally:
+            reg.close()
+        with torch.inference_mode():
+            logp = torch.log_softmax(net(anchor["observation"]), -1)
+        act = anchor["action"].long()
+        agree = (logp.argmax(-1) == act).float()
+        ll = logp.gather(-1, act[:, None])[:, 0]
+        row = {}
+        for i, f in enumerate(names):
+            m = fams == i
+            if m.any():
+                row[f] = {"agreement": float(agree[m].mean()), "log_likelihood": float(ll[m].mean())}
+        for group in ("collected", "held-out"):
+            m = torch.isin(fams, torch.tensor([names.index(f) for f in GROUPS[group]]))
+            if m.any():
+                row[group] = {"agreement": float(agree[m].mean()), "log_likelihood": float(ll[m].mean())}
+        out["checkpoints"][key] = row
+    return out
+
+
+# -- the report ----------------------------------------------------------------------------------
+def pct(x: float) -> str:
+    return "-" if x is None or (isinstance(x, float) and math.isnan(x)) else f"{100 * x:.0f}%"
+
+
+def ci(lo_hi) -> str:
+    lo, hi = lo_hi
+    return "" if lo is None or math.isnan(lo) else f" [{100 * max(lo, 0):.0f}, {100 * min(hi, 1):.0f}]"
+
+
+def write_report(doc: dict, out: Path) -> None:
+    out.parent.mkdir(parents=True, exist_ok=True)
+    Path(str(out) + ".json").write_text(json.dumps(doc, indent=1, default=float))
+    a = doc["args"]
+    lines = ["# Closed-loop efficacy", "",
+             f"Command: `{doc['command']}`; {doc['wall_s'] / 60:.0f} min on {doc['machine']}.", "",
+             f"Every method starts from the pre-stage v1 and runs {a['rounds']} rounds of the loop "
+             f"({a['takeovers']} takeovers a round, collected on {', '.join(COLLECTED)}) for training seeds "
+             f"{', '.join(map(str, a['seeds']))}; held out entirely: {', '.join(HELD_OUT)}. Each cell: success over "
+             f"the {a['report_seeds']} report seeds per family of every training seed pooled, [95% Wilson interval "
+             "across episodes]; then the mean of the per-seed rates and its [95% t-interval across seeds]. "
+             "DS: the mean driving score.", "",
+             "## After the last round: the champion the loop ships", "",
+             "| policy | collected SR | held-out SR | nominal SR | collected DS | held-out DS | nominal DS "
+             "| collisions/km (long tail) | takeovers | promotions | wall |",
+             "|---|---|---|---|---|---|---|---|---|---|---|"]
+
+    def cells(g: dict) -> list[str]:
+        out_ = []
+        for group in GROUPS:
+            s = g[group]
+            seeds = (f"; seeds {pct(sum(s['success_seeds']) / len(s['success_seeds']))}{ci(s['success_seeds_ci'])}"
+                     if len(s["success_seeds"]) > 1 else "")
+            out_.append(f"{s['successes']}/{s['episodes']} {pct(s['success'])}{ci(s['success_episodes_ci'])}{seeds}")
+        out_ += [f"{g[group]['driving_score']:.3f}" for group in GROUPS]
+        lt = [g[x]["collisions_per_km"] for x in ("collected", "held-out") if g[x]["collisions_per_km"] is not None]
+        out_.append(f"{sum(lt) / len(lt):.2f}" if lt else "-")
+        return out_
+
+    for name, ref in doc["references"].items():
+        lines.append(f"| {name} | " + " | ".join(cells(ref)) + " | - | - | - |")
+    for m, res in doc["methods"].items():
+        final = res["rounds"][-1]["champion"]
+        lines.append(f"| **{m}** | " + " | ".join(cells(final)) + f" | {res['takeovers']} | {res['promotions']} | "
+                     f"{res['wall_s'] / 60:.0f} min |")
+    lines += ["", "## Per round (champion after the round; the candidate of the round in brackets)", "",
+              "| method | round | collected SR | held-out SR | nominal SR | verdicts | takeover rate in collection |",
+              "|---|---|---|---|---|---|---|"]
+    for m, res in doc["methods"].items():
+        for r in res["rounds"]:
+            c = r["candidate"]
+            row = [f"{pct(r['champion'][g]['success'])} ({pct(c[g]['success']) if c else '-'})" for g in GROUPS]
+            lines.append(f"| {m} | {r['round']} | " + " | ".join(row) + f" | {', '.join(r['verdicts']) or '-'} | "
+                         f"{pct(r['takeover_rate']) if r['takeover_rate'] is not None else '-'} |")
+    lines += ["", "## Per family after the last round (champion, all seeds pooled)", "",
+              "| family | " + " | ".join(["v1", *doc["references"], *doc["methods"]]) + " |",
+              "|---|" + "---|" * (1 + len(doc["references"]) + len(doc["methods"]))]
+    for group, fams in GROUPS.items():
+        for f in fams:
+            cells_ = [doc["prestage"]["families"][f]] + [doc["references"][n]["families"][f] for n in doc["references"]]
+            cells_ += [res["rounds"][-1]["champion"]["families"][f] for res in doc["methods"].values()]
+            lines.append(f"| {f} ({group}) | " + " | ".join(f"{c['successes']}/{c['episodes']}" for c in cells_) + " |")
+    if doc.get("sweep"):
+        lines += ["", "## Budget sweep: one round from v1 on the first N pool takeovers", "",
+                  "| method | takeovers | collected SR | held-out SR | nominal SR | optimiser steps | round wall |",
+                  "|---|---|---|---|---|---|---|"]
+        for s in doc["sweep"]:
+            g = s["stats"]
+            lines.append(f"| {s['method']} | {s['budget']} | " + " | ".join(
+                f"{g[x]['successes']}/{g[x]['episodes']} {pct(g[x]['success'])}" for x in GROUPS)
+                + f" | {s['steps'] if s['steps'] is not None else '-'} | {s['wall_s']:.0f} s |")
+    if doc.get("open_loop", {}).get("checkpoints"):
+        ol = doc["open_loop"]
+        lines += ["", "## Open loop: the pool's takeover states (never trained on by these checkpoints)", "",
+                  "States per family: " + ", ".join(f"{f} {n}" for f, n in ol["states"].items()) + ".", "",
+                  "| checkpoint | collected agreement | collected log-lik | held-out agreement | held-out log-lik |",
+                  "|---|---|---|---|---|"]
+        for key, row in ol["checkpoints"].items():
+            c, h = row.get("collected", {}), row.get("held-out", {})
+            lines.append(f"| {key} | {pct(c.get('agreement'))} | {c.get('log_likelihood', math.nan):.3f} | "
+                         f"{pct(h.get('agreement'))} | {h.get('log_likelihood', math.nan):.3f} |")
+    lines += ["", "## Targets", "", *doc["targets"], ""]
+    Path(str(out) + ".md").write_text("\n".join(lines))
+
+
+def plot(doc: dict, out: Path) -> list[str]:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    files = []
+    for key, label, fname in (("success", "success rate", "success"), ("driving_score", "driving score", "score")):
+        fig, axes = plt.subplots(1, 3, figsize=(13, 3.8), sharey=True)
+        for ax, group in zip(axes, GROUPS):
+            for m, res in doc["methods"].items():
+                xs = [r["round"] for r in res["rounds"]]
+                seeds = [r["champion"][group][f"{key}_seeds"] for r in res["rounds"]]
+                mean = [sum(s) / len(s) for s in seeds]
+                ax.errorbar(xs, mean, yerr=[[mu - min(s) for mu, s in zip(mean, seeds)],
+                                            [max(s) - mu for mu, s in zip(mean, seeds)]],
+                            marker="o", capsize=3, label=m)
+            for name, ref in doc["references"].items():
+                ax.axhline(ref[group][key], ls="--", lw=1, color="grey" if name == "idm" else "black")
+                ax.text(0, ref[group][key], f" {name}", va="bottom", fontsize=7)
+            ax.set_title(f"{group} ({', '.join(GROUPS[group])})", fontsize=8)
+            ax.set_xlabel("round (0: the pre-stage)")
+            ax.set_xticks(range(doc["args"]["rounds"] + 1))
+        axes[0].set_ylabel(f"{label}, champion after the round")
+        axes[-1].legend(fontsize=8)
+        fig.suptitle(f"{label} per round (mean over training seeds, bars: min-max)", fontsize=10)
+        fig.tight_layout()
+        path = Path(f"{out}-{fname}.png")
+        fig.savefig(path, dpi=110)
+        plt.close(fig)
+        files.append(path.name)
+    fig, ax = plt.subplots(figsize=(5.5, 3.8))
+    for m, res in doc["methods"].items():
+        rs = [r for r in res["rounds"] if r["takeover_rate"] is not None]
+        ax.plot([r["round"] for r in rs], [r["takeover_rate"] for r in rs], marker="o", label=m)
+    ax.set_xlabel("round (collection under the round's champion)")
+    ax.set_ylabel("takeover rate (flagged / episodes)")
+    ax.set_xticks(range(1, doc["args"]["rounds"] + 1))
+    ax.legend(fontsize=8)
+    ax.set_title("takeover rate on the collected families", fontsize=10)
+    fig.tight_layout()
+    path = Path(f"{out}-takeover-rate.png")
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    files.append(path.name)
+    return files
+
+
+def takeover_rates(wd: Path) -> dict[int, float]:
+    """Flagged / episodes per round of a loop workdir (its serial runs' ``episodes.jsonl``)."""
+    counts: dict[int, list[int]] = defaultdict(lambda: [0, 0])
+    for f in sorted((wd / "runs").glob("*/episodes.jsonl")):
+        for line in f.read_text().splitlines():
+            e = json.loads(line)
+            if e.get("round") is not None:
+                counts[int(e["round"])][0] += bool(e["flagged"])
+                counts[int(e["round"])][1] += 1
+    return {r: k / n for r, (k, n) in counts.items() if n}
+
+
+def targets(doc: dict) -> list[str]:
+    """Each target of the issue with the measured figure beside it (the default method, pooled seeds)."""
+    d = doc["methods"].get("dpo")
+    if not d:
+        return ["(the default method did not run)"]
+    fin = d["rounds"][-1]["champion"]
+    out = []
+    for group, goal in (("collected", 0.80), ("held-out", 0.60), ("nominal", 0.99)):
+        got = fin[group]["success"]
+        out.append(f"- {group} success ≥ {goal:.0%}: **{pct(got)}** ({fin[group]['successes']}/"
+                   f"{fin[group]['episodes']}) — {'met' if got >= goal else f'missed by {100 * (goal - got):.0f} points'}")
+    if doc.get("sweep"):
+        worst = min((s for s in doc["sweep"] if s["method"] == "dpo"), key=lambda s: s["stats"]["nominal"]["success"],
+                    default=None)
+        if worst:
+            out.append(f"- the default never collapses nominal over the budget sweep: lowest nominal "
+                       f"{pct(worst['stats']['nominal']['success'])} at {worst['budget']} takeovers")
+        for s in doc["sweep"]:
+            if s["method"] != "dpo":
+                continue
+            bc = next((b for b in doc["sweep"] if b["method"] == "bc" and b["budget"] == s["budget"]), None)
+            if bc:
+                out.append(f"- dpo against bc at {s['budget']} takeovers: collected "
+                           f"{pct(s['stats']['collected']['success'])} vs {pct(bc['stats']['collected']['success'])}, "
+                           f"held-out {pct(s['stats']['held-out']['success'])} vs "
+                           f"{pct(bc['stats']['held-out']['success'])}; optimiser steps {s['steps']} vs {bc['steps']}")
+    for m in ("bc", "dpo-no-anchor"):
+        if m in doc["methods"]:
+            f2 = doc["methods"][m]["rounds"][-1]["champion"]
+            out.append(f"- {m} after the last round: collected {pct(f2['collected']['success'])}, held-out "
+                       f"{pct(f2['held-out']['success'])}, nominal {pct(f2['nominal']['success'])}")
+    return out
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--rounds", type=int, default=3)
+    ap.add_argument("--takeovers", type=int, default=20, help="takeovers a round (the budget per round)")
+    ap.add_argument("--seeds", default="0,1,2", help="training seeds (learner.seed)")
+    ap.add_argument("--methods", default="dpo,bc,dpo-no-anchor")
+    ap.add_argument("--report-seeds", type=int, default=20, help="report seeds per family")
+    ap.add_argument("--budgets", default="20,60,150", help="budget sweep (empty: none)")
+    ap.add_argument("--pool-episodes", type=int, default=180, help="v1 episodes that fill the takeover pool")
+    ap.add_argument("--gate-look-seeds", type=int, default=20, help="the loops' gate: seeds per family per look")
+    ap.add_argument("--gate-max-seeds", type=int, default=40, help="the loops' gate: seeds per family at most")
+    ap.add_argument("--jobs", type=int, default=2, help="worker processes")
+    ap.add_argument("--work", default="corevla-efficacy", help="cache folder (reruns resume from it)")
+    ap.add_argument("--out", default=str(RESULTS / "efficacy"))
+    args = ap.parse_args()
+    seeds = [int(s) for s in args.seeds.split(",") if s != ""]
+    methods = [m for m in args.methods.split(",") if m]
+    budgets = [int(b) for b in args.budgets.split(",") if b]
+    work = Path(args.work).resolve()
+    base = work / "base"
+    t0 = time.time()
+
+    def say(msg: str) -> None:
+        print(f"[{(time.time() - t0) / 60:5.1f} min] {msg}", flush=True)
+
+    if not (base / "registry").is_dir():
+        from corevla.config import load_config
+        from learner.pretrain import run_pretrain
+        from orchestrator import wiring
+
+        say(f"the pre-stage (the default corevla pretrain) in {base}")
+        cfg = load_config(None, [], base)
+        reg = wiring.open_registry_store(cfg)
+        try:
+            run_pretrain(cfg, reg, say=say)
+        finally:
+            reg.close()
+    base_root = str(base / "registry")
+    evals = work / "evals"
+    loops: dict[tuple[str, int], dict] = {}
+    with ProcessPoolExecutor(args.jobs, mp_context=get_context("spawn")) as pool:
+        futs = {}
+        for m in methods:
+            for s in seeds:
+                futs[pool.submit(job_loop, str(base), str(work / "loops" / f"{m}-s{s}"), m, s, args.rounds,
+                                 args.takeovers, (args.gate_look_seeds, args.gate_max_seeds))] = ("loop", m, s)
+        pool_wds = [work / "pool-collected", work / "pool-held-out"]
+        if budgets:
+            futs[pool.submit(job_pool, str(base), str(pool_wds[0]), COLLECTED, args.pool_episodes, 1001)] = ("pool",)
+        futs[pool.submit(job_pool, str(base), str(pool_wds[1]), HELD_OUT, max(args.pool_episodes // 6, 10),
+                         1002)] = ("pool",)
+        futs[pool.submit(job_eval, base_root, "v1", args.report_seeds, str(evals / "v1.json"))] = ("eval", "v1")
+        futs[pool.submit(job_eval, None, "idm", args.report_seeds, str(evals / "idm.json"))] = ("eval", "idm")
+        pending = set(futs)
+        sweeps = []
+        while pending:
+            fut = next(as_completed(pending))
+            pending.discard(fut)
+            what = futs[fut]
+            res = fut.result()
+            if what[0] == "loop":
+                loops[(what[1], what[2])] = res
+                say(f"loop {what[1]} seed {what[2]}: " + ", ".join(
+                    f"r{r['number']} {r['verdict']}" for r in res["rounds"]) + f" ({res['wall_s'] / 60:.0f} min)")
+                for r in res["rounds"]:
+                    if r["candidate"]:
+                        key = f"{what[1]}-s{what[2]}-{r['candidate'].split('@')[-1]}"
+                        f = pool.submit(job_eval, str(Path(res["workdir"]) / "registry"), r["candidate"],
+                                        args.report_seeds, str(evals / f"{key}.json"))
+                        futs[f] = ("eval", key)
+                        pending.add(f)
+            elif what[0] == "pool":
+                say(f"pool {res['families']}: {res['answered']} answered takeovers in {res['episodes']} episodes")
+                if res["families"] == COLLECTED:
+                    for b in budgets:
+                        for m in ("dpo", "bc"):
+                            f = pool.submit(job_sweep, str(base), str(pool_wds[0]), str(work / "sweep" / f"{m}-{b}"),
+                                            m, b, args.report_seeds)
+                            futs[f] = ("sweep", m, b)
+                            pending.add(f)
+            elif what[0] == "eval" and what[1] == "idm":
+                say(f"eval idm: {sum(r['success'] for r in res['rows'])}/{len(res['rows'])}")
+                f = pool.submit(job_oracle, str(evals / "idm.json"), str(evals / "oracle.json"))
+                futs[f] = ("oracle",)
+                pending.add(f)
+            elif what[0] == "sweep":
+                sweeps.append(res)
+                say(f"sweep {what[1]} at {what[2]}: {res['version']}")
+            else:
+                say(f"{what[0]} {what[1] if len(what) > 1 else ''}: {len(res['rows'])} episodes in "
+                    f"{res['wall_s']:.0f} s")
+
+    def load_eval(key: str) -> dict:
+        return json.loads((evals / f"{key}.json").read_text())
+
+    prestage = group_stats([load_eval("v1")])
+    doc: dict = {"command": "python benchmarks/efficacy.py " + " ".join(sys.argv[1:]), "machine": _machine(),
+                 "args": {"rounds": args.rounds, "takeovers": args.takeovers, "seeds": seeds,
+                          "report_seeds": args.report_seeds, "budgets": budgets,
+                          "gate_seeds": [args.gate_look_seeds, args.gate_max_seeds]},
+                 "groups": GROUPS, "prestage": prestage,
+                 "references": {"idm": group_stats([load_eval("idm")]), "oracle": group_stats([load_eval("oracle")])},
+                 "methods": {}}
+    checkpoints = {"v1 (pre-stage)": (base_root, "v1")}
+    for m in methods:
+        runs = [loops[(m, s)] for s in seeds]
+        rounds_out = [{"round": 0, "champion": prestage, "candidate": None, "verdicts": [], "takeover_rate": None}]
+        rates = [takeover_rates(Path(r["workdir"])) for r in runs]
+        for n in range(1, args.rounds + 1):
+            champs, cands, verdicts = [], [], []
+            for run in runs:
+                rs = {r["number"]: r for r in run["rounds"]}
+                r = rs.get(n)
+                if r is None:
+                    continue
+                verdicts.append(r["verdict"] or "-")
+                champ = r["promoted"] and r["candidate"] or r["champion"]
+                key = lambda label: "v1" if label.endswith("@v1") else f"{m}-s{run['seed']}-{label.split('@')[-1]}"  # noqa: E731
+                champs.append(load_eval(key(champ)))
+                if r["candidate"]:
+                    cands.append(load_eval(key(r["candidate"])))
+                    if n == args.rounds:
+                        checkpoints[f"{m} s{run['seed']} round {n}"] = (str(Path(run["workdir"]) / "registry"),
+                                                                        r["candidate"])
+            rate = [x[n] for x in rates if n in x]
+            rounds_out.append({"round": n, "champion": group_stats(champs),
+                               "candidate": group_stats(cands) if cands else None, "verdicts": verdicts,
+                               "takeover_rate": sum(rate) / len(rate) if rate else None})
+        doc["methods"][m] = {
+            "rounds": rounds_out,
+            "takeovers": sum(len(r["takeovers"]) for run in runs for r in run["rounds"]),
+            "promotions": sum(bool(r["promoted"]) for run in runs for r in run["rounds"]),
+            "wall_s": sum(r["wall_s"] for r in runs),
+            "loops": [{"seed": run["seed"], "rounds": [{k: r[k] for k in ("number", "champion", "candidate", "verdict",
+                                                                           "promoted", "families", "timings")}
+                                                        for r in run["rounds"]]} for run in runs]}
+    doc["sweep"] = [{**s, "stats": group_stats([json.loads(Path(s["eval"]).read_text())])}
+                    for s in sorted(sweeps, key=lambda s: (s["method"], s["budget"]))]
+    say("open loop: the pool's takeover states")
+    doc["open_loop"] = open_loop([p for p in pool_wds if (p / "pool.done").is_file()], checkpoints)
+    doc["wall_s"] = time.time() - t0
+    doc["targets"] = targets(doc)
+    out = Path(args.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    doc["plots"] = plot(doc, out)
+    write_report(doc, out)
+    say(f"wrote {out}.md, {out}.json and {', '.join(doc['plots'])}")
+    print(Path(str(out) + ".md").read_text())
+
+
+def _machine() -> str:
+    import os
+    import platform
+
+    return f"{os.cpu_count()} cores, {platform.machine()}, Python {platform.python_version()}"
+
+
+if __name__ == "__main__":
+    main()
