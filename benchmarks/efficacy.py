@@ -217,7 +217,7 @@ def job_sweep(base: str, pool_wd: str, wd: str, method: str, budget: int, seeds:
         registry.close()
     ev = job_eval(str(cfg.registry.store_root(cfg.run.workdir)), res.version, seeds, str(wd_p / "eval.json"))
     doc = {"method": method, "budget": len(takeovers), "version": res.version, "wall_s": res.wall_s,
-           "metrics": res.metrics, "steps": _steps(res.history), "eval": str(wd_p / "eval.json"),
+           "metrics": res.metrics, "steps": _steps(res.history), "eval": "eval.json",
            "eval_wall_s": ev["wall_s"]}
     done.write_text(json.dumps(doc, default=float))
     return doc
@@ -351,7 +351,8 @@ def write_report(doc: dict, out: Path) -> None:
     Path(str(out) + ".json").write_text(json.dumps(doc, indent=1, default=float))
     a = doc["args"]
     lines = ["# Closed-loop efficacy", "",
-             f"Command: `{doc['command']}`; {doc['wall_s'] / 60:.0f} min on {doc['machine']}.", "",
+             f"Command: `{doc['command']}` on {doc['machine']}. Compute, in process-minutes (two at a time): "
+             + ", ".join(f"{k} {v / 60:.0f}" for k, v in doc["compute_s"].items()) + ".", "",
              f"Every method starts from the pre-stage v1 and runs {a['rounds']} rounds of the loop "
              f"({a['takeovers']} takeovers a round, collected on {', '.join(COLLECTED)}) for training seeds "
              f"{', '.join(map(str, a['seeds']))}; held out entirely: {', '.join(HELD_OUT)}. Each cell: success over "
@@ -435,8 +436,8 @@ def plot(doc: dict, out: Path) -> list[str]:
                 xs = [r["round"] for r in res["rounds"]]
                 seeds = [r["champion"][group][f"{key}_seeds"] for r in res["rounds"]]
                 mean = [sum(s) / len(s) for s in seeds]
-                ax.errorbar(xs, mean, yerr=[[mu - min(s) for mu, s in zip(mean, seeds)],
-                                            [max(s) - mu for mu, s in zip(mean, seeds)]],
+                ax.errorbar(xs, mean, yerr=[[max(mu - min(s), 0.0) for mu, s in zip(mean, seeds)],
+                                            [max(max(s) - mu, 0.0) for mu, s in zip(mean, seeds)]],
                             marker="o", capsize=3, label=m)
             for name, ref in doc["references"].items():
                 ax.axhline(ref[group][key], ls="--", lw=1, color="grey" if name == "idm" else "black")
@@ -577,8 +578,8 @@ def main() -> None:
             res = fut.result()
             if what[0] == "loop":
                 loops[(what[1], what[2])] = res
-                say(f"loop {what[1]} seed {what[2]}: " + ", ".join(
-                    f"r{r['number']} {r['verdict']}" for r in res["rounds"]) + f" ({res['wall_s'] / 60:.0f} min)")
+                say(f"loop {what[1]} seed {what[2]}: " + ", ".join(f"r{r['number']} {r['verdict']}" for r in res["rounds"])
+                    + f" ({sum(sum(r['timings'].values()) for r in res['rounds']) / 60:.0f} min of rounds)")
                 for r in res["rounds"]:
                     if r["candidate"]:
                         key = f"{what[1]}-s{what[2]}-{r['candidate'].split('@')[-1]}"
@@ -611,7 +612,10 @@ def main() -> None:
         return json.loads((evals / f"{key}.json").read_text())
 
     prestage = group_stats([load_eval("v1")])
-    doc: dict = {"command": "python benchmarks/efficacy.py " + " ".join(sys.argv[1:]), "machine": _machine(),
+    command = ("python benchmarks/efficacy.py"  # what decides the results (not the cache or the output folder)
+               + "".join(f" --{k.replace('_', '-')} {v}" for k, v in vars(args).items()
+                         if k not in ("work", "out", "jobs") and v != ap.get_default(k)))
+    doc: dict = {"command": command, "machine": _machine(),
                  "args": {"rounds": args.rounds, "takeovers": args.takeovers, "seeds": seeds,
                           "report_seeds": args.report_seeds, "budgets": budgets,
                           "gate_seeds": [args.gate_look_seeds, args.gate_max_seeds]},
@@ -647,15 +651,23 @@ def main() -> None:
             "rounds": rounds_out,
             "takeovers": sum(len(r["takeovers"]) for run in runs for r in run["rounds"]),
             "promotions": sum(bool(r["promoted"]) for run in runs for r in run["rounds"]),
-            "wall_s": sum(r["wall_s"] for r in runs),
+            "wall_s": sum(sum(r["timings"].values()) for run in runs for r in run["rounds"]),  # from the records
+            "phase_s": {ph: sum(r["timings"].get(ph, 0.0) for run in runs for r in run["rounds"])
+                        for ph in ("collect", "learn", "gate")},
             "loops": [{"seed": run["seed"], "rounds": [{k: r[k] for k in ("number", "champion", "candidate", "verdict",
                                                                            "promoted", "families", "timings")}
                                                         for r in run["rounds"]]} for run in runs]}
-    doc["sweep"] = [{**s, "stats": group_stats([json.loads(Path(s["eval"]).read_text())])}
+    doc["sweep"] = [{**s, "eval": f"sweep/{s['method']}-{s['budget']}/eval.json",
+                     "stats": group_stats([json.loads((work / "sweep" / f"{s['method']}-{s['budget']}" / "eval.json")
+                                                      .read_text())])}
                     for s in sorted(sweeps, key=lambda s: (s["method"], s["budget"]))]
     say("open loop: the pool's takeover states")
     doc["open_loop"] = open_loop([p for p in pool_wds if (p / "pool.done").is_file()], checkpoints)
     doc["wall_s"] = time.time() - t0
+    doc["compute_s"] = {
+        "the loops' rounds": sum(res["wall_s"] for res in doc["methods"].values()),
+        "report evaluations": sum(json.loads(f.read_text()).get("wall_s", 0.0) for f in evals.glob("*.json")),
+        "budget sweep (rounds and their evaluations)": sum(s["wall_s"] + s.get("eval_wall_s", 0.0) for s in sweeps)}
     doc["targets"] = targets(doc)
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)

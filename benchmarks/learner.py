@@ -119,7 +119,7 @@ def main() -> None:
     cfg = load_config(None, [f"run.workdir={wd}", f"learner.eval_seeds={args.eval_seeds}", *args.set])
     store = open_registry_store(cfg)
     say = lambda m: print(m, flush=True)  # noqa: E731
-    doc: dict = {"config": cfg.learner.model_dump(mode="json"), "workdir": str(wd)}
+    doc: dict = {"config": cfg.learner.model_dump(mode="json")}
 
     say("== pre-stage")
     pre = run_pretrain(cfg, store, say=say).to_json()

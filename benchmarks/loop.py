@@ -43,6 +43,8 @@ def main() -> None:
     doc = json.loads(r.stdout)
     state = json.loads((wd / "loop" / "state.json").read_text())
     [rnd] = doc["rounds"]
+    if rnd.get("report"):  # relative to the workdir: no path of this machine in the committed results
+        rnd["report"] = Path(rnd["report"]).resolve().relative_to(wd.resolve()).as_posix()
     with QueueStore(wd / "queue" / "queue.db") as q:
         answers = [q.show(i).record.timings.get("wall_s") for i in rnd["takeovers"]]
         stats = q.stats().depth

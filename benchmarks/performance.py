@@ -23,6 +23,7 @@ import argparse
 import json
 import os
 import platform
+import shutil
 import subprocess
 import sys
 import tempfile
@@ -88,6 +89,9 @@ def main() -> None:
                  "30", "--null-gates", "0", "--out", str(parts)],
         "loop": ["benchmarks/loop.py", "--workdir", str(work / "loop"), "--out", str(parts)],
     }
+    # takeover.py --submits-only refreshes the submits beside the oracle part of an earlier full run
+    if not (parts / "takeover.json").is_file():
+        shutil.copy(RESULTS / "takeover.json", parts / "takeover.json")
     walls = {}
     for name, cmd in cmds.items():
         walls[name] = _run(cmd, say)
@@ -119,13 +123,28 @@ def main() -> None:
     loop = json.loads((parts / "loop.json").read_text())
     doc = {"machine": f"{os.cpu_count()} cores, {platform.machine()}, Python {platform.python_version()}, "
                       f"torch {torch.__version__} ({torch.get_num_threads()} threads)",
-           "wall_s": time.time() - t0, "commands": {k: "python " + " ".join(c) for k, c in cmds.items()},
+           "wall_s": time.time() - t0, "commands": {k: shown(c, parts) for k, c in cmds.items()},
            "actor": actor, "actor_processes": scaling, "queue": queue, "registry": registry, "learner": learner,
            "gate": gate, "loop": loop, "part_wall_s": walls}
     Path(str(out) + ".json").write_text(json.dumps(doc, indent=1, default=float))
     Path(str(out) + ".md").write_text(table(doc))
     say(f"wrote {out}.md and {out}.json")
     print(table(doc))
+
+
+def shown(cmd: list[str], parts: Path) -> str:
+    """The command as the table shows it: the parts folder relative to the checkout, no scratch workdir."""
+    out, skip = [], False
+    for a in cmd:
+        if skip:
+            skip = False
+            continue
+        if a == "--workdir":
+            skip = True
+            continue
+        p = Path(a)
+        out.append(p.relative_to(REPO).as_posix() if p.is_absolute() and p.is_relative_to(REPO) else a)
+    return "python " + " ".join(out)
 
 
 def table(doc: dict) -> str:
@@ -170,7 +189,8 @@ def table(doc: dict) -> str:
     t = lp["round"]["timings"]
     lines.append(f"| loop: one round on the embedded default ({len(lp['round']['takeovers'])} takeovers) | "
                  + ", ".join(f"{k} {v:.0f} s" for k, v in t.items() if v >= 0.5)
-                 + f"; round {sum(t.values()):.0f} s; bootstrap (pre-stage) {lp['bootstrap_s']:.0f} s | `{c['loop']}` |")
+                 + f"; round {sum(v for k, v in t.items() if k != 'promote'):.0f} s (the gate's time includes the "
+                   f"promotion); bootstrap (pre-stage) {lp['bootstrap_s']:.0f} s | `{c['loop']}` |")
     return "\n".join(lines) + "\n"
 
 

@@ -63,7 +63,7 @@ def test_the_report_names_each_target_with_its_figure_and_draws_the_plots(tmp_pa
     rounds = [{"round": 0, "champion": pre, "candidate": None, "verdicts": [], "takeover_rate": None},
               {"round": 1, "champion": after, "candidate": after, "verdicts": ["promote", "promote"],
                "takeover_rate": 0.5}]
-    doc = {"command": "python benchmarks/efficacy.py", "machine": "test", "wall_s": 60.0,
+    doc = {"command": "python benchmarks/efficacy.py", "machine": "test", "wall_s": 60.0, "compute_s": {"loops": 600.0},
            "args": {"rounds": 1, "takeovers": 20, "seeds": [0, 1], "report_seeds": 10, "budgets": [20],
                     "gate_seeds": [20, 40]},
            "prestage": pre, "references": {"idm": pre, "oracle": after},
