@@ -214,7 +214,8 @@ def test_refinement_loss_returns_named_parts_that_add_up_to_the_total():
     # a round logs exactly these keys (means over the epoch's steps)
     pairs = synthetic_pairs(reference, n=32)
     [row] = dpo_round(clone(reference), reference, pairs, retention_states(n=16), RoundParams(epochs=1))
-    assert set(row) - {"epoch", "wall_s"} == {"loss", "loss/preference", "rewards/chosen", "rewards/rejected",
+    assert row["steps"] >= 1  # the optimiser steps of the epoch
+    assert set(row) - {"epoch", "wall_s", "steps"} == {"loss", "loss/preference", "rewards/chosen", "rewards/rejected",
                                               "rewards/accuracies", "rewards/margins", "logps/chosen",
                                               "logps/rejected", "nll", "kl"}
 
