@@ -76,8 +76,7 @@ class LearnerWorker:
         self.heartbeat = Heartbeat(session, keys, "learner", self.ident)
         self.rpc = RpcServer(session, keys.learner, {
             "ping": op(Empty, lambda r: {"id": self.ident, "method": self.method.value}),
-            "status": op(Empty, lambda r: {"running": self.running, "rounds": self.history[-20:],
-                                           "requests": self.requests.qsize(), "queued": list(self.queued.values())}),
+            "status": op(Empty, lambda r: self.status()),
             "round": op(RoundRequest, self.request_round),
             "pretrain": op(PretrainRequest, lambda r: self.enqueue({"job": "pretrain", "request_id": r.request_id})),
         }, workers=2, name="learner-rpc")
@@ -184,6 +183,11 @@ class LearnerWorker:
                 stop.wait(self.cfg.learner.poll_s)
         return self.history
 
+    def status(self) -> dict[str, Any]:
+        """The last jobs, the one running, the queued ones (the ``status`` op)."""
+        return {"running": self.running, "rounds": self.history[-20:], "requests": self.requests.qsize(),
+                "queued": list(self.queued.values())}
+
     def job(self, request_id: str) -> dict[str, Any] | None:
         """The finished job ``request_id`` (its status entry), or None."""
         return next((e for e in self.history if e.get("request_id") == request_id), None)
@@ -209,8 +213,7 @@ class LocalLearner:
         return None
 
     def status(self) -> dict[str, Any]:
-        return {"running": self.worker.running, "rounds": self.worker.history[-20:],
-                "requests": self.worker.requests.qsize(), "queued": list(self.worker.queued.values())}
+        return self.worker.status()
 
     def round(self, request: RoundRequest) -> dict[str, Any]:
         return self.worker.request_round(request)
