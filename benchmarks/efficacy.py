@@ -230,16 +230,6 @@ def _steps(history: list[dict]) -> int | None:
 
 
 # -- statistics ----------------------------------------------------------------------------------
-def wilson(k: int, n: int, z: float = 1.96) -> tuple[float, float]:
-    if n == 0:
-        return math.nan, math.nan
-    p = k / n
-    d = 1 + z * z / n
-    c = (p + z * z / (2 * n)) / d
-    h = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / d
-    return max(0.0, c - h), min(1.0, c + h)
-
-
 def t_interval(values: list[float]) -> tuple[float, float, float]:
     """Mean and 95% t-interval across training seeds."""
     from scipy import stats
@@ -254,6 +244,8 @@ def t_interval(values: list[float]) -> tuple[float, float, float]:
 
 
 def group_stats(evals: list[dict]) -> dict:
+    from orchestrator.stats import wilson
+
     """Per group: success and driving score over the pooled episodes of ``evals`` (one per training
     seed), with the Wilson interval across episodes and the t-interval across seeds."""
     out = {}

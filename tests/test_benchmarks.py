@@ -14,6 +14,7 @@ import pytest
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
 
 import efficacy  # noqa: E402
+from orchestrator.stats import wilson  # noqa: E402
 
 
 def _eval(successes: dict[str, int], n: int = 10) -> dict:
@@ -35,7 +36,7 @@ def test_group_stats_pools_episodes_and_spreads_seeds():
     c = g["collected"]
     assert (c["episodes"], c["successes"]) == (100, 5 + 9 + 0 + 4 + 30 * 2)
     lo, hi = c["success_episodes_ci"]
-    assert lo < c["success"] < hi and (lo, hi) == efficacy.wilson(c["successes"], 100)
+    assert lo < c["success"] < hi and (lo, hi) == wilson(c["successes"], 100)
     assert c["success_seeds"] == [0.7, 0.86]
     slo, shi = c["success_seeds_ci"]
     assert slo < 0.78 < shi and shi - slo > 1.0  # two seeds: a wide t-interval (t = 12.7)
