@@ -87,6 +87,7 @@ learner:
   trajectory_pairs: true
   failure_window: 2
   failure_window_weight: 0.0
+  aggregate: true
   retention_episodes: 16
   trigger_takeovers: 8
   poll_s: 5.0

@@ -14,3 +14,4 @@ gate:
   max_seeds: 60
   targets: []
   bootstrap: 2000
+  pool_nominal: true

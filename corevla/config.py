@@ -171,6 +171,7 @@ class LearnerSection(_Frozen):
     trajectory_pairs: bool = Field(True, description="also contrast the takeover continuation with the policy's own failing one")
     failure_window: int = Field(2, ge=0, description="[decision steps] states this close before the failure step get failure_window_weight")
     failure_window_weight: float = Field(0.0, ge=0, le=1, description="weight of those states (0: excluded)")
+    aggregate: bool = Field(True, description="each round also learns from the takeovers of the earlier rounds on its base's lineage (DAgger's aggregation: replayed against the round's base; only the round's own takeovers are consumed)")
     retention_episodes: int = Field(16, ge=1, description="idm episodes on nominal collection seeds for the retention set (when the pre-stage's demonstrations are not at hand)")
     trigger_takeovers: int = Field(8, ge=1, description="the learner worker runs a round once this many answered takeovers wait")
     poll_s: float = Field(5.0, gt=0, description="[s] how often the learner worker looks at the queue")

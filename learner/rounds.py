@@ -22,6 +22,15 @@ Methods (same data, same learner; :class:`corevla.config.Method`):
 - ``dpo-no-anchor``: the preference loss alone (anchor = kl = 0), the ablation;
 - ``bc``: HG-DAgger, supervised: the takeover states with the takeover actions, aggregated with
   the demonstrations.
+
+Aggregation (``learner.aggregate``, on by default). A round learns from its own takeovers and
+from those of every earlier round of this workdir whose base is on its base's lineage (the
+base or an ancestor), promoted or not: DAgger's aggregated dataset. Without it a round saw only
+its own 20 takeovers and forgot what the round before had fixed (a measured case: one family's
+success fell from 0.70 to 0.18 in the next round). The earlier takeovers are replayed against
+the round's base, so their pairs contrast the current policy with the takeover; they are listed
+in the manifest (``aggregated``, saved in ``aggregated.jsonl``) and are part of the round id,
+but only the round's own takeovers are marked consumed.
 """
 
 from __future__ import annotations
@@ -56,6 +65,7 @@ log = logging.getLogger(__name__)
 
 RETENTION_STATES = 4096  # at most this many nominal states in the retention set
 TAKEOVERS_FILE = "takeovers.jsonl"
+AGGREGATED_FILE = "aggregated.jsonl"
 Say = Callable[[str], None]
 
 
@@ -143,6 +153,41 @@ def pending_rounds(cfg: CorevlaConfig) -> list[Path]:
     return sorted(d for d in root.iterdir() if (d / "manifest.json").is_file() and not (d / "done.json").is_file())
 
 
+def lineage(registry: Registry, record: VersionRecord) -> list[str]:
+    """``record``'s label and every ancestor's, nearest first (through the first parent)."""
+    out, seen = [record.label], {record.label}
+    while record.parents and record.parents[0] not in seen:
+        record = registry.resolve(record.parents[0])
+        out.append(record.label)
+        seen.add(record.label)
+    return out
+
+
+def earlier_takeovers(cfg: CorevlaConfig, registry: Registry, base: VersionRecord,
+                      exclude: Sequence[str] = ()) -> list[AnsweredTakeover]:
+    """The takeovers of the finished rounds of this workdir whose base is on ``base``'s lineage,
+    oldest round first, each once, without those whose episode id is in ``exclude``."""
+    root = rounds_dir(cfg)
+    if not root.is_dir():
+        return []
+    on_lineage = set(lineage(registry, base))
+    found = []
+    for d in root.iterdir():
+        try:
+            manifest = json.loads((d / "manifest.json").read_text())
+        except (OSError, ValueError):
+            continue
+        if (d / "done.json").is_file() and manifest.get("base") in on_lineage:
+            found.append((float(manifest.get("created_at", 0.0)), d.name, d))
+    out, seen = [], set(exclude)
+    for _, _, d in sorted(found):
+        for t in read_takeovers(d):
+            if t.episode_id not in seen:
+                seen.add(t.episode_id)
+                out.append(t)
+    return out
+
+
 def round_source(directory: Path) -> str:
     """Where a round folder's takeovers came from (``queue``, a file, ``resume``)."""
     try:
@@ -165,8 +210,13 @@ class PreparedRound:
     number: int  # the learner round (the base's round + 1)
     device: str
     source: str
-    takeovers: tuple[AnsweredTakeover, ...]
+    takeovers: tuple[AnsweredTakeover, ...]  # the round's own (consumed when it finishes)
     published: VersionRecord | None = None  # a rerun of a round that was already published
+    earlier: tuple[AnsweredTakeover, ...] = ()  # aggregated from the lineage's earlier rounds
+
+    @property
+    def learned_from(self) -> tuple[AnsweredTakeover, ...]:
+        return self.takeovers + self.earlier
 
 
 @dataclass(frozen=True)
@@ -195,24 +245,29 @@ class RoundResult:
     consumed: list[str]
     round_dir: str
     resumed: bool = False
-    takeovers: list[str] = field(default_factory=list)
+    takeovers: list[str] = field(default_factory=list)  # the round's own
     skipped: list[dict] = field(default_factory=list)
     history: list[dict] = field(default_factory=list)
     wall_s: float = 0.0
+    aggregated: list[str] = field(default_factory=list)  # earlier rounds' takeovers it also learned from
 
     def to_json(self, history: bool = True) -> dict[str, Any]:
         doc = {"version": self.version, "parent": self.parent, "round": self.round, "round_id": self.round_id,
                "method": self.method.value, "metrics": self.metrics, "consumed": self.consumed,
                "round_dir": self.round_dir, "resumed": self.resumed, "takeovers": self.takeovers,
-               "skipped": self.skipped, "wall_s": self.wall_s}
+               "aggregated": self.aggregated, "skipped": self.skipped, "wall_s": self.wall_s}
         return doc | ({"history": self.history} if history else {})
 
 
 def prepare_round(cfg: CorevlaConfig, registry: Registry, takeovers: Sequence[AnsweredTakeover], *,
                   base: str = "@champion", method: Method | str = Method.DPO, device: str | None = None,
-                  hp: RoundParams | None = None, source: str = "file") -> PreparedRound:
+                  hp: RoundParams | None = None, source: str = "file",
+                  earlier: Sequence[AnsweredTakeover] | None = None) -> PreparedRound:
     """Resolve the base, fix the hyper-parameters and the round id, write the manifest and the
     takeovers before anything trains; find an earlier publish of the same round by its tag.
+
+    ``earlier``: the aggregated takeovers (a resumed round passes its own list); None: the
+    lineage's, found by :func:`earlier_takeovers` when ``learner.aggregate`` is on.
 
     Raises:
         BadInputError: no takeovers, a bad base or method, or a spec that does not fit.
@@ -228,22 +283,26 @@ def prepare_round(cfg: CorevlaConfig, registry: Registry, takeovers: Sequence[An
     base_record = registry.resolve(base)  # a NotFoundError names the known versions
     reference, base_record = load_policy(registry, base_record.label)
     check_spec(reference.spec, suite)
-    rid = round_id(base_record.label, method, hp, takeovers)
+    if earlier is None:
+        earlier = (earlier_takeovers(cfg, registry, base_record, exclude=[t.episode_id for t in takeovers])
+                   if cfg.learner.aggregate else [])
+    rid = round_id(base_record.label, method, hp, [*takeovers, *earlier])
     rdir = rounds_dir(cfg) / rid
     number = (base_record.round or 0) + 1
     if not (rdir / "manifest.json").is_file():
         rdir.mkdir(parents=True, exist_ok=True)
-        write_file_atomic(rdir / TAKEOVERS_FILE,
-                          "".join(t.model_dump_json(by_alias=True) + "\n" for t in takeovers).encode())
+        for name, items in ((TAKEOVERS_FILE, takeovers), (AGGREGATED_FILE, earlier)):
+            write_file_atomic(rdir / name, "".join(t.model_dump_json(by_alias=True) + "\n" for t in items).encode())
         write_file_atomic(rdir / "manifest.json", json.dumps({
             "round_id": rid, "base": base_record.label, "method": method.value, "round": number, "source": source,
             "hyperparams": hp.as_dict(), "device": device, "created_at": time.time(),
-            "takeovers": [{"id": t.episode_id, "sha256": record_sha256(t.record)} for t in takeovers]},
+            "takeovers": [{"id": t.episode_id, "sha256": record_sha256(t.record)} for t in takeovers],
+            "aggregated": [{"id": t.episode_id, "sha256": record_sha256(t.record)} for t in earlier]},
             indent=1).encode())
     existing = registry.search(SearchQuery(name=base_record.name, tags={"round_id": rid}, limit=1))
     return PreparedRound(round_id=rid, directory=rdir, base=base_record, reference=reference, method=method, hp=hp,
                          number=number, device=device, source=source, takeovers=tuple(takeovers),
-                         published=existing[0] if existing else None)
+                         earlier=tuple(earlier), published=existing[0] if existing else None)
 
 
 def round_data(cfg: CorevlaConfig, prep: PreparedRound, say: Say) -> RoundData:
@@ -253,7 +312,7 @@ def round_data(cfg: CorevlaConfig, prep: PreparedRound, say: Say) -> RoundData:
         BadInputError: the takeovers give no pairs (the round is marked done, nothing published).
     """
     try:
-        pairs = build_pairs(prep.takeovers, prep.reference, failure_window=cfg.learner.failure_window,
+        pairs = build_pairs(prep.learned_from, prep.reference, failure_window=cfg.learner.failure_window,
                             failure_window_weight=cfg.learner.failure_window_weight,
                             trajectory_pairs=cfg.learner.trajectory_pairs and prep.method != Method.BC,
                             processes=cfg.learner.processes, extra_families=cfg.scenarios.extra)
@@ -295,6 +354,7 @@ def measure_round(prep: PreparedRound, data: RoundData, trained: TrainedRound) -
         **{f"pairs/{k}": v for k, v in pair_accuracy(trained.policy, data.pairs).items()},
         "data/state_pairs": m["state_pairs"], "data/trajectory_pairs": m["trajectory_pairs"],
         "data/anchor_states": m["anchor_states"], "data/takeovers": len(m["takeovers"]),
+        "data/aggregated": len(prep.earlier),
         "data/skipped": len(m["skipped"]), "time/train_s": trained.train_s,
         "time/pairs_per_s": m["state_pairs"] * hp.epochs / max(trained.train_s, 1e-9)})
 
@@ -308,6 +368,7 @@ def publish_round(cfg: CorevlaConfig, registry: Registry, prep: PreparedRound, d
         data_manifest={"round_id": prep.round_id, "source": prep.source, "method": prep.method.value,
                        "takeovers": [{"id": e["id"], "sha256": e["sha256"], "family": e["family"],
                                       "pairs": e["pairs"], "states": e["states"]} for e in m["takeovers"]],
+                       "aggregated": [t.episode_id for t in prep.earlier],
                        "skipped": m["skipped"],
                        "pairs": {k: m[k] for k in ("state_pairs", "trajectory_pairs", "anchor_states",
                                                    "failure_window", "failure_window_weight")},
@@ -336,7 +397,8 @@ def finish_round(prep: PreparedRound, record: VersionRecord, queue: TakeoverQueu
 def run_round(cfg: CorevlaConfig, registry: Registry, takeovers: Sequence[AnsweredTakeover], *,
               base: str = "@champion", method: Method | str = Method.DPO, queue: TakeoverQueue | None = None,
               device: str | None = None, say: Say | None = None, hp: RoundParams | None = None,
-              source: str = "file", on_epoch=None) -> RoundResult:
+              source: str = "file", on_epoch=None,
+              earlier: Sequence[AnsweredTakeover] | None = None) -> RoundResult:
     """Run one round on ``takeovers`` against ``base``; publish the candidate; consume the
     takeovers in ``queue`` when given.
 
@@ -347,7 +409,8 @@ def run_round(cfg: CorevlaConfig, registry: Registry, takeovers: Sequence[Answer
     """
     say = say or log.info
     t_start = time.perf_counter()
-    prep = prepare_round(cfg, registry, takeovers, base=base, method=method, device=device, hp=hp, source=source)
+    prep = prepare_round(cfg, registry, takeovers, base=base, method=method, device=device, hp=hp, source=source,
+                         earlier=earlier)
     if prep.published is not None:
         rec = prep.published
         say(f"round {prep.round_id} was already published as {rec.label}; finishing it")
@@ -355,8 +418,9 @@ def run_round(cfg: CorevlaConfig, registry: Registry, takeovers: Sequence[Answer
         return RoundResult(version=rec.label, parent=prep.base.label, round=prep.number, round_id=prep.round_id,
                            method=prep.method, metrics=rec.metrics, consumed=consumed, round_dir=str(prep.directory),
                            resumed=True, wall_s=time.perf_counter() - t_start)
-    say(f"round {prep.round_id}: {prep.method.value} on {len(takeovers)} takeovers against {prep.base.label}; "
-        "replaying them")
+    also = f" and {len(prep.earlier)} of its lineage's earlier rounds" if prep.earlier else ""
+    say(f"round {prep.round_id}: {prep.method.value} on {len(takeovers)} takeovers{also} against "
+        f"{prep.base.label}; replaying them")
     data = round_data(cfg, prep, say)
     m = data.pairs.manifest
     say(f"{m['state_pairs']} per-state pairs, {m['trajectory_pairs']} trajectory pairs, {m['anchor_states']} "
@@ -368,8 +432,9 @@ def run_round(cfg: CorevlaConfig, registry: Registry, takeovers: Sequence[Answer
     consumed = finish_round(prep, record, queue, say)
     return RoundResult(version=record.label, parent=prep.base.label, round=prep.number, round_id=prep.round_id,
                        method=prep.method, metrics=metrics, consumed=consumed, round_dir=str(prep.directory),
-                       takeovers=[e["id"] for e in m["takeovers"]], skipped=m["skipped"], history=trained.history,
-                       wall_s=time.perf_counter() - t_start)
+                       takeovers=[t.episode_id for t in prep.takeovers], skipped=m["skipped"],
+                       history=trained.history, wall_s=time.perf_counter() - t_start,
+                       aggregated=[t.episode_id for t in prep.earlier])
 
 
 def resume_round(cfg: CorevlaConfig, registry: Registry, directory: Path, *, queue: TakeoverQueue | None = None,
@@ -377,8 +442,11 @@ def resume_round(cfg: CorevlaConfig, registry: Registry, directory: Path, *, que
     """Rerun an unfinished round from its manifest (same base, method, hyper-parameters, takeovers)."""
     manifest = json.loads((Path(directory) / "manifest.json").read_text())
     hp = RoundParams(**manifest["hyperparams"])
+    agg = Path(directory) / AGGREGATED_FILE
+    earlier = read_takeovers(agg) if agg.is_file() and agg.stat().st_size else []
     return run_round(cfg, registry, read_takeovers(directory), base=manifest["base"], method=manifest["method"],
-                     queue=queue, device=device, say=say, hp=hp, source=manifest.get("source", "resume"))
+                     queue=queue, device=device, say=say, hp=hp, source=manifest.get("source", "resume"),
+                     earlier=earlier)
 
 
 def _save_pairs(directory: Path, pairs: PairSet) -> None:

@@ -28,6 +28,15 @@ looks adds the increments up to ``alpha``. Within a look:
   and each is tested at the increment, so a worse candidate is promoted with probability at most
   ``alpha`` without any adjustment (Holm here would only cost power).
 
+Pooled nominal cells (``gate.pool_nominal``, on by default). Near the ceiling a single family
+cannot show non-inferiority: 38/40 against 39/40 on one nominal family is p = 0.08 at the 0.10
+margin, so one lost nominal episode blocked a candidate for the whole budget. With two or more
+nominal families in the suite, the promotion side may instead claim non-inferiority of the
+nominal families *together* (one cell per metric over their pooled pairs); a nominal family's
+own cell is then marked non-inferior ``via`` the pooled cell. The promotion's claim is then
+"no worse on nominal driving as a whole, and on each long-tail family"; the rejection side is
+unchanged: every nominal family is still tested alone and rejects alone.
+
 A decision, once made, stands.
 
 Verdict: **reject** as soon as any family × metric is inferior (the report names each, with
@@ -77,6 +86,8 @@ class Cell:
     high: float = math.nan
     p_noninferior: float = 1.0
     p_inferior: float = 1.0
+    via: str | None = None  # non-inferior through a pooled cell (its name), not on its own pairs
+    members: list[str] = field(default_factory=list)  # a pooled cell: the families it pools
 
     @property
     def name(self) -> str:
@@ -107,6 +118,7 @@ class GateResult:
     suite: Suite
     cells: list[Cell]
     superiority: Superiority
+    pooled: list[Cell] = field(default_factory=list)  # promotion-side cells over several families
     looks: list[dict] = field(default_factory=list)
     episodes: int = 0  # episodes driven, both policies
     wall_s: float = 0.0
@@ -122,6 +134,7 @@ class GateResult:
         return {"verdict": self.verdict.value, "exit_code": self.exit_code, "candidate": self.candidate,
                 "baseline": self.baseline, "episodes": self.episodes, "wall_s": self.wall_s,
                 "reasons": self.reasons, "cells": [asdict(c) for c in self.cells],
+                "pooled": [asdict(c) for c in self.pooled],
                 "superiority": asdict(self.superiority), "looks": self.looks,
                 "suite": self.suite.model_dump(mode="json"), "report": self.report, "promoted": self.promoted}
 
@@ -155,6 +168,47 @@ def _update_superiority(sup: Superiority, pairs: list[tuple[dict, dict]], alpha:
     sup.delta, sup.low, sup.high = bootstrap_mean([float(c["success"]) - float(b["success"]) for c, b in pairs],
                                                   1 - 2 * alpha, resamples=resamples)
     sup.p = paired_success_p(wins, losses, sup.n, 0.0, alternative="greater")
+
+
+def decide_look(cells: list[Cell], pooled: list[Cell], sup: Superiority, increment: float, look: int) -> None:
+    """One look's decisions, in place, from the cells' current p-values.
+
+    Rejection side: Holm over every family × metric at the look's increment (any one inferior
+    cell rejects: a union of tests). Promotion side: each cell, each pooled cell and the
+    superiority claim at the increment, unadjusted (an intersection-union test). A family's
+    open cell is non-inferior on its own test, or ``via`` a pooled cell shown non-inferior at
+    this look or before. A decision, once made, stands."""
+    inf_p = [0.0 if c.decision == "inferior" else (1.0 if c.decision == "non-inferior" else c.p_inferior)
+             for c in cells]
+    inferior = holm(inf_p, increment)
+    for p in pooled:
+        if p.decision == "open" and p.p_noninferior <= increment:
+            p.decision, p.look = "non-inferior", look
+    for c, yes_inf in zip(cells, inferior):
+        if c.decision != "open":
+            continue
+        if yes_inf:
+            c.decision, c.look = "inferior", look
+        elif c.p_noninferior <= increment:
+            c.decision, c.look = "non-inferior", look
+        else:
+            by = next((p for p in pooled if p.decision == "non-inferior" and p.metric == c.metric
+                       and c.family in p.members), None)
+            if by is not None:
+                c.decision, c.look, c.via = "non-inferior", look, by.name
+    if not sup.decided and sup.p <= increment:
+        sup.decided, sup.look = True, look
+
+
+def pooled_cells(families: list[str], scenarios: ScenarioSuite, margins: Any, enabled: bool) -> list[Cell]:
+    """The promotion side's pooled nominal cells (one per metric) when ``enabled`` and the suite
+    has two or more nominal families; else none."""
+    from corevla.scenarios.suite import FamilyKind
+
+    nominal = [f for f in families if scenarios.get(f).kind is FamilyKind.NOMINAL]
+    if not enabled or len(nominal) < 2:
+        return []
+    return [Cell("nominal", m, getattr(margins, m), members=nominal) for m in METRICS]
 
 
 def target_families(candidate: ResolvedPolicy, suite: Suite, scenarios: ScenarioSuite) -> list[str]:
@@ -202,6 +256,7 @@ def run_gate(cfg: CorevlaConfig, candidate: ResolvedPolicy, baseline: ResolvedPo
     families = suite.family_names(scenarios)
     targets = target_families(candidate, suite, scenarios)
     cells = [Cell(f, m, getattr(g.margins, m)) for f in families for m in METRICS]
+    pooled = pooled_cells(families, scenarios, g.margins, g.pool_nominal)
     sup = Superiority(families=targets)
     pairs: dict[str, list[tuple[dict, dict]]] = {f: [] for f in families}
     looks: list[dict] = []
@@ -233,22 +288,12 @@ def run_gate(cfg: CorevlaConfig, candidate: ResolvedPolicy, baseline: ResolvedPo
             for c in cells:
                 if c.decision == "open":
                     _update_cell(c, pairs[c.family], g.alpha, g.bootstrap)
+            for c in pooled:
+                if c.decision == "open":
+                    _update_cell(c, [p for f in c.members for p in pairs[f]], g.alpha, g.bootstrap)
             if not sup.decided:
                 _update_superiority(sup, [p for f in targets for p in pairs[f]], g.alpha, g.bootstrap)
-            # Rejection side: Holm over every family x metric at this look's increment (any one inferior
-            # cell rejects, a union of tests). Promotion side: every cell must be non-inferior and the
-            # candidate better, an intersection-union test: each at the increment, unadjusted.
-            inf_p = [0.0 if c.decision == "inferior" else (1.0 if c.decision == "non-inferior" else c.p_inferior)
-                     for c in cells]
-            inf = holm(inf_p, increment)
-            ni = [c.p_noninferior <= increment for c in cells] + [sup.p <= increment]
-            for c, yes_ni, yes_inf in zip(cells, ni, inf):
-                if c.decision == "open" and yes_inf:
-                    c.decision, c.look = "inferior", k
-                elif c.decision == "open" and yes_ni:
-                    c.decision, c.look = "non-inferior", k
-            if not sup.decided and ni[-1]:
-                sup.decided, sup.look = True, k
+            decide_look(cells, pooled, sup, increment, k)
             looks.append({"look": k, "seeds": hi, "families": open_families, "episodes": len(tasks),
                           "alpha_spent": spent, "alpha_increment": increment,
                           "decided": sum(c.decision != "open" for c in cells), "superior": sup.decided})
@@ -274,7 +319,7 @@ def run_gate(cfg: CorevlaConfig, candidate: ResolvedPolicy, baseline: ResolvedPo
     else:
         reasons += [f"worse than the margin: {c.describe()}" for c in cells if c.decision == "inferior"]
     return GateResult(verdict=verdict, candidate=candidate.label, baseline=baseline.label, suite=suite, cells=cells,
-                      superiority=sup, looks=looks, episodes=episodes, wall_s=time.perf_counter() - t0,
+                      superiority=sup, pooled=pooled, looks=looks, episodes=episodes, wall_s=time.perf_counter() - t0,
                       reasons=reasons)
 
 
@@ -291,9 +336,11 @@ def render_markdown(res: GateResult) -> str:
              f"{g.margins.driving_score:g}. Intervals: paired bootstrap, {1 - 2 * g.alpha:.0%} two-sided.", "",
              "| family | metric | pairs | candidate | baseline | Δ [interval] | decision | look |",
              "|---|---|---|---|---|---|---|---|"]
-    for c in res.cells:
-        lines.append(f"| {c.family} | {c.metric} | {c.n} | {c.candidate:.3f} | {c.baseline:.3f} | "
-                     f"{c.delta:+.3f} [{c.low:+.3f}, {c.high:+.3f}] | {c.decision} | {c.look or '-'} |")
+    for c in res.cells + res.pooled:
+        family = f"{c.family} ({' + '.join(c.members)}, pooled)" if c.members else c.family
+        decision = f"{c.decision} via {c.via}" if c.via else c.decision
+        lines.append(f"| {family} | {c.metric} | {c.n} | {c.candidate:.3f} | {c.baseline:.3f} | "
+                     f"{c.delta:+.3f} [{c.low:+.3f}, {c.high:+.3f}] | {decision} | {c.look or '-'} |")
     s = res.superiority
     lines += ["", f"Better on {', '.join(s.families)} (success, pooled): Δ {s.delta:+.3f} [{s.low:+.3f}, "
                   f"{s.high:+.3f}] over {s.n} pairs, p {s.p:.4f}: {'shown' if s.decided else 'not shown'}"

@@ -91,6 +91,55 @@ def test_comfort_bounds():
 
 
 # -- suites -----------------------------------------------------------------------------------
+def test_pooled_nominal_cells_let_a_near_ceiling_family_pass_but_never_hide_an_inferior_one():
+    """38/40 against 39/40 on one nominal family cannot be shown non-inferior alone (p 0.08 at the
+    0.10 margin); pooled with a second nominal family at 40/40 it can, while a family that is
+    clearly worse still rejects on its own cell."""
+    from orchestrator.gate import Cell, Superiority, _update_cell, _update_superiority, decide_look, pooled_cells
+
+    scenarios = ScenarioSuite.default()
+    families = ["highway-dense", "merge-ramp", "cut-in"]
+    assert [c.name for c in pooled_cells(families, scenarios, Suite().gate.margins, True)] == [
+        "nominal/success", "nominal/driving_score"]
+    assert pooled_cells(families, scenarios, Suite().gate.margins, False) == []
+    assert pooled_cells(["highway-dense", "cut-in"], scenarios, Suite().gate.margins, True) == []
+
+    def row(ok: bool, score: float) -> dict:
+        return {"success": ok, "metrics": {"driving_score": score}}
+
+    def run(merge_ramp: list[tuple[dict, dict]], pool: bool) -> tuple[list[Cell], list[Cell], Superiority]:
+        pairs = {"highway-dense": [(row(True, 0.9), row(True, 0.9))] * 40, "merge-ramp": merge_ramp,
+                 "cut-in": [(row(True, 0.8), row(False, 0.3))] * 30 + [(row(False, 0.3), row(False, 0.3))] * 10}
+        cells = [Cell(f, m, 0.10) for f in families for m in ("success", "driving_score")]
+        pooled = pooled_cells(families, scenarios, Suite().gate.margins, pool)
+        sup = Superiority(families=["cut-in"])
+        for c in cells:
+            _update_cell(c, pairs[c.family], 0.05, 400)
+        for c in pooled:
+            _update_cell(c, [p for f in c.members for p in pairs[f]], 0.05, 400)
+        _update_superiority(sup, pairs["cut-in"], 0.05, 400)
+        decide_look(cells, pooled, sup, 0.019, 2)
+        return cells, pooled, sup
+
+    one_lost = [(row(False, 0.3), row(True, 0.9))] + [(row(True, 0.9), row(True, 0.9))] * 39
+    alone, _, sup = run(one_lost, pool=False)
+    by = {c.name: c for c in alone}
+    assert by["merge-ramp/success"].decision == "open" and by["merge-ramp/success"].p_noninferior > 0.019
+    assert by["cut-in/success"].decision == "non-inferior" and sup.decided
+    cells, pooled, _ = run(one_lost, pool=True)
+    by = {c.name: c for c in cells}
+    assert pooled[0].decision == "non-inferior" and pooled[0].n == 80 and pooled[0].p_noninferior <= 0.019
+    assert by["merge-ramp/success"].decision == "non-inferior" and by["merge-ramp/success"].via == "nominal/success"
+    assert by["highway-dense/success"].via is None  # shown on its own pairs
+    assert all(c.decision == "non-inferior" for c in cells)
+    # a nominal family far worse: its own cell rejects, the pooled cell does not save it
+    worse = [(row(False, 0.2), row(True, 0.9))] * 16 + [(row(True, 0.9), row(True, 0.9))] * 24
+    cells, pooled, _ = run(worse, pool=True)
+    by = {c.name: c for c in cells}
+    assert by["merge-ramp/success"].decision == "inferior" and by["merge-ramp/success"].via is None
+    assert pooled[0].decision == "open"
+
+
 def test_the_default_suite_file_holds_the_defaults():
     doc = yaml.safe_load((REPO / "configs" / "suite.yaml").read_text())
     assert doc == yaml.safe_load(dump_suite(Suite()))

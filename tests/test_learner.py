@@ -420,6 +420,39 @@ def test_round_publishes_a_candidate_whose_lineage_names_parent_and_takeovers(tr
         store.close()
 
 
+def test_a_round_aggregates_the_takeovers_of_its_lineages_earlier_rounds(trained, tmp_path):
+    """DAgger's aggregation: round 2 on v2 learns from its own takeovers and round 1's (replayed
+    against v2), lists them apart, and consumes only its own; off by config, it learns from its own."""
+    _copy_workdir(trained["workdir"], tmp_path)
+    cfg = trained["cfg"].with_workdir(tmp_path)
+    recs = trained["records"]
+    assert len(recs) >= 2
+    store = RegistryStore(cfg.registry.store_root(tmp_path))
+    try:
+        first = run_round(cfg, store, recs[:1], base="policy@v1", method="dpo")
+        assert first.aggregated == [] and first.takeovers == [recs[0].episode_id]
+        second = run_round(cfg, store, recs[1:], base=first.version, method="dpo")
+        assert second.takeovers == [r.episode_id for r in recs[1:]]
+        assert second.aggregated == [recs[0].episode_id]
+        rec = store.resolve(second.version)
+        assert rec.parents == [first.version] and rec.data_manifest["aggregated"] == [recs[0].episode_id]
+        assert {t["id"] for t in rec.data_manifest["takeovers"]} == {r.episode_id for r in recs}
+        assert rec.metrics["data/aggregated"] == 1 and rec.metrics["data/takeovers"] == len(recs)
+        rdir = Path(second.round_dir)
+        manifest = json.loads((rdir / "manifest.json").read_text())
+        assert [t["id"] for t in manifest["takeovers"]] == second.takeovers
+        assert [t["id"] for t in manifest["aggregated"]] == second.aggregated
+        assert [t.episode_id for t in read_takeovers(rdir / "aggregated.jsonl")] == [recs[0].episode_id]
+        # round 1 again: its own takeovers are not aggregated twice, so it is the same round
+        again = run_round(cfg, store, recs[:1], base="policy@v1", method="dpo")
+        assert again.resumed and again.version == first.version
+        off = load_config(None, [f"run.workdir={tmp_path}", *SMALL, "learner.aggregate=false"])
+        alone = run_round(off, store, recs[1:], base=first.version, method="bc")
+        assert alone.aggregated == [] and store.resolve(alone.version).metrics["data/aggregated"] == 0
+    finally:
+        store.close()
+
+
 def test_bad_rounds_are_refused_before_training(trained, tmp_path):
     cfg = trained["cfg"].with_workdir(tmp_path)
     store = RegistryStore(cfg.registry.store_root(tmp_path))
