@@ -14,7 +14,9 @@ Two more studies on the same pre-stage:
 
 - **budget sweep**: one round from v1 of the default method and of ``bc`` on the first N of a
   pool of takeovers (dealt round-robin across the collected families), N in ``--budgets``;
-  nominal success at each budget shows whether the default collapses it.
+  nominal success at each budget shows whether the default collapses it. At each budget the
+  default also runs at ``bc``'s optimiser steps (``dpo-equal-steps``: ``learner.epochs`` raised
+  so that its steps match ``bc``'s), for the comparison at equal takeovers *and* equal compute.
 - **open loop** (the analogue of the paper's QA table): on the pool's takeover states (never
   trained on by the loops' checkpoints), the agreement of each checkpoint's greedy action with
   the takeover's action and the mean log-likelihood of the takeover actions, per family.
@@ -196,8 +198,13 @@ def pool_takeovers(wd: Path, families: list[str] | None = None) -> list:
     return dealt
 
 
-def job_sweep(base: str, pool_wd: str, wd: str, method: str, budget: int, seeds: int) -> dict:
-    """One round from v1 on the pool's first ``budget`` takeovers, then its report evaluation."""
+EQUAL_STEPS = "dpo-equal-steps"  # the default method at bc's optimiser steps (budget sweep)
+
+
+def job_sweep(base: str, pool_wd: str, wd: str, method: str, budget: int, seeds: int, epochs: int | None = None,
+              label: str | None = None) -> dict:
+    """One round from v1 on the pool's first ``budget`` takeovers (``epochs``: ``learner.epochs``
+    for this round), then its report evaluation."""
     from corevla.config import load_config
     from learner.rounds import run_round
     from orchestrator import wiring
@@ -208,7 +215,8 @@ def job_sweep(base: str, pool_wd: str, wd: str, method: str, budget: int, seeds:
     if done.is_file():
         return json.loads(done.read_text())
     _seed_workdir(Path(base), wd_p)
-    cfg = load_config(None, [f"learner.method={method}", "learner.processes=1"], wd_p)
+    cfg = load_config(None, [f"learner.method={method}", "learner.processes=1"]
+                      + ([f"learner.epochs={epochs}"] if epochs else []), wd_p)
     takeovers = pool_takeovers(Path(pool_wd), COLLECTED)[:budget]
     registry = wiring.open_registry_store(cfg)
     try:
@@ -216,11 +224,21 @@ def job_sweep(base: str, pool_wd: str, wd: str, method: str, budget: int, seeds:
     finally:
         registry.close()
     ev = job_eval(str(cfg.registry.store_root(cfg.run.workdir)), res.version, seeds, str(wd_p / "eval.json"))
-    doc = {"method": method, "budget": len(takeovers), "version": res.version, "wall_s": res.wall_s,
+    doc = {"method": label or method, "budget": len(takeovers), "version": res.version, "wall_s": res.wall_s,
+           "epochs": cfg.learner.epochs,
            "metrics": res.metrics, "steps": _steps(res.history), "eval": "eval.json",
            "eval_wall_s": ev["wall_s"]}
     done.write_text(json.dumps(doc, default=float))
     return doc
+
+
+def equal_steps_epochs(dpo: dict, bc: dict) -> int:
+    """``learner.epochs`` at which the default's round takes about ``bc``'s optimiser steps on
+    the same takeovers (its steps per epoch, from its own round at the default epochs)."""
+    from corevla.config import CorevlaConfig
+
+    per_epoch = dpo["steps"] / (dpo.get("epochs") or CorevlaConfig().learner.epochs)  # older caches: the default
+    return max(1, round(bc["steps"] / per_epoch))
 
 
 def _steps(history: list[dict]) -> int | None:
@@ -393,13 +411,13 @@ def write_report(doc: dict, out: Path) -> None:
             lines.append(f"| {f} ({group}) | " + " | ".join(f"{c['successes']}/{c['episodes']}" for c in cells_) + " |")
     if doc.get("sweep"):
         lines += ["", "## Budget sweep: one round from v1 on the first N pool takeovers", "",
-                  "| method | takeovers | collected SR | held-out SR | nominal SR | optimiser steps | round wall |",
-                  "|---|---|---|---|---|---|---|"]
+                  "| method | takeovers | collected SR | held-out SR | nominal SR | optimiser steps (epochs) "
+                  "| round wall |", "|---|---|---|---|---|---|---|"]
         for s in doc["sweep"]:
             g = s["stats"]
             lines.append(f"| {s['method']} | {s['budget']} | " + " | ".join(
                 f"{g[x]['successes']}/{g[x]['episodes']} {pct(g[x]['success'])}" for x in GROUPS)
-                + f" | {s['steps'] if s['steps'] is not None else '-'} | {s['wall_s']:.0f} s |")
+                + f" | {s['steps'] if s['steps'] is not None else '-'} ({s.get('epochs', '-')}) | {s['wall_s']:.0f} s |")
     if doc.get("open_loop", {}).get("checkpoints"):
         ol = doc["open_loop"]
         lines += ["", "## Open loop: the pool's takeover states (never trained on by these checkpoints)", "",
@@ -500,6 +518,13 @@ def targets(doc: dict) -> list[str]:
                            f"{pct(s['stats']['collected']['success'])} vs {pct(bc['stats']['collected']['success'])}, "
                            f"held-out {pct(s['stats']['held-out']['success'])} vs "
                            f"{pct(bc['stats']['held-out']['success'])}; optimiser steps {s['steps']} vs {bc['steps']}")
+            eq = next((b for b in doc["sweep"] if b["method"] == EQUAL_STEPS and b["budget"] == s["budget"]), None)
+            if bc and eq:
+                out.append(f"- dpo against bc at {s['budget']} takeovers and equal optimiser steps ({eq['steps']} vs "
+                           f"{bc['steps']}): collected {pct(eq['stats']['collected']['success'])} vs "
+                           f"{pct(bc['stats']['collected']['success'])}, held-out "
+                           f"{pct(eq['stats']['held-out']['success'])} vs {pct(bc['stats']['held-out']['success'])}, "
+                           f"nominal {pct(eq['stats']['nominal']['success'])}")
     for m in ("bc", "dpo-no-anchor"):
         if m in doc["methods"]:
             f2 = doc["methods"][m]["rounds"][-1]["champion"]
@@ -595,7 +620,15 @@ def main() -> None:
                 pending.add(f)
             elif what[0] == "sweep":
                 sweeps.append(res)
-                say(f"sweep {what[1]} at {what[2]}: {res['version']}")
+                say(f"sweep {what[1]} at {what[2]}: {res['version']} ({res['steps']} steps)")
+                both = {s["method"]: s for s in sweeps if s["budget"] == res["budget"]}
+                if what[1] in ("dpo", "bc") and "dpo" in both and "bc" in both and both["dpo"]["steps"]:
+                    epochs = equal_steps_epochs(both["dpo"], both["bc"])
+                    f = pool.submit(job_sweep, str(base), str(pool_wds[0]),
+                                    str(work / "sweep" / f"{EQUAL_STEPS}-{what[2]}"), "dpo", what[2],
+                                    args.report_seeds, epochs, EQUAL_STEPS)
+                    futs[f] = ("sweep", EQUAL_STEPS, what[2])
+                    pending.add(f)
             else:
                 say(f"{what[0]} {what[1] if len(what) > 1 else ''}: {len(res['rows'])} episodes in "
                     f"{res['wall_s']:.0f} s")

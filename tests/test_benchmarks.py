@@ -70,8 +70,10 @@ def test_the_report_names_each_target_with_its_figure_and_draws_the_plots(tmp_pa
            "prestage": pre, "references": {"idm": pre, "oracle": after},
            "methods": {"dpo": {"rounds": rounds, "takeovers": 40, "promotions": 2, "wall_s": 600.0},
                        "bc": {"rounds": rounds, "takeovers": 40, "promotions": 2, "wall_s": 500.0}},
-           "sweep": [{"method": "dpo", "budget": 20, "steps": 200, "wall_s": 30.0, "stats": after},
-                     {"method": "bc", "budget": 20, "steps": 40, "wall_s": 10.0, "stats": pre}],
+           "sweep": [{"method": "dpo", "budget": 20, "steps": 200, "epochs": 20, "wall_s": 30.0, "stats": after},
+                     {"method": "bc", "budget": 20, "steps": 40, "wall_s": 10.0, "stats": pre},
+                     {"method": efficacy.EQUAL_STEPS, "budget": 20, "steps": 40, "epochs": 4, "wall_s": 8.0,
+                      "stats": pre}],
            "open_loop": {"states": {"cut-in": 5}, "checkpoints": {
                "v1": {"collected": {"agreement": 0.5, "log_likelihood": -1.0}}}}}
     doc["targets"] = efficacy.targets(doc)
@@ -86,6 +88,11 @@ def test_the_report_names_each_target_with_its_figure_and_draws_the_plots(tmp_pa
     assert "nominal success ≥ 99%: **100%** (40/40) — met" in md
     assert md.count("— met") == 3  # collected 97%, held-out 100%, nominal 100%
     assert "dpo against bc at 20 takeovers: collected 97% vs 62%" in md and "optimiser steps 200 vs 40" in md
+    assert "at 20 takeovers and equal optimiser steps (40 vs 40): collected 62% vs 62%" in md
+    assert "| dpo-equal-steps | 20 |" in md and "| 40 (4) |" in md
+    # the default's epochs for bc's steps: 10 steps an epoch at 20 epochs, bc took 380
+    assert efficacy.equal_steps_epochs({"steps": 200, "epochs": 20}, {"steps": 380}) == 38
+    assert efficacy.equal_steps_epochs({"steps": 200}, {"steps": 5}) == 1  # an older cache: the default epochs
     doc["methods"]["dpo"]["rounds"] = rounds[:1]  # the pre-stage alone: 31/50 on the collected families
     assert [t.split("— ")[-1] for t in efficacy.targets(doc)[:3]] == ["missed by 18 points", "met", "met"]
     assert "| dpo | 20 |" in md and "| v1 | 50% |" in md
