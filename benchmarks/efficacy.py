@@ -575,10 +575,6 @@ def main() -> None:
     loops: dict[tuple[str, int], dict] = {}
     with ProcessPoolExecutor(args.jobs, mp_context=get_context("spawn")) as pool:
         futs = {}
-        for m in methods:
-            for s in seeds:
-                futs[pool.submit(job_loop, str(base), str(work / "loops" / f"{m}-s{s}"), m, s, args.rounds,
-                                 args.takeovers, (args.gate_look_seeds, args.gate_max_seeds))] = ("loop", m, s)
         pool_wds = [work / "pool-collected", work / "pool-held-out"]
         if budgets:
             futs[pool.submit(job_pool, str(base), str(pool_wds[0]), COLLECTED, args.pool_episodes, 1001)] = ("pool",)
@@ -586,6 +582,10 @@ def main() -> None:
                          1002)] = ("pool",)
         futs[pool.submit(job_eval, base_root, "v1", args.report_seeds, str(evals / "v1.json"))] = ("eval", "v1")
         futs[pool.submit(job_eval, None, "idm", args.report_seeds, str(evals / "idm.json"))] = ("eval", "idm")
+        for m in methods:  # after the pool, which heads the sweep's chain of jobs
+            for s in seeds:
+                futs[pool.submit(job_loop, str(base), str(work / "loops" / f"{m}-s{s}"), m, s, args.rounds,
+                                 args.takeovers, (args.gate_look_seeds, args.gate_max_seeds))] = ("loop", m, s)
         pending = set(futs)
         sweeps = []
         while pending:
