@@ -125,13 +125,18 @@ class Actor:
         self.heartbeat, self.submitter = heartbeat, submitter
         self.record_dir = Path(cfg.run.workdir) / "episodes" / ident if cfg.actor.record else None
         self.done = 0
+        self.live = None  # the live view of its episodes (corevla run --rerun: the first rerun.actors actors)
+        if cfg.rerun.url and index < cfg.rerun.actors:
+            from corevla.viz.live import LiveActor, open_stream
+
+            self.live = LiveActor(open_stream(cfg), ident)
 
     def episode(self) -> EpisodeResult:
         """Drive the next episode of the plan; hand on its report (once) and its summary."""
         policy = self.policy.current()
         fam, seed = self.plan.next()
         res = run_episode(fam, seed, policy, self.cfg.detectors, record_dir=self.record_dir, sender=self.ident,
-                          max_steps=self.cfg.actor.max_steps, writer=self.writer)
+                          max_steps=self.cfg.actor.max_steps, writer=self.writer, live=self.live)
         self.done += 1
         if res.failure_report is not None:
             if self.submit is not None:

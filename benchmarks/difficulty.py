@@ -47,7 +47,13 @@ def main() -> None:
     ap.add_argument("--policies", default="idm,constant,random")
     ap.add_argument("--no-oracle", action="store_true", help="skip the solvability check")
     ap.add_argument("--out", default=str(RESULTS / "difficulty"))
+    ap.add_argument("--replot", action="store_true", help="only redraw the plot (and the .md) from --out's .json")
     args = ap.parse_args()
+    out = Path(args.out)
+    if args.replot:
+        doc = json.loads(out.with_suffix(".json").read_text())
+        out.with_suffix(".md").write_text(render(doc, [p for p in args.policies.split(",")]) + plot(doc, out))
+        return
 
     from corevla.scenarios import FamilyKind, ScenarioSuite
 
@@ -81,23 +87,41 @@ def main() -> None:
                                     "mean_wall_s": sum(r["wall_s"] for r in sel) / len(sel)}
     doc = {"seeds_per_family": args.seeds, "wall_s": time.time() - t0, "table": table,
            "kinds": {f.name: f.kind.value for f in fams}, "episodes": rows}
-    out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     out.with_suffix(".json").write_text(json.dumps(doc, indent=1))
-    lines = [f"Gate seeds per family: {args.seeds}. Success = {', '.join(policies)} success count; "
+    md = render(doc, policies) + plot(doc, out)
+    out.with_suffix(".md").write_text(md)
+    print(md)
+    print(f"total {time.time() - t0:.0f} s")
+
+
+def render(doc: dict, policies: list[str]) -> str:
+    table, kinds = doc["table"], doc["kinds"]
+    lines = [f"Gate seeds per family: {doc['seeds_per_family']}. Success = {', '.join(policies)} success count; "
              "oracle = demonstrator failures (long tail) the lookahead oracle survived.", "",
              "| family | kind | " + " | ".join(policies) + " | idm failures by reason | oracle solves idm failures |",
              "|---|---|" + "---|" * len(policies) + "---|---|"]
-    for f in fams:
-        row = table[f.name]
+    for fam, row in table.items():
         cells = [f"{row[p]['success']}/{row[p]['n']}" for p in policies if p in row]
         reasons = ", ".join(f"{k} {v}" for k, v in row.get("idm", {}).get("reasons", {}).items()) or "-"
         orc = row.get("oracle")
-        lines.append(f"| {f.name} | {f.kind.value} | " + " | ".join(cells) + f" | {reasons} | "
+        lines.append(f"| {fam} | {kinds[fam]} | " + " | ".join(cells) + f" | {reasons} | "
                      + (f"{orc['success']}/{orc['n']}" if orc else "-") + " |")
-    out.with_suffix(".md").write_text("\n".join(lines) + "\n")
-    print("\n".join(lines))
-    print(f"total {time.time() - t0:.0f} s")
+    return "\n".join(lines) + "\n"
+
+
+def plot(doc: dict, out: Path) -> str:
+    """Success per family and policy on the gate seeds; the Markdown that embeds it."""
+    from corevla.viz.plots import grouped_bars
+
+    table = doc["table"]
+    fams = list(table)
+    policies = list(dict.fromkeys(p for row in table.values() for p in row if p != "oracle"))
+    path = out.with_name(out.name + ".png")
+    grouped_bars(fams, {p: [table[f][p]["success"] / table[f][p]["n"] if p in table[f] else 0.0 for f in fams]
+                        for p in policies}, path, title=f"success on {doc['seeds_per_family']} gate seeds per family",
+                 ylabel="success", ylim=(0, 1.05))
+    return f"\n![success per family and policy]({path.name})\n"
 
 
 if __name__ == "__main__":

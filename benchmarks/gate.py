@@ -50,9 +50,14 @@ def main() -> None:
     ap.add_argument("--null-seeds", type=int, default=40)
     ap.add_argument("--processes", type=int, default=2)
     ap.add_argument("--out", type=Path, default=REPO / "benchmarks" / "results")
+    ap.add_argument("--replot", action="store_true", help="only redraw gate.png (and gate.md) from --out's gate.json")
     args = ap.parse_args()
     cfg = load_config(None, [f"learner.processes={args.processes}"])
     say = lambda m: print(m, flush=True)  # noqa: E731
+    if args.replot:
+        doc = json.loads((args.out / "gate.json").read_text())
+        (args.out / "gate.md").write_text(render(doc) + plot(doc, args.out / "gate.png"))
+        return
     cases = []
     for case, (cand, base) in CASES.items():
         for design, look, spending in (("sequential, Pocock", args.look_seeds, "pocock"),
@@ -82,9 +87,22 @@ def main() -> None:
                     "false_rejection_rate": rejected / max(1, len(null)), "wall_s": round(time.perf_counter() - t0, 1)}}
     args.out.mkdir(parents=True, exist_ok=True)
     (args.out / "gate.json").write_text(json.dumps(doc, indent=1))
-    md = render(doc)
+    md = render(doc) + plot(doc, args.out / "gate.png")
     (args.out / "gate.md").write_text(md)
     print(md)
+
+
+def plot(doc: dict, path: Path) -> str:
+    """Episodes to a decision per case and design (the verdict over each bar); the Markdown that embeds it."""
+    from corevla.viz.plots import grouped_bars
+
+    cases = list(dict.fromkeys(r["case"] for r in doc["cases"]))
+    designs = list(dict.fromkeys(r["design"] for r in doc["cases"]))
+    at = {(r["case"], r["design"]): r for r in doc["cases"]}
+    grouped_bars(cases, {d: [at[(c, d)]["episodes"] for c in cases] for d in designs}, path,
+                 title=f"gate: episodes to a decision ({', '.join(doc['families'])})", ylabel="episodes",
+                 labels={d: [at[(c, d)]["verdict"] for c in cases] for d in designs})
+    return f"\n![episodes to a decision, sequential against fixed]({path.name})\n"
 
 
 def render(doc: dict) -> str:

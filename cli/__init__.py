@@ -9,6 +9,7 @@ module                    commands
 :mod:`cli.registry`       ``registry …``
 :mod:`cli.learner`        ``pretrain``, ``learn``, ``learner serve``
 :mod:`cli.gate`           ``bench`` (the closed-loop benchmark), ``gate`` (the regression gate)
+:mod:`cli.view`           ``view`` (an episode, a takeover or a round in Rerun)
 ========================  =========================================================
 
 Every command takes ``--config FILE``, ``--set KEY.PATH=VALUE`` (repeatable) and
@@ -26,7 +27,7 @@ from typing import Annotated
 
 import typer
 
-from cli import actors, gate, learner, queue, registry, run
+from cli import actors, gate, learner, queue, registry, run, view
 from cli.common import handle_errors, out
 
 app = typer.Typer(no_args_is_help=True, pretty_exceptions_enable=False,
@@ -68,6 +69,7 @@ app.command("learn")(handle_errors(learner.learn))
 app.add_typer(learner.app, name="learner")
 app.command("bench")(gate.bench)
 app.command("gate")(gate.gate)
+app.command("view")(view.view)
 
 
 def main() -> None:

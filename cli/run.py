@@ -23,6 +23,10 @@ def run(config: ConfigOpt = None, set_: SetOpt = None, workdir: WorkdirOpt = Non
         collect_only: Annotated[bool, typer.Option("--collect-only", help="Only the Collect half: actors drive actor.policy for actor.episodes each, the oracle answers what they flag (no learner, no gate).")] = False,
         episodes: Annotated[Optional[int], typer.Option(help="--collect-only: episodes per actor (overrides actor.episodes).")] = None,
         serial: Annotated[bool, typer.Option("--serial", help="Every role in this one process, no zenoh (run.serial): the loop's actors drive one episode at a time in the collect phase (with --collect-only: the Collect half). For benchmarks, debugging and fast tests.")] = False,
+        rerun: Annotated[bool, typer.Option("--rerun", help="Stream the loop to a Rerun viewer, spawned (the native viewer) unless --rerun-serve or --rerun-url.")] = False,
+        rerun_actors: Annotated[int, typer.Option(help="With --rerun: how many actors stream their episodes step by step (rerun.actors).")] = 1,
+        rerun_serve: Annotated[bool, typer.Option("--rerun-serve", help="With --rerun: serve Rerun's web viewer for a browser instead of spawning the native one.")] = False,
+        rerun_url: Annotated[Optional[str], typer.Option(help="With --rerun: stream to this running viewer or server (its gRPC URL, e.g. rerun+http://127.0.0.1:9876/proxy) instead of starting one.")] = None,
         connect: ConnectOpt = None, as_json: JsonOpt = False) -> None:
     """The main job: the unattended Collect-and-Refine loop on the embedded default.
 
@@ -30,6 +34,14 @@ def run(config: ConfigOpt = None, set_: SetOpt = None, workdir: WorkdirOpt = Non
     """
     extra = ([f"actor.count={actors}"] * (actors is not None) + [f"actor.episodes={episodes}"] * (episodes is not None)
              + [f"loop.rounds={rounds}"] * (rounds is not None) + ["run.serial=true"] * serial)
+    if rerun:
+        url, hint = rerun_url, f"live view: streaming to {rerun_url}"
+        if url is None:
+            from corevla.viz.live import start_viewer
+
+            url, hint = start_viewer(serve=rerun_serve)
+        (err if as_json else out).print(hint, highlight=False)
+        extra += [f"rerun.url={url}", f"rerun.actors={rerun_actors}"]
     cfg = load_cfg(config, set_, workdir, *extra)
     if collect_only:
         return _collect(cfg, as_json)

@@ -101,3 +101,7 @@ loop:
   gate_max_seeds: 40
   hang_s: 300.0
   restart_max_s: 30.0
+rerun:
+  url: ''
+  actors: 1
+  recording: ''

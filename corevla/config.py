@@ -191,6 +191,14 @@ class LoopSection(_Frozen):
     restart_max_s: float = Field(30.0, gt=0, description="[s] the longest wait before restarting a crashed role (backoff from 1 s)")
 
 
+class RerunSection(_Frozen):
+    """Streaming the run to a Rerun viewer (``corevla run --rerun``; see :mod:`corevla.viz.live`)."""
+
+    url: str = Field("", description="gRPC URL of the Rerun viewer or server to stream to, e.g. rerun+http://127.0.0.1:9876/proxy (empty: no streaming; corevla run --rerun sets it)")
+    actors: int = Field(1, ge=0, le=64, description="how many actors (the first K) stream every step of their episodes")
+    recording: str = Field("", pattern=r"^[A-Za-z0-9_.-]{0,100}$", description="the recording id every role streams into (empty: corevla-live-<run.name>)")
+
+
 class CorevlaConfig(_Frozen):
     """The whole configuration of a run."""
 
@@ -204,6 +212,7 @@ class CorevlaConfig(_Frozen):
     takeover: TakeoverSection = TakeoverSection()
     learner: LearnerSection = LearnerSection()
     loop: LoopSection = LoopSection()
+    rerun: RerunSection = RerunSection()
 
     def with_workdir(self, workdir: Path | str | None) -> CorevlaConfig:
         if workdir is None:

@@ -72,6 +72,8 @@ class RoundState(BaseModel):
     timings: dict[str, float] = {}  # phase -> seconds
     takeovers: list[str] = []  # fixed when collection ends
     families: dict[str, int] = {}  # takeovers per family
+    episodes: int = 0  # episodes the actors reported while the round collected (where the launcher counts them)
+    flagged: int = 0  # of which flagged a failure
     request_id: str = ""
     candidate: str | None = None
     learner: dict[str, Any] = {}  # the learner's job entry (metrics come from the candidate's record)
@@ -169,6 +171,14 @@ class Controller:
             r = self.current() or self.new_round()
             self.step(r, stop)
         return self.state.rounds
+
+    def note_episode(self, flagged: bool) -> None:
+        """Count an actor's episode towards the collecting round's takeover rate (saved with the
+        round's next transition; episodes outside collection are not counted)."""
+        r = self.current()
+        if r is not None and r.phase == Phase.COLLECT:
+            r.episodes += 1
+            r.flagged += int(bool(flagged))
 
     def current(self) -> RoundState | None:
         return self.state.rounds[-1] if self.state.rounds and self.state.rounds[-1].phase != Phase.DONE else None
@@ -329,6 +339,9 @@ class Controller:
         folder = self.dir / f"round-{r.number}"
         folder.mkdir(parents=True, exist_ok=True)
         write_file_atomic(folder / "round.json", json.dumps(doc, indent=1, default=str).encode())
+        from corevla.viz.plots import load_rounds, round_history
+
+        plot = round_history(load_rounds(self.dir, upto=r.number), folder / "rounds.png")
         gate_md = (folder / "gate.md").read_text() if (folder / "gate.md").is_file() else "(no gate: nothing to judge)\n"
         lines = [f"# Round {r.number}: {r.verdict or '-'}", "",
                  f"- champion at the start: {r.champion}; candidate: {r.candidate or '-'}"
@@ -336,6 +349,10 @@ class Controller:
                  f"- takeovers: {len(r.takeovers)} ("
                  + ", ".join(f"{k} {v}" for k, v in sorted(r.families.items())) + ")",
                  "- time per phase: " + ", ".join(f"{k} {v:.0f} s" for k, v in r.timings.items()),
+                 *([f"- collection: {r.flagged} flagged in {r.episodes} episodes (takeover rate "
+                    f"{r.flagged / r.episodes:.2f})"] if r.episodes else []),
+                 *(["", "![success and driving score per family per round, the takeover rate per round](rounds.png)"]
+                   if plot is not None else []),
                  *([f"- error: {r.error}"] if r.error else []), "",
                  "## Learner", "",
                  *[f"- {k}: {v:.4g}" if isinstance(v, float) else f"- {k}: {v}" for k, v in sorted(metrics.items())

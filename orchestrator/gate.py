@@ -390,12 +390,16 @@ def write_reports(res: GateResult, report_dir: Path | None, junit: Path | None) 
     """The Markdown and JSON report, the JUnit file, and the step summary of a CI job
     (``$GITHUB_STEP_SUMMARY``, appended to, when set)."""
     from corevla.durable import write_file_atomic
+    from corevla.viz.plots import gate_forest
 
     md = render_markdown(res)
     if report_dir is not None:
         res.report = str(Path(report_dir) / "gate.md")
-        write_file_atomic(Path(report_dir) / "gate.md", md.encode())
-        write_file_atomic(Path(report_dir) / "gate.json", json.dumps(res.to_json(), indent=1, default=str).encode())
+        doc = res.to_json()
+        plot = gate_forest(doc, Path(report_dir) / "gate.png")
+        figure = "\n![each cell's effect with its interval, against the margin](gate.png)\n" if plot else ""
+        write_file_atomic(Path(report_dir) / "gate.md", (md + figure).encode())
+        write_file_atomic(Path(report_dir) / "gate.json", json.dumps(doc, indent=1, default=str).encode())
     if junit is not None:
         write_file_atomic(junit, render_junit(res))
     summary = os.environ.get("GITHUB_STEP_SUMMARY")

@@ -325,6 +325,7 @@ class LoopStatus:
         self.actors: dict[str, dict] = {}
         self.controller: dict = {}
         self.queue: dict[str, int] = {}  # items per state
+        self.answers_per_minute: dict[str, float] = {}  # per worker kind
 
     def episode(self, ep: EpisodeSummary) -> None:
         a = self.actors.setdefault(ep.sender, {"episodes": 0, "steps": 0, "wall_s": 0.0, "failures": 0,
@@ -334,6 +335,17 @@ class LoopStatus:
         a["wall_s"] += ep.wall_s
         a["failures"] += int(not ep.success)
         a["policy"] = ep.policy_version
+
+
+def _live_loop(cfg: CorevlaConfig):
+    """The loop's live view when ``rerun.url`` is set (``corevla run --rerun``), else None."""
+    if not cfg.rerun.url:
+        return None
+    from corevla.viz.live import LiveLoop, live_blueprint, open_stream
+
+    rec = open_stream(cfg)
+    rec.send_blueprint(live_blueprint([f"actor-{i}" for i in range(min(cfg.rerun.actors, cfg.actor.count))]))
+    return LiveLoop(rec, Path(cfg.run.workdir) / "loop")
 
 
 def _loop_roles(cfg: CorevlaConfig, endpoint: str) -> list[tuple[str, str, dict, tuple | None, int]]:
@@ -385,6 +397,7 @@ def run_loop(cfg: CorevlaConfig, *, say: Say | None = None, on_tick: Callable[[L
     cfg = cfg.model_copy(update={"zenoh": cfg.zenoh.model_copy(update={"connect": [endpoint]})})
     keys = wiring.keys_of(cfg)
     status = LoopStatus()
+    live = _live_loop(cfg)
     inbox: queue.Queue = queue.Queue()
     logs = run_dir / "logs"
     logs.mkdir(exist_ok=True)
@@ -429,7 +442,9 @@ def run_loop(cfg: CorevlaConfig, *, say: Say | None = None, on_tick: Callable[[L
                     break
                 try:
                     if kind == "episode":
-                        status.episode(decode(data, EpisodeSummary))
+                        ep = decode(data, EpisodeSummary)
+                        status.episode(ep)
+                        controller.note_episode(ep.flagged)
                         episodes += 1
                     else:
                         beat = json.loads(data)
@@ -441,7 +456,8 @@ def run_loop(cfg: CorevlaConfig, *, say: Say | None = None, on_tick: Callable[[L
             if time.monotonic() - last_stats >= 2.0:
                 last_stats = time.monotonic()
                 try:
-                    status.queue = dict(queue_client.stats().depth)
+                    stats = queue_client.stats()
+                    status.queue, status.answers_per_minute = dict(stats.depth), dict(stats.answers_per_minute)
                 except CorevlaError:
                     pass
             if champion_ready.is_set() and not any(n.startswith("actor-") for n in roles.roles):
@@ -455,6 +471,8 @@ def run_loop(cfg: CorevlaConfig, *, say: Say | None = None, on_tick: Callable[[L
                  "queue": status.queue, "restarts": roles.events}, default=str).encode())
             if on_tick:
                 on_tick(status, summary)
+            if live is not None:
+                live.tick(status, status.answers_per_minute)
         thread.join(timeout=5 if controller_error else 1)
         if on_tick:  # the last frame shows how the run ended
             on_tick(status, roles.summary())
@@ -492,6 +510,7 @@ def run_loop_serial(cfg: CorevlaConfig, *, say: Say | None = None,
     store = wiring.open_queue_store(cfg)
     registry = wiring.open_registry_store(cfg)
     actors: list = []
+    controllers: list = []  # the controller, once built (the actors' episodes count towards its round)
     turn = [0]
     try:
         learner = wiring.build_local_learner(cfg, store, registry, say=say)
@@ -500,6 +519,8 @@ def run_loop_serial(cfg: CorevlaConfig, *, say: Say | None = None,
         def publish(msg) -> None:  # every episode, with the round it collected for, in <run dir>/episodes.jsonl
             if isinstance(msg, EpisodeSummary):
                 status.episode(msg)
+                if controllers:
+                    controllers[0].note_episode(msg.flagged)
                 with open(run_dir / "episodes.jsonl", "a") as f:
                     f.write(json.dumps({"round": status.controller.get("round"), "episode_id": msg.episode_id,
                                         "family": msg.family, "seed": msg.seed, "policy": msg.policy_version,
@@ -518,13 +539,19 @@ def run_loop_serial(cfg: CorevlaConfig, *, say: Say | None = None,
             if on_tick:
                 on_tick(status, {})
 
+        live = _live_loop(cfg)
+
         def on_status(st: dict) -> None:
             status.controller = dict(st)
+            status.queue = dict(store.stats().depth) if live is not None else status.queue
             if on_tick:
                 on_tick(status, {})
+            if live is not None:
+                live.tick(status)
 
         controller = Controller(cfg, registry, store, learner, say=say, on_status=on_status,
                                 collect_step=collect_step)
+        controllers.append(controller)
         controller.run(stop=stop)
     finally:
         for actor in actors:

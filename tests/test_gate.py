@@ -12,6 +12,7 @@ import numpy as np
 import pytest
 import torch
 import yaml
+from PIL import Image
 
 from corevla.config import load_config
 from corevla.episode.metrics import PENALTY, comfort_share, infractions
@@ -216,6 +217,10 @@ def test_a_clearly_worse_candidate_is_rejected_and_the_champion_against_itself_i
     doc = json.loads(worse.stdout)
     assert doc["verdict"] == "reject" and any("highway-dense" in r for r in doc["reasons"])
     assert "highway-dense" in (rep / "gate.md").read_text() and json.loads((rep / "gate.json").read_text())["verdict"] == "reject"
+    assert "![" in (rep / "gate.md").read_text() and "](gate.png)" in (rep / "gate.md").read_text()
+    with Image.open(rep / "gate.png") as im:  # the forest plot: each cell's effect and interval
+        im.verify()
+        assert im.format == "PNG" and im.size[0] > 300
     cases = ET.parse(junit).getroot().find("testsuite[@name='corevla-gate']").findall("testcase")
     assert sorted((c.get("classname"), c.get("name")) for c in cases) == [
         ("gate.highway-dense", "driving_score"), ("gate.highway-dense", "success")]

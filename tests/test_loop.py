@@ -7,12 +7,16 @@ import json
 import os
 import shutil
 import signal
+import socket
 import subprocess
+import sys
 import time
 from collections import Counter
 from pathlib import Path
 
 import pytest
+from PIL import Image
+from rerun.chunk import RrdReader
 
 from corevla.takeover import ItemState
 from registry.store import RegistryStore
@@ -20,6 +24,13 @@ from takeover.queue_store import QueueStore
 from tests.conftest import COREVLA, REPO, _cli_env
 
 PROFILE = REPO / "configs" / "test-profile.yaml"
+RERUN = Path(sys.executable).with_name("rerun")  # the viewer binary rerun-sdk installs
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
 
 
 @pytest.fixture(scope="module")
@@ -175,7 +186,17 @@ def test_the_serial_loop_runs_the_same_rounds_in_one_process_and_resumes(bootstr
     wd = _workdir(bootstrapped, tmp_path)
     cfg = load_config(PROFILE, ["run.serial=true", "loop.rounds=1"], wd)
     first = run_loop_serial(cfg)
-    second = run_loop_serial(cfg)
+    # The second run streams to a Rerun server on loopback that saves what it receives (--rerun).
+    port, live = _free_port(), tmp_path / "live.rrd"
+    server = subprocess.Popen([str(RERUN), "--save", str(live), "--port", str(port), "--bind", "127.0.0.1"],
+                              stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        time.sleep(1.0)
+        second = run_loop_serial(cfg.model_copy(update={"rerun": cfg.rerun.model_copy(
+            update={"url": f"rerun+http://127.0.0.1:{port}/proxy"})}))
+    finally:
+        server.send_signal(signal.SIGINT)
+        server.wait(timeout=30)
     assert first.endpoint == second.endpoint == "serial"
     r1, r2 = second.rounds
     assert [r.number for r in first.rounds] == [1] and (r1.number, r2.number) == (1, 2)
@@ -194,4 +215,27 @@ def test_the_serial_loop_runs_the_same_rounds_in_one_process_and_resumes(bootstr
         for line in f.read_text().splitlines():
             rounds[json.loads(line)["round"]] += 1
     assert set(rounds) == {1, 2} and first.episodes + second.episodes == sum(rounds.values())
-    assert (wd / "loop" / "round-2" / "round.md").is_file()
+    for r in (r1, r2):  # the takeover rate of each round's collection
+        assert r.episodes == rounds[r.number] and 1 <= r.flagged <= r.episodes
+    # The round report: its plot of every round so far, referenced from the Markdown.
+    folder = wd / "loop" / "round-2"
+    assert "](rounds.png)" in (folder / "round.md").read_text() and "](gate.png)" in (folder / "round.md").read_text()
+    for png in (folder / "rounds.png", folder / "gate.png"):
+        with Image.open(png) as im:
+            im.verify()
+            assert im.format == "PNG" and im.size[0] > 300
+    # `corevla view --round 2`: both rounds' results per family on the round timeline.
+    out = tmp_path / "round.rrd"
+    r = subprocess.run([COREVLA, "view", "--round", "2", "--workdir", wd, "--save", out], capture_output=True, text=True,
+                       timeout=120, env=_cli_env())
+    assert r.returncode == 0, r.stderr
+    entities = set(RrdReader(out).store().schema().entity_paths())
+    assert "/round/report" in entities and "/rounds/takeovers" in entities and "/rounds/takeover_rate" in entities
+    assert any(e.startswith("/rounds/success/") and e.endswith("/candidate") for e in entities), entities
+    bad = subprocess.run([COREVLA, "view", "--round", "9", "--workdir", wd], capture_output=True, text=True,
+                         timeout=60, env=_cli_env())
+    assert bad.returncode == 2 and "done rounds: [1, 2]" in " ".join(bad.stderr.split()), bad.stderr
+    # The live stream: the loop's queue depth, champion and rounds, and the actor's episodes.
+    streamed = {c.entity_path for c in RrdReader(live).stream().to_chunks()}
+    assert {"/actors/actor-0/world/vehicles", "/loop/log"} <= streamed, sorted(streamed)
+    assert any(e.startswith("/loop/queue/") for e in streamed) and "/loop/champion_version" in streamed

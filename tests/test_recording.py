@@ -121,7 +121,7 @@ def test_round_trip(tmp_path):
     assert {"corevla.EgoState", "corevla.Action", "corevla.FailureEvent",
             "corevla.EpisodeSummary", "corevla.ReplayKey"} <= set(schemas)
     assert set(topics.values()) == {"json"}
-    assert {"/ego", "/vehicles", "/action", "/failure", "/log", "/summary",
+    assert {"/ego", "/lanes", "/vehicles", "/action", "/failure", "/log", "/summary",
             "/replay_key"} == set(topics)
     assert "corevla.replay_key" in meta
 

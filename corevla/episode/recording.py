@@ -1,10 +1,13 @@
 """MCAP recording and reading of single driving episodes (one file per episode).
 
 Messages are JSON (message encoding ``json``) described by JSON-schema schemas.
-Topics: ``/replay_key``, ``/ego``, ``/vehicles`` (``foxglove.SceneUpdate``), ``/action``,
-``/failure`` plus ``/log`` (``foxglove.Log``) and ``/summary``. Message log/publish times
-are the simulation time in ns, and the MCAP ``sequence`` of step messages is the step
-number, so files are byte-identical for identical episodes. Chunks only ever break
+Topics: ``/replay_key``, ``/lanes`` (``foxglove.SceneUpdate``: the lane markings as line
+strips, once, at time 0), ``/ego``, ``/vehicles`` (``foxglove.SceneUpdate``: one cube per road
+object), ``/action``, ``/failure`` plus ``/log`` (``foxglove.Log``) and ``/summary``, so
+Foxglove draws the scene and lists the log with its own panels. Message log/publish times
+are the simulation time in ns from the episode's start (not wall-clock time: a viewer shows
+the episode starting at 1970-01-01 00:00:00), and the MCAP ``sequence`` of step messages is
+the step number, so files are byte-identical for identical episodes. Chunks only ever break
 between steps, so a linear read of a truncated file recovers whole steps only.
 """
 
@@ -34,6 +37,9 @@ METADATA_NAME = "corevla.replay_key"
 _MAGIC = b"\x89MCAP0\r\n"
 _MSG_OVERHEAD = 31  # opcode + length + channel id + sequence + log/publish time
 _COLORS = {"ego": (0.1, 0.8, 0.2), "obstacle": (0.9, 0.25, 0.1), "vehicle": (0.2, 0.45, 0.95)}
+_LANE_COLORS = {"continuous": {"r": 0.9, "g": 0.9, "b": 0.9, "a": 1.0},
+                "striped": {"r": 0.6, "g": 0.6, "b": 0.6, "a": 0.8}}
+_LANE_THICKNESS = 0.15  # m
 _VEHICLE_HEIGHT = 1.5  # m
 
 
@@ -63,6 +69,8 @@ _ENTITY = _obj({"timestamp": _TIME, "frame_id": _STR, "id": _STR,
 # topic -> (schema name, JSON schema)
 _CHANNELS: dict[str, tuple[str, dict[str, Any]]] = {
     "/replay_key": ("corevla.ReplayKey", {"type": "object"}),
+    "/lanes": ("foxglove.SceneUpdate", _obj({"deletions": _ANY_LIST,
+                                             "entities": {"type": "array", "items": _ENTITY}})),
     "/ego": ("corevla.EgoState", _obj({
         "step": _INT, "time": _NUM, "x": _NUM, "y": _NUM, "heading": _NUM, "speed": _NUM,
         "acceleration": _NUM, "lane": _INT, "crashed": _BOOL, "on_road": _BOOL}, False)),
@@ -70,7 +78,10 @@ _CHANNELS: dict[str, tuple[str, dict[str, Any]]] = {
                                                 "entities": {"type": "array", "items": _ENTITY}})),
     "/action": ("corevla.Action", _obj({
         "step": _INT, "action": _STR, "action_index": {"type": ["integer", "null"]},
-        "probs": {"type": ["array", "null"], "items": _NUM}, "policy_version": _STR})),
+        "probs": {"type": ["array", "null"], "items": _NUM}, "policy_version": _STR})
+        | {"properties": {"step": _INT, "action": _STR, "action_index": {"type": ["integer", "null"]},
+                          "probs": {"type": ["array", "null"], "items": _NUM}, "policy_version": _STR,
+                          "attention": {"type": "array", "items": {"type": "array"}}}}),
     "/failure": ("corevla.FailureEvent", _obj({
         "step": _INT, "time": _NUM, "reason": _STR, "severity": _NUM, "score": _NUM,
         "detail": {"type": "object"}})),
@@ -156,6 +167,29 @@ def _scene_entity(v: dict[str, Any], stamp: dict[str, int]) -> dict[str, Any]:
             "triangles": [], "texts": [], "models": []}
 
 
+def _lane_entities(lanes: list[dict]) -> list[dict[str, Any]]:
+    """Foxglove SceneEntities for lane markings (one per style, a LINE_STRIP per marking)."""
+    out = []
+    for style in ("continuous", "striped"):
+        lines = [{"type": 0, "pose": {"position": {"x": 0.0, "y": 0.0, "z": 0.0},
+                                      "orientation": {"x": 0.0, "y": 0.0, "z": 0.0, "w": 1.0}},
+                  "thickness": _LANE_THICKNESS, "scale_invariant": False,
+                  "points": [{"x": float(x), "y": float(y), "z": 0.0} for x, y in ln["points"]],
+                  "color": _LANE_COLORS[style], "colors": [], "indices": []}
+                 for ln in lanes if ln.get("style", "continuous") == style]
+        if lines:
+            out.append({"timestamp": _stamp(0), "frame_id": "world", "id": f"lanes/{style}",
+                        "lifetime": _NO_LIFETIME, "frame_locked": False, "metadata": [],
+                        "arrows": [], "cubes": [], "spheres": [], "cylinders": [], "lines": lines,
+                        "triangles": [], "texts": [], "models": []})
+    return out
+
+
+def _lanes_from_entities(entities: list[dict[str, Any]]) -> list[dict]:
+    return [{"points": [[p["x"], p["y"]] for p in ln["points"]], "style": e["id"].rsplit("/", 1)[-1]}
+            for e in entities for ln in e.get("lines", [])]
+
+
 def _vehicle_from_entity(entity: dict[str, Any]) -> dict[str, Any]:
     """Rebuild the vehicle dict given to ``log_step`` from a SceneEntity (cube and metadata)."""
     out: dict[str, Any] = {"id": entity["id"]}
@@ -195,10 +229,12 @@ class EpisodeRecorder:
             metadata ``corevla.replay_key`` and as the first ``/replay_key`` message.
         chunk_size: approximate uncompressed chunk size [bytes]; a chunk is closed after the
             first complete step that exceeds it (chunks never split a step).
+        lanes: the lane markings (:func:`corevla.scenarios.geometry.lane_lines`), written once on
+            ``/lanes``; none when omitted.
     """
 
     def __init__(self, path: str | os.PathLike, replay_key: dict, *,
-                 chunk_size: int = 64 * 1024) -> None:
+                 chunk_size: int = 64 * 1024, lanes: list[dict] | None = None) -> None:
         self.path = Path(path)
         self._chunk_size = int(chunk_size)
         self._pending = 0  # approx. uncompressed bytes in the open chunk
@@ -217,6 +253,8 @@ class EpisodeRecorder:
                 sid = self._writer.register_schema(name, "jsonschema", _dumps(schema).encode())
                 self._ids[topic] = self._writer.register_channel(topic, "json", sid)
             self._add("/replay_key", 0, key_json)
+            if lanes:
+                self._add("/lanes", 0, {"deletions": [], "entities": _lane_entities(lanes)})
             self._flush(sync=True)
         except BaseException:
             self._file.close()
@@ -255,7 +293,7 @@ class EpisodeRecorder:
 
     def log_step(self, step: int, time: float, ego: dict, vehicles: list[dict],
                  action: str | None, action_index: int | None, probs: list[float] | None,
-                 policy_version: str) -> None:
+                 policy_version: str, attention: list[list] | None = None) -> None:
         """Record one simulation step on ``/ego``, ``/vehicles`` and (if given) ``/action``.
 
         Args:
@@ -269,6 +307,8 @@ class EpisodeRecorder:
             action_index: index of the action in the action space.
             probs: action probabilities.
             policy_version: version string of the policy that chose the action.
+            attention: the policy's attention over the road objects it observed, as
+                ``[[uid, weight], ...]`` (a network policy; None otherwise).
         """
         ns = self._begin(step, time)
         ego_msg = {"step": int(step), "time": float(time),
@@ -278,18 +318,21 @@ class EpisodeRecorder:
         self._add("/ego", ns, ego_msg, step)
         self._add("/vehicles", ns, scene, step)
         if action is not None:
-            self._add("/action", ns, {
-                "step": int(step), "action": str(action),
-                "action_index": None if action_index is None else int(action_index),
-                "probs": None if probs is None else [float(p) for p in probs],
-                "policy_version": str(policy_version)}, step)
+            msg = {"step": int(step), "action": str(action),
+                   "action_index": None if action_index is None else int(action_index),
+                   "probs": None if probs is None else [float(p) for p in probs],
+                   "policy_version": str(policy_version)}
+            if attention is not None:  # a network policy's: [[uid, weight], ...]
+                msg["attention"] = [[str(u), float(w)] for u, w in attention]
+            self._add("/action", ns, msg, step)
         if self._pending > self._chunk_size:
             self._flush(sync=False)
 
     def log_scene(self, step: int, time: float, ego: dict, scene: "CompactScene", action: str | None,
-                  action_index: int | None, probs: list[float] | None, policy_version: str) -> None:
+                  action_index: int | None, probs: list[float] | None, policy_version: str,
+                  attention: list[list] | None = None) -> None:
         """:meth:`log_step` with the road objects in compact form (see :class:`CompactScene`)."""
-        self.log_step(step, time, ego, scene.vehicles(), action, action_index, probs, policy_version)
+        self.log_step(step, time, ego, scene.vehicles(), action, action_index, probs, policy_version, attention)
 
     def log_failure(self, step: int, time: float, reason: str, severity: float, score: float,
                     detail: dict | None = None) -> None:
@@ -357,6 +400,7 @@ class RecordedEpisode:
     summary: dict | None  # the /summary message, None when missing
     complete: bool  # valid footer/index and a summary
     problem: str | None  # what was wrong (truncated, corrupt, no summary); None when fine
+    lanes: tuple[dict, ...] = ()  # the lane markings from /lanes ({"points", "style"}); empty when none
 
 
 class _Collector:
@@ -368,6 +412,7 @@ class _Collector:
         self.summary: dict | None = None
         self.key_msg: dict | None = None
         self.key_meta: dict | None = None
+        self.lanes: list[dict] = []
 
     def metadata(self, rec: Metadata) -> None:
         if rec.name == METADATA_NAME and "replay_key" in rec.metadata:
@@ -390,6 +435,8 @@ class _Collector:
             self.summary = data
         elif topic == "/replay_key":
             self.key_msg = data
+        elif topic == "/lanes":
+            self.lanes = _lanes_from_entities(data.get("entities", []))
 
     def whole_steps(self) -> list[dict]:
         return [s for s in self.steps if s["vehicles"] is not None]
@@ -470,4 +517,4 @@ def read_episode(path: str | os.PathLike) -> RecordedEpisode:
     key = col.key_meta if col.key_meta is not None else col.key_msg
     return RecordedEpisode(path=path, replay_key=key, steps=steps, failures=col.failures,
                            summary=col.summary, complete=damage is None and col.summary is not None,
-                           problem=problem)
+                           problem=problem, lanes=tuple(col.lanes))

@@ -28,7 +28,7 @@ from corevla.episode.writer import RecordingWriter
 from corevla.policy.builtin import Policy
 from corevla.replay import TrajectoryDigest, package_versions
 from corevla.scenarios import ACTIONS
-from corevla.scenarios.geometry import kind_of
+from corevla.scenarios.geometry import kind_of, lane_lines
 from corevla.scenarios.suite import ScenarioFamily, jsonable
 from corevla.schemas import Detection, FailureReason, FailureReport, ReplayKey
 
@@ -63,6 +63,40 @@ class EpisodeResult:
             "detections": [d.model_dump(mode="json") for d in self.detections],
             "failure_report": self.failure_report.model_dump(mode="json", by_alias=True) if self.failure_report else None,
         }
+
+
+class _Live:
+    """Calls a live view's methods; the first fault is logged and the view switched off (a
+    viewer must never stop an episode)."""
+
+    def __init__(self, view) -> None:
+        self.view = view
+
+    def __call__(self, method: str, *args) -> None:
+        if self.view is None:
+            return
+        try:
+            getattr(self.view, method)(*args)
+        except Exception as exc:  # noqa: BLE001 - anything the viewer side raises
+            log.warning("live view off for this episode: %s failed (%r)", method, exc)
+            self.view = None
+
+
+def observed_uids(env) -> list[str] | None:
+    """The uids of the road objects in the policy's last observation, in slot order (slot 0,
+    the ego, left out); None when the observation does not say (not line of sight)."""
+    uids = getattr(env.observation_type, "visible_uids", None)
+    return None if uids is None else [str(u) for u in uids]
+
+
+def attention_by_uid(decision, observed: list[str] | None) -> list[list] | None:
+    """The decision's attention over vehicle slots as ``[[uid, weight], ...]`` (the ego's own
+    slot as ``"ego"``); None when the policy has no attention or the slots are unknown."""
+    att = decision.attention
+    if att is None or observed is None:
+        return None
+    names = ["ego", *observed]
+    return [[names[i], float(w)] for i, w in enumerate(np.asarray(att).reshape(-1)[:len(names)])]
 
 
 def scene(env) -> tuple[dict, CompactScene]:
@@ -105,7 +139,8 @@ def key_header(family: ScenarioFamily, seed: int, config: dict, policy_version: 
 
 def run_episode(family: ScenarioFamily, seed: int, policy: Policy, detectors: DetectorsSection, *,
                 record_dir: Path | None = None, sender: str = "local", max_steps: int | None = None,
-                config_overrides: dict | None = None, writer: RecordingWriter | None = None) -> EpisodeResult:
+                config_overrides: dict | None = None, writer: RecordingWriter | None = None,
+                live=None) -> EpisodeResult:
     """Drive one episode of ``family`` on ``seed`` with ``policy`` and flag its failures.
 
     Args:
@@ -113,6 +148,8 @@ def run_episode(family: ScenarioFamily, seed: int, policy: Policy, detectors: De
         sender: the actor id that goes into the failure report.
         max_steps: cap on decision steps (the family's duration applies otherwise).
         writer: record through this writer process (off the loop) instead of in this process.
+        live: a live view (:class:`corevla.viz.live.LiveActor`) told of the episode's start, every
+            step, every detection and the end; its faults are logged, never raised.
     """
     t0 = time.perf_counter()
     config = family.env_config(seed, config_overrides)
@@ -132,22 +169,30 @@ def run_episode(family: ScenarioFamily, seed: int, policy: Policy, detectors: De
     if record_dir is not None:
         record_dir.mkdir(parents=True, exist_ok=True)
         path = record_dir / f"{family.name}-{seed}-{int(time.time() * 1000)}.mcap"
-        recorder = writer.open(path, header) if writer is not None else EpisodeRecorder(path, header)
+        lanes = lane_lines(env.road)
+        recorder = (writer.open(path, header, lanes) if writer is not None
+                    else EpisodeRecorder(path, header, lanes=lanes))
     step, done, stopped = 0, False, False
+    show = _Live(live)
+    show("begin", env, family.name, seed, policy.version)
     try:
         while not done:
             decision = policy.act(obs, env)
             if recorder is not None:
                 ego_d, objects = scene(env)
                 ego_d["digest"] = digest.steps[-1]
+                seen = observed_uids(env)
+                if seen is not None:
+                    ego_d["observed"] = seen
                 recorder.log_scene(step, float(env.time), ego_d, objects, ACTIONS[decision.action],
                                   decision.action, None if decision.probs is None else [float(p) for p in decision.probs],
-                                  policy.version)
+                                  policy.version, attention=attention_by_uid(decision, seen))
             memory["prev_ego_speed"] = float(env.vehicle.speed)
             obs, _, terminated, truncated, _ = env.step(decision.action)
             actions.append(int(decision.action))
             digest.update(env)
             step += 1
+            show("step", env)
             ctx = StepContext(env, step, float(env.time), decision, memory)
             for _, detect in dets:
                 d = detect(ctx)
@@ -157,6 +202,7 @@ def run_episode(family: ScenarioFamily, seed: int, policy: Policy, detectors: De
                         situations[d.step] = situation(ctx, d)
                     if recorder is not None:
                         recorder.log_failure(d.step, d.time, d.reason.value, d.severity, d.score, d.detail)
+                    show("detection", d.reason.value, d.step)
                     stopped |= d.reason.terminal
             if ctx.ahead:
                 min_ttc = min(min_ttc, min(a.ttc for a in ctx.ahead))
@@ -178,9 +224,12 @@ def run_episode(family: ScenarioFamily, seed: int, policy: Policy, detectors: De
                                    policy_version=policy.version, trigger_score=top.score, detections=found,
                                    replay_key=key, metrics=metrics, created_at=time.time(),
                                    situation=situations.get(top.step, {}))
+        show("end", success, reason.value if reason else None)
         if recorder is not None:
             ego_d, objects = scene(env)
             ego_d["digest"] = digest.steps[-1]
+            if (seen := observed_uids(env)) is not None:
+                ego_d["observed"] = seen
             recorder.log_scene(step, float(env.time), ego_d, objects, None, None, None, policy.version)
             recorder.finish({"replay_key": key.model_dump(mode="json", by_alias=True), "success": success,
                              "failure_reason": reason.value if reason else None, "metrics": metrics})

@@ -55,7 +55,8 @@ def _serve(conn) -> None:
             if rid in errors:
                 pass  # that recording already failed: drop its messages until finish/abort reports it
             elif op == "open":
-                open_[rid] = EpisodeRecorder(*args)
+                path, key, lanes = args
+                open_[rid] = EpisodeRecorder(path, key, lanes=lanes)
             elif op == "scene":
                 open_[rid].log_scene(*args)
             elif op == "failure":
@@ -82,8 +83,10 @@ class WriterRecorder:
         self._closed = False
 
     def log_scene(self, step: int, time: float, ego: dict, scene: CompactScene, action: str | None,
-                  action_index: int | None, probs: list[float] | None, policy_version: str) -> None:
-        self._writer._send("scene", self._rid, (step, time, ego, scene, action, action_index, probs, policy_version))
+                  action_index: int | None, probs: list[float] | None, policy_version: str,
+                  attention: list[list] | None = None) -> None:
+        self._writer._send("scene", self._rid, (step, time, ego, scene, action, action_index, probs, policy_version,
+                                                attention))
 
     def log_failure(self, step: int, time: float, reason: str, severity: float, score: float,
                     detail: dict | None = None) -> None:
@@ -139,14 +142,14 @@ class RecordingWriter:
             raise RecordingError(f"recording {path}: {detail}")
         return detail
 
-    def open(self, path: Path, replay_key: dict) -> WriterRecorder:
+    def open(self, path: Path, replay_key: dict, lanes: list[dict] | None = None) -> WriterRecorder:
         """Start recording an episode to ``path`` (created/overwritten by the writer)."""
         if self._proc is None or not self._proc.is_alive():
             if self._proc is not None:
                 log.warning("the recording writer exited (code %s); starting a new one", self._proc.exitcode)
             self._start()
         rid = next(self._ids)
-        self._send("open", rid, (Path(path), replay_key))
+        self._send("open", rid, (Path(path), replay_key, lanes))
         return WriterRecorder(self, rid, Path(path))
 
     def cpu_seconds(self) -> float:

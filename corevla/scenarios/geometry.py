@@ -52,3 +52,23 @@ def kind_of(obj) -> str:
     from corevla.scenarios.vehicles import WalkingObstacle
 
     return "obstacle" if isinstance(obj, (Obstacle, WalkingObstacle)) else "vehicle"
+
+
+def lane_lines(road, step_m: float = 5.0) -> list[dict]:
+    """The road's lane markings as polylines: ``{"points": [[x, y], ...] [m], "style"}`` with
+    style ``"continuous"`` or ``"striped"``, one per drawn lane border (highway-env's
+    ``line_types``; a border shared by two lanes comes once per lane). Straight lanes are two
+    points; curved ones are sampled every ``step_m`` metres along the lane."""
+    from highway_env.road.lane import LineType, StraightLane
+
+    out = []
+    for lane in road.network.lanes_list():
+        length = float(lane.length)
+        n = 1 if isinstance(lane, StraightLane) else max(1, int(math.ceil(length / step_m)))
+        s_values = np.linspace(0.0, length, n + 1)
+        for side, line in zip((-0.5, 0.5), lane.line_types):
+            if line == LineType.NONE:
+                continue
+            pts = [[float(c) for c in lane.position(s, side * lane.width_at(s))] for s in s_values]
+            out.append({"points": pts, "style": "striped" if line == LineType.STRIPED else "continuous"})
+    return out
