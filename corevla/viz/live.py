@@ -51,13 +51,21 @@ def open_stream(cfg) -> rr.RecordingStream | None:
 
 def start_viewer(serve: bool, grpc_port: int = 9876, web_port: int = 9090) -> tuple[str, str]:
     """Start the viewer the roles stream to: a native viewer (spawned; it listens on
-    ``grpc_port``) or, with ``serve``, a gRPC server with Rerun's web viewer; returns the
-    gRPC URL the roles connect to and what to tell the user."""
+    ``grpc_port``) or, with ``serve``, Rerun's gRPC server with its web viewer (the ``rerun``
+    binary, stopped when this process exits); returns the gRPC URL the roles connect to and
+    what to tell the user."""
     url = f"rerun+http://127.0.0.1:{grpc_port}/proxy"
     if serve:
-        uri = rr.serve_grpc(grpc_port=grpc_port, server_memory_limit="2GiB")
-        rr.serve_web_viewer(web_port=web_port, open_browser=False, connect_to=uri)
-        return uri, f"live view: open http://localhost:{web_port}/?url={uri}"
+        import atexit
+        import subprocess
+        import sys
+
+        binary = Path(sys.executable).with_name("rerun")
+        proc = subprocess.Popen([str(binary) if binary.is_file() else "rerun", "--serve-web", "--port", str(grpc_port),
+                                 "--web-viewer-port", str(web_port)], stdout=subprocess.DEVNULL,
+                                stderr=subprocess.DEVNULL)
+        atexit.register(proc.terminate)
+        return url, f"live view: open http://localhost:{web_port}/?url={url}"
     rr.spawn(port=grpc_port, connect=False)
     return url, f"live view: a Rerun viewer listens on {url}"
 
