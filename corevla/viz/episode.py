@@ -308,6 +308,9 @@ def deliver(rec: rr.RecordingStream, blueprint: rrb.Blueprint, *, save: Path | N
         uri = rr.serve_grpc(grpc_port=grpc_port, default_blueprint=blueprint, recording=rec)
         rr.serve_web_viewer(web_port=web_port, open_browser=False, connect_to=uri)
         say(f"serving: open http://localhost:{web_port}/?url={uri} (Ctrl-C stops)")
+        import signal
+
+        signal.signal(signal.SIGTERM, signal.default_int_handler)  # stop on SIGTERM as on Ctrl-C
         try:
             while True:
                 time.sleep(3600)
