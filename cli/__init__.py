@@ -10,6 +10,8 @@ module                    commands
 :mod:`cli.learner`        ``pretrain``, ``learn``, ``learner serve``
 :mod:`cli.gate`           ``bench`` (the closed-loop benchmark), ``gate`` (the regression gate)
 :mod:`cli.view`           ``view`` (an episode, a takeover or a round in Rerun)
+:mod:`cli.health`         ``health`` (is a role up: its liveliness token)
+:mod:`cli.router`         ``router`` (a zenoh router for runs on several machines)
 ========================  =========================================================
 
 Every command takes ``--config FILE``, ``--set KEY.PATH=VALUE`` (repeatable) and
@@ -27,7 +29,7 @@ from typing import Annotated
 
 import typer
 
-from cli import actors, gate, learner, queue, registry, run, view
+from cli import actors, gate, health, learner, queue, registry, router, run, view
 from cli.common import handle_errors, out
 
 app = typer.Typer(no_args_is_help=True, pretty_exceptions_enable=False,
@@ -70,6 +72,8 @@ app.add_typer(learner.app, name="learner")
 app.command("bench")(gate.bench)
 app.command("gate")(gate.gate)
 app.command("view")(view.view)
+app.command("health")(health.health)
+app.command("router")(router.router)
 
 
 def main() -> None:

@@ -13,14 +13,15 @@ from cli.common import ConfigOpt, ConnectOpt, JsonOpt, SetOpt, WorkdirOpt, emit_
 @handle_errors
 def actor(config: ConfigOpt = None, set_: SetOpt = None, workdir: WorkdirOpt = None,
           connect: Annotated[Optional[list[str]], typer.Option(help="Zenoh endpoint to connect to (repeatable), e.g. tcp/127.0.0.1:7447.")] = None,
-          ident: Annotated[str, typer.Option("--id", help="Actor id (unique in the run).")] = "actor-0",
-          index: Annotated[int, typer.Option(help="Actor index: decorrelates its episode plan from the others.")] = 0,
+          ident: Annotated[str, typer.Option("--id", help="Actor id (unique in the run); 'auto': actor-<hostname>, for replicas started from one spec.")] = "actor-0",
+          index: Annotated[Optional[int], typer.Option(help="Actor index: decorrelates its episode plan from the others (default: N of an id actor-N, else derived from the id).")] = None,
           episodes: Annotated[Optional[int], typer.Option(help="Stop after N episodes (default: actor.episodes).")] = None,
           forever: Annotated[bool, typer.Option(help="Drive until killed.")] = False) -> None:
     """Start one actor role, alone, connected to a zenoh endpoint."""
-    from orchestrator.wiring import run_actor_role
+    from orchestrator.wiring import actor_identity, run_actor_role
 
     cfg = load_cfg(config, set_, workdir)
+    ident, index = actor_identity(ident, index)
     run_actor_role(cfg, ident, index, list(connect or cfg.zenoh.connect), None if forever else (episodes or cfg.actor.episodes))
 
 

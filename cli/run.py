@@ -195,7 +195,13 @@ def _controller_alone(cfg, connect: list[str], as_json: bool) -> None:
         learner.wait_ready(60.0)
         registry = RemoteRegistry(session, keys, timeout=cfg.registry.timeout,
                                   chunk_bytes=cfg.registry.chunk_kib * 1024)
-        rounds = Controller(cfg, registry, queue, learner, say=say).run(stop=stop_on_signals())
+        from corevla.transport import Heartbeat
+
+        beat = Heartbeat(session, keys, "controller", "controller-0")  # readiness: `corevla health --role controller`
+        try:
+            rounds = Controller(cfg, registry, queue, learner, say=say).run(stop=stop_on_signals())
+        finally:
+            beat.close()
     finally:
         session.close()
     if as_json:

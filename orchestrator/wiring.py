@@ -351,5 +351,21 @@ def run_learner_role(cfg: CorevlaConfig, connect: list[str] | None, *, method=No
         session.close()
 
 
+def actor_identity(ident: str, index: int | None) -> tuple[str, int]:
+    """An actor's id and plan index: ``auto`` is ``actor-<hostname>`` (replicas of one
+    Deployment or compose service each get their own); the index defaults to N of ``actor-N``,
+    else a stable hash of the id, so replicas drive different episode plans."""
+    import re
+    import socket
+    import zlib
+
+    if ident == "auto":
+        ident = f"actor-{socket.gethostname()}"
+    if index is None:
+        m = re.fullmatch(r"actor-(\d+)", ident)
+        index = int(m.group(1)) if m else zlib.crc32(ident.encode()) % 1_000_000
+    return ident, index
+
+
 def worker_id(kind: WorkerKind | str, ident: str | None = None) -> str:
     return ident or f"{WorkerKind(kind).value}-{os.getpid()}"
