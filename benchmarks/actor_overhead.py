@@ -78,7 +78,13 @@ def main() -> None:
     ap.add_argument("--rounds", type=int, default=3, help="passes over the seeds (machine noise)")
     ap.add_argument("--family-seeds", type=int, default=5)
     ap.add_argument("--out", default=str(RESULTS / "actor_overhead"))
+    ap.add_argument("--replot", action="store_true", help="only redraw the plot (and the .md) from --out's .json")
     args = ap.parse_args()
+    out = Path(args.out)
+    if args.replot:
+        doc = json.loads(out.with_suffix(".json").read_text())
+        out.with_suffix(".md").write_text(render(doc) + plot(doc, out))
+        return
     torch.set_num_threads(1)
     suite = ScenarioSuite.default()
     fam = suite.get(args.scenario)
@@ -132,21 +138,39 @@ def main() -> None:
         fam_writer.close()
     doc = {"overhead": overhead, "per_family": per_family,
            "note": "decision steps (2 Hz policy, 10 Hz simulation: 5 simulator frames per step); one process"}
-    out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     out.with_suffix(".json").write_text(json.dumps(doc, indent=1))
-    q1, _, q3 = overhead["ratio_paired_quartiles"]
-    lines = [f"Actor overhead on `{fam.name}`, {args.seeds} gate seeds x {args.rounds} rounds, same trajectories: "
-             f"bare loop {rate['bare']:.1f} steps/s, full actor (network inference + detectors + digest + MCAP "
-             f"through its writer process) {rate['actor']:.1f} steps/s, ratio **{overhead['ratio']:.3f}**; median of "
-             f"the paired per-episode ratios {overhead['ratio_median_paired']:.3f} (quartiles {q1:.3f}-{q3:.3f}). "
-             f"The writer process used {writer_ms:.2f} ms of CPU per step on the other core. Recording in the "
-             f"actor's own process instead: {rate['in_process']:.1f} steps/s, ratio {overhead['in_process_ratio']:.3f} "
-             f"(paired median {overhead['in_process_ratio_median_paired']:.3f}).", "",
+    md = render(doc) + plot(doc, out)
+    out.with_suffix(".md").write_text(md)
+    print(md)
+
+
+def render(doc: dict) -> str:
+    o = doc["overhead"]
+    q1, _, q3 = o["ratio_paired_quartiles"]
+    lines = [f"Actor overhead on `{o['scenario']}`, {o['seeds']} gate seeds x {o['rounds']} rounds, same trajectories: "
+             f"bare loop {o['bare_steps_per_s']:.1f} steps/s, full actor (network inference + detectors + digest + MCAP "
+             f"through its writer process) {o['actor_steps_per_s']:.1f} steps/s, ratio **{o['ratio']:.3f}**; median of "
+             f"the paired per-episode ratios {o['ratio_median_paired']:.3f} (quartiles {q1:.3f}-{q3:.3f}). "
+             f"The writer process used {o['writer_cpu_ms_per_step']:.2f} ms of CPU per step on the other core. "
+             f"Recording in the actor's own process instead: {o['in_process_steps_per_s']:.1f} steps/s, ratio "
+             f"{o['in_process_ratio']:.3f} (paired median {o['in_process_ratio_median_paired']:.3f}).", "",
              "| family | bare loop, IDLE (steps/s) | actor, idm + detectors + MCAP (steps/s) |", "|---|---|---|"]
-    lines += [f"| {k} | {v['bare_idle_steps_per_s']:.0f} | {v['actor_idm_steps_per_s']:.0f} |" for k, v in per_family.items()]
-    out.with_suffix(".md").write_text("\n".join(lines) + "\n")
-    print("\n".join(lines))
+    lines += [f"| {k} | {v['bare_idle_steps_per_s']:.0f} | {v['actor_idm_steps_per_s']:.0f} |"
+              for k, v in doc["per_family"].items()]
+    return "\n".join(lines) + "\n"
+
+
+def plot(doc: dict, out: Path) -> str:
+    """Decision steps per second per family, the bare loop against the actor; the Markdown that embeds it."""
+    from corevla.viz.plots import grouped_bars
+
+    fams = list(doc["per_family"])
+    path = out.with_name(out.name + ".png")
+    grouped_bars(fams, {"bare loop (IDLE)": [doc["per_family"][f]["bare_idle_steps_per_s"] for f in fams],
+                        "actor (idm, detectors, MCAP)": [doc["per_family"][f]["actor_idm_steps_per_s"] for f in fams]},
+                 path, title="decision steps per second, one process", ylabel="steps/s")
+    return f"\n![steps per second per family, bare loop against the actor]({path.name})\n"
 
 
 if __name__ == "__main__":
