@@ -61,6 +61,47 @@ def _log(path: Path):
     return say
 
 
+#: which waiting job a free worker takes first: the pool heads the sweep's chain of jobs, the
+#: short evaluations and sweep rounds come next, the long loops fill the gaps
+PRIORITY = {"pool": 0, "oracle": 1, "sweep": 2, "eval": 3, "loop": 4}
+
+
+class Scheduler:
+    """At most ``jobs`` jobs on the process pool at once, the most urgent waiting one first
+    (:data:`PRIORITY`, then the order they were added): a pool executor alone runs its queue in
+    order, so the sweep's rounds would wait behind every loop submitted before them."""
+
+    def __init__(self, pool, jobs: int) -> None:
+        self.pool, self.jobs = pool, jobs
+        self.waiting: list[tuple[int, int, tuple, object, tuple]] = []
+        self.running: dict = {}
+        self._seq = 0
+
+    def add(self, what: tuple, fn, *args) -> None:
+        import heapq
+
+        heapq.heappush(self.waiting, (PRIORITY[what[0]], self._seq, what, fn, args))
+        self._seq += 1
+        self._fill()
+
+    def _fill(self) -> None:
+        import heapq
+
+        while self.waiting and len(self.running) < self.jobs:
+            _, _, what, fn, args = heapq.heappop(self.waiting)
+            self.running[self.pool.submit(fn, *args)] = what
+
+    def __bool__(self) -> bool:
+        return bool(self.waiting or self.running)
+
+    def next_done(self) -> tuple[tuple, object]:
+        """The next job to finish: (what, its result); a free worker takes the next waiting job."""
+        fut = next(as_completed(self.running))
+        what = self.running.pop(fut)
+        self._fill()
+        return what, fut.result()
+
+
 def _single_thread() -> None:
     import torch
 
@@ -574,25 +615,20 @@ def main() -> None:
     evals = work / "evals"
     loops: dict[tuple[str, int], dict] = {}
     with ProcessPoolExecutor(args.jobs, mp_context=get_context("spawn")) as pool:
-        futs = {}
+        jobs = Scheduler(pool, args.jobs)
         pool_wds = [work / "pool-collected", work / "pool-held-out"]
         if budgets:
-            futs[pool.submit(job_pool, str(base), str(pool_wds[0]), COLLECTED, args.pool_episodes, 1001)] = ("pool",)
-        futs[pool.submit(job_pool, str(base), str(pool_wds[1]), HELD_OUT, max(args.pool_episodes // 6, 10),
-                         1002)] = ("pool",)
-        futs[pool.submit(job_eval, base_root, "v1", args.report_seeds, str(evals / "v1.json"))] = ("eval", "v1")
-        futs[pool.submit(job_eval, None, "idm", args.report_seeds, str(evals / "idm.json"))] = ("eval", "idm")
-        for m in methods:  # after the pool, which heads the sweep's chain of jobs
+            jobs.add(("pool",), job_pool, str(base), str(pool_wds[0]), COLLECTED, args.pool_episodes, 1001)
+        jobs.add(("pool",), job_pool, str(base), str(pool_wds[1]), HELD_OUT, max(args.pool_episodes // 6, 10), 1002)
+        jobs.add(("eval", "v1"), job_eval, base_root, "v1", args.report_seeds, str(evals / "v1.json"))
+        jobs.add(("eval", "idm"), job_eval, None, "idm", args.report_seeds, str(evals / "idm.json"))
+        for m in methods:
             for s in seeds:
-                futs[pool.submit(job_loop, str(base), str(work / "loops" / f"{m}-s{s}"), m, s, args.rounds,
-                                 args.takeovers, (args.gate_look_seeds, args.gate_max_seeds))] = ("loop", m, s)
-        pending = set(futs)
+                jobs.add(("loop", m, s), job_loop, str(base), str(work / "loops" / f"{m}-s{s}"), m, s, args.rounds,
+                         args.takeovers, (args.gate_look_seeds, args.gate_max_seeds))
         sweeps = []
-        while pending:
-            fut = next(as_completed(pending))
-            pending.discard(fut)
-            what = futs[fut]
-            res = fut.result()
+        while jobs:
+            what, res = jobs.next_done()
             if what[0] == "loop":
                 loops[(what[1], what[2])] = res
                 say(f"loop {what[1]} seed {what[2]}: " + ", ".join(f"r{r['number']} {r['verdict']}" for r in res["rounds"])
@@ -600,35 +636,27 @@ def main() -> None:
                 for r in res["rounds"]:
                     if r["candidate"]:
                         key = f"{what[1]}-s{what[2]}-{r['candidate'].split('@')[-1]}"
-                        f = pool.submit(job_eval, str(Path(res["workdir"]) / "registry"), r["candidate"],
-                                        args.report_seeds, str(evals / f"{key}.json"))
-                        futs[f] = ("eval", key)
-                        pending.add(f)
+                        jobs.add(("eval", key), job_eval, str(Path(res["workdir"]) / "registry"), r["candidate"],
+                                 args.report_seeds, str(evals / f"{key}.json"))
             elif what[0] == "pool":
                 say(f"pool {res['families']}: {res['answered']} answered takeovers in {res['episodes']} episodes")
                 if res["families"] == COLLECTED:
                     for b in budgets:
                         for m in ("dpo", "bc"):
-                            f = pool.submit(job_sweep, str(base), str(pool_wds[0]), str(work / "sweep" / f"{m}-{b}"),
-                                            m, b, args.report_seeds)
-                            futs[f] = ("sweep", m, b)
-                            pending.add(f)
+                            jobs.add(("sweep", m, b), job_sweep, str(base), str(pool_wds[0]),
+                                     str(work / "sweep" / f"{m}-{b}"), m, b, args.report_seeds)
             elif what[0] == "eval" and what[1] == "idm":
                 say(f"eval idm: {sum(r['success'] for r in res['rows'])}/{len(res['rows'])}")
-                f = pool.submit(job_oracle, str(evals / "idm.json"), str(evals / "oracle.json"))
-                futs[f] = ("oracle",)
-                pending.add(f)
+                jobs.add(("oracle",), job_oracle, str(evals / "idm.json"), str(evals / "oracle.json"))
             elif what[0] == "sweep":
                 sweeps.append(res)
                 say(f"sweep {what[1]} at {what[2]}: {res['version']} ({res['steps']} steps)")
                 both = {s["method"]: s for s in sweeps if s["budget"] == res["budget"]}
                 if what[1] in ("dpo", "bc") and "dpo" in both and "bc" in both and both["dpo"]["steps"]:
                     epochs = equal_steps_epochs(both["dpo"], both["bc"])
-                    f = pool.submit(job_sweep, str(base), str(pool_wds[0]),
-                                    str(work / "sweep" / f"{EQUAL_STEPS}-{what[2]}"), "dpo", what[2],
-                                    args.report_seeds, epochs, EQUAL_STEPS)
-                    futs[f] = ("sweep", EQUAL_STEPS, what[2])
-                    pending.add(f)
+                    jobs.add(("sweep", EQUAL_STEPS, what[2]), job_sweep, str(base), str(pool_wds[0]),
+                             str(work / "sweep" / f"{EQUAL_STEPS}-{what[2]}"), "dpo", what[2], args.report_seeds,
+                             epochs, EQUAL_STEPS)
             else:
                 say(f"{what[0]} {what[1] if len(what) > 1 else ''}: {len(res['rows'])} episodes in "
                     f"{res['wall_s']:.0f} s")

@@ -97,3 +97,30 @@ def test_the_report_names_each_target_with_its_figure_and_draws_the_plots(tmp_pa
     assert [t.split("— ")[-1] for t in efficacy.targets(doc)[:3]] == ["missed by 18 points", "met", "met"]
     assert "| dpo | 20 |" in md and "| v1 | 50% |" in md
     assert json.loads((tmp_path / "efficacy.json").read_text())["methods"]["dpo"]["promotions"] == 2
+
+
+def test_the_scheduler_runs_the_most_urgent_waiting_job_first():
+    """A free worker takes the pool before an evaluation before a loop, whatever the order they came in."""
+    import threading
+    from concurrent.futures import ThreadPoolExecutor
+
+    started, gate = [], threading.Event()
+
+    def job(name):
+        started.append(name)
+        if name == "first loop":
+            gate.wait(10)
+        return name
+
+    with ThreadPoolExecutor(1) as pool:
+        jobs = efficacy.Scheduler(pool, 1)
+        jobs.add(("loop",), job, "first loop")  # a free worker: runs at once
+        jobs.add(("loop",), job, "second loop")
+        jobs.add(("eval",), job, "an evaluation")
+        jobs.add(("pool",), job, "the pool")
+        jobs.add(("sweep",), job, "a sweep round")
+        gate.set()
+        done = []
+        while jobs:
+            done.append(jobs.next_done()[1])
+    assert started == ["first loop", "the pool", "a sweep round", "an evaluation", "second loop"] == done
