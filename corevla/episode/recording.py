@@ -66,6 +66,8 @@ _ENTITY = _obj({"timestamp": _TIME, "frame_id": _STR, "id": _STR,
                 "arrows": _ANY_LIST, "cubes": {"type": "array", "items": _CUBE},
                 **{k: _ANY_LIST for k in ("spheres", "cylinders", "lines", "triangles",
                                           "texts", "models")}})
+_ACTION = {"step": _INT, "action": _STR, "action_index": {"type": ["integer", "null"]},
+           "probs": {"type": ["array", "null"], "items": _NUM}, "policy_version": _STR}
 # topic -> (schema name, JSON schema)
 _CHANNELS: dict[str, tuple[str, dict[str, Any]]] = {
     "/replay_key": ("corevla.ReplayKey", {"type": "object"}),
@@ -76,12 +78,8 @@ _CHANNELS: dict[str, tuple[str, dict[str, Any]]] = {
         "acceleration": _NUM, "lane": _INT, "crashed": _BOOL, "on_road": _BOOL}, False)),
     "/vehicles": ("foxglove.SceneUpdate", _obj({"deletions": _ANY_LIST,
                                                 "entities": {"type": "array", "items": _ENTITY}})),
-    "/action": ("corevla.Action", _obj({
-        "step": _INT, "action": _STR, "action_index": {"type": ["integer", "null"]},
-        "probs": {"type": ["array", "null"], "items": _NUM}, "policy_version": _STR})
-        | {"properties": {"step": _INT, "action": _STR, "action_index": {"type": ["integer", "null"]},
-                          "probs": {"type": ["array", "null"], "items": _NUM}, "policy_version": _STR,
-                          "attention": {"type": "array", "items": {"type": "array"}}}}),
+    "/action": ("corevla.Action", {**_obj(_ACTION), "properties": {  # attention: optional (network policies)
+        **_ACTION, "attention": {"type": "array", "items": {"type": "array"}}}}),
     "/failure": ("corevla.FailureEvent", _obj({
         "step": _INT, "time": _NUM, "reason": _STR, "severity": _NUM, "score": _NUM,
         "detail": {"type": "object"}})),

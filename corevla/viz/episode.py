@@ -137,8 +137,8 @@ def log_episode(rec: rr.RecordingStream, ep: RecordedEpisode, branch: Branch = B
             fail_at = f["step"]
             if fail_uid is None and uid is not None:
                 fail_uid = str(uid)
-    all_steps = [s for s in ep.steps]
-    path = np.array([[_ego_box(s)["x"], _ego_box(s)["y"]] for s in all_steps], dtype=float).reshape(-1, 2)
+    all_steps = ep.steps
+    path = np.array([[b["x"], b["y"]] for b in map(_ego_box, all_steps)], dtype=float).reshape(-1, 2)
     speeds = np.array([float(s["ego"].get("speed", 0.0)) for s in all_steps], dtype=float)
     first = next((i for i, s in enumerate(all_steps) if s["step"] >= from_step), len(all_steps))
     start = max(first - 1, 0)  # the path joins the prefix's last point
