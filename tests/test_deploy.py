@@ -15,8 +15,10 @@ from pathlib import Path
 import kubernetes_validate
 import pytest
 import yaml
+from typer.testing import CliRunner
 
-from tests.conftest import COREVLA, REPO, _cli_env
+from cli import app
+from tests.conftest import COREVLA, REPO
 
 K8S = REPO / "deploy" / "k8s"
 COMPOSE = REPO / "deploy" / "compose.yaml"
@@ -116,10 +118,10 @@ def test_every_role_the_deployments_start_is_a_command_that_parses():
         if key in seen:
             continue
         seen.add(key)
-        r = subprocess.run([COREVLA, *key, "--help"], capture_output=True, text=True, timeout=60, env=_cli_env())
-        assert r.returncode == 0, (key, r.stderr)
+        r = CliRunner().invoke(app, [*key, "--help"], env={"COLUMNS": "200", "NO_COLOR": "1"})
+        assert r.exit_code == 0, (key, r.output)
         for opt in (a.split("=")[0] for a in args if a.startswith("--")):
-            assert opt in r.stdout, (key, opt)  # every option the manifests pass exists
+            assert opt in r.output, (key, opt)  # every option the manifests pass exists
     assert {("router",), ("queue", "serve"), ("registry", "serve"), ("learner", "serve"), ("run",), ("actor",),
             ("takeover",)} <= seen
 
