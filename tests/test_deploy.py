@@ -7,7 +7,6 @@ from __future__ import annotations
 
 import copy
 import shutil
-import socket
 import subprocess
 import time
 from pathlib import Path
@@ -18,6 +17,7 @@ import yaml
 from typer.testing import CliRunner
 
 from cli import app
+from corevla.transport import free_port
 from tests.conftest import COREVLA, REPO
 
 K8S = REPO / "deploy" / "k8s"
@@ -126,14 +126,9 @@ def test_every_role_the_deployments_start_is_a_command_that_parses():
             ("takeover",)} <= seen
 
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
 
 def test_the_health_check_answers_for_a_running_role_only(cli, cli_popen, tmp_path):
-    port = _free_port()
+    port = free_port()
     router = cli_popen("router", "--listen", f"tcp/127.0.0.1:{port}")
     endpoint = f"tcp/127.0.0.1:{port}"
     queue = cli_popen("queue", "serve", "--connect", endpoint, "--workdir", tmp_path / "q")

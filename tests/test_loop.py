@@ -7,7 +7,6 @@ import json
 import os
 import shutil
 import signal
-import socket
 import subprocess
 import sys
 import time
@@ -21,16 +20,12 @@ from rerun.chunk import RrdReader
 from corevla.takeover import ItemState
 from registry.store import RegistryStore
 from takeover.queue_store import QueueStore
+from corevla.transport import free_port
 from tests.conftest import COREVLA, REPO, _cli_env
 
 PROFILE = REPO / "configs" / "test-profile.yaml"
 RERUN = Path(sys.executable).with_name("rerun")  # the viewer binary rerun-sdk installs
 
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 @pytest.fixture(scope="module")
@@ -187,7 +182,7 @@ def test_the_serial_loop_runs_the_same_rounds_in_one_process_and_resumes(bootstr
     cfg = load_config(PROFILE, ["run.serial=true", "loop.rounds=1"], wd)
     first = run_loop_serial(cfg)
     # The second run streams to a Rerun server on loopback that saves what it receives (--rerun).
-    port, live = _free_port(), tmp_path / "live.rrd"
+    port, live = free_port(), tmp_path / "live.rrd"
     server = subprocess.Popen([str(RERUN), "--save", str(live), "--port", str(port), "--bind", "127.0.0.1"],
                               stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     try:

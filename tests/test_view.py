@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import json
 import shutil
-import socket
 import subprocess
 import sys
 import time
@@ -30,6 +29,7 @@ from corevla.policy.network import build_policy, observation_spec
 from corevla.scenarios.suite import ScenarioSuite
 from corevla.takeover import Claim
 from takeover.oracle import oracle_answer
+from corevla.transport import free_port
 from tests.conftest import squash
 
 DETECTORS = CorevlaConfig().detectors
@@ -186,17 +186,12 @@ def test_the_episode_mcap_declares_foxglove_schemas_and_converts_with_rerun(epis
     assert {"/vehicles", "/lanes", "/log", "/ego"} <= set(RrdReader(out).store().schema().entity_paths())
 
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
 
 def test_a_run_streams_its_actors_live_to_a_viewer(cli, tmp_path):
     """``corevla run --rerun --rerun-url``: a Rerun server on loopback saving what it receives."""
     if not RERUN.is_file():
         pytest.skip(f"the rerun binary is not beside {sys.executable} (rerun-sdk installs it there)")
-    port, saved = _free_port(), tmp_path / "live.rrd"
+    port, saved = free_port(), tmp_path / "live.rrd"
     server = subprocess.Popen([str(RERUN), "--save", str(saved), "--port", str(port), "--bind", "127.0.0.1"],
                               stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
     try:

@@ -7,7 +7,7 @@ the viewer shows one recording: the first ``rerun.actors`` actors' episodes step
 ``wall_time``. Streaming never stops a role: a viewer that goes away costs nothing but the
 dropped messages.
 
-- ``actors/<id>/world/{lanes,ego,vehicles}``: the scene, ``actors/<id>/speed``, and the
+- ``actors/<id>/world/{lanes,vehicles}``: the scene (the ego among the vehicles, green), ``actors/<id>/speed``, and the
   detections and outcome in ``actors/<id>/log``;
 - ``loop/queue/<state>``: queue depth by state; ``loop/failures_per_min`` and
   ``loop/answers_per_min``; ``loop/champion_version``; ``loop/round_success/<family>``: the
