@@ -29,7 +29,7 @@ from typing import Annotated
 
 import typer
 
-from cli import actors, gate, health, learner, queue, registry, router, run, view
+from cli import actors, chaos, gate, health, learner, queue, registry, router, run, view
 from cli.common import handle_errors, out
 
 app = typer.Typer(no_args_is_help=True, pretty_exceptions_enable=False,
@@ -74,6 +74,7 @@ app.command("gate")(gate.gate)
 app.command("view")(view.view)
 app.command("health")(health.health)
 app.command("router")(router.router)
+app.command("chaos")(chaos.chaos)
 
 
 def main() -> None:

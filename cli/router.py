@@ -23,7 +23,8 @@ def router(listen: Annotated[Optional[list[str]], typer.Option(
 
     cfg = load_cfg(config, set_, workdir)
     eps = list(listen or cfg.zenoh.listen)
-    session = open_session("router", listen=eps, connect=list(connect or []), scouting=cfg.zenoh.scouting)
+    session = open_session("router", listen=eps, connect=list(connect or []), scouting=cfg.zenoh.scouting,
+                           security=cfg.zenoh)
     out.print(f"zenoh router {session.info.zid()} listening on {', '.join(eps)}"
               + (f", linked to {', '.join(connect)}" if connect else "") + "; Ctrl-C stops", highlight=False)
     stop = threading.Event()

@@ -198,14 +198,30 @@ def _controller_alone(cfg, connect: list[str], as_json: bool) -> None:
         from corevla.transport import Heartbeat
 
         beat = Heartbeat(session, keys, "controller", "controller-0")  # readiness: `corevla health --role controller`
+        controller = Controller(cfg, registry, queue, learner, say=say)
+        episodes = _count_episodes(session, keys, controller)  # a round's takeover rate, as the launcher counts it
         try:
-            rounds = Controller(cfg, registry, queue, learner, say=say).run(stop=stop_on_signals())
+            rounds = controller.run(stop=stop_on_signals())
         finally:
+            episodes.undeclare()
             beat.close()
     finally:
         session.close()
     if as_json:
         emit_json([r.model_dump(mode="json") for r in rounds])
+
+
+def _count_episodes(session, keys, controller):
+    """Count the actors' episodes (and how many were flagged) into the controller's round."""
+    from corevla.schemas import EpisodeSummary, WireError, decode
+
+    def on_episode(sample) -> None:
+        try:
+            controller.note_episode(decode(sample.payload.to_bytes(), EpisodeSummary).flagged)
+        except WireError as exc:  # a bad message costs that message only
+            err.print(f"ignored a malformed episode summary on {sample.key_expr}: {exc}", highlight=False)
+
+    return session.declare_subscriber(keys.episode(), on_episode)
 
 
 @scenarios_app.command("list")

@@ -10,6 +10,16 @@ zenoh:
   - tcp/127.0.0.1:0
   connect: []
   scouting: false
+  tls:
+    root_ca: null
+    cert: null
+    key: null
+    mtls: false
+    verify_name: true
+  user: null
+  password_env: COREVLA_ZENOH_PASSWORD
+  users_file: null
+  acl: true
 scenarios:
   extra: []
   mix: {}

@@ -14,6 +14,7 @@ Example:
 from __future__ import annotations
 
 import enum
+import reprlib
 from pathlib import Path
 from typing import Any, Literal
 
@@ -51,12 +52,30 @@ class RunSection(_Frozen):
     serial: bool = Field(False, description="corevla run: every role in one process, no zenoh (debugging, fast tests)")
 
 
+class ZenohTls(_Frozen):
+    root_ca: Path | None = Field(None, description="CA certificate (PEM) the router's certificate is checked against "
+                                                   "(on a router with mtls: the clients')")
+    cert: Path | None = Field(None, description="this process's certificate (PEM): a router's for tls/ endpoints, "
+                                                "a client's with mtls")
+    key: Path | None = Field(None, description="the private key (PEM) of cert")
+    mtls: bool = Field(False, description="mutual TLS: the router asks every client for a certificate of root_ca")
+    verify_name: bool = Field(True, description="check the router's certificate names the host connected to")
+
+
 class ZenohSection(_Frozen):
     prefix: str = Field("corevla", pattern=r"^[A-Za-z0-9_-]+$", description="first key-expression chunk")
     listen: list[str] = Field(default_factory=lambda: ["tcp/127.0.0.1:0"],
                               description="endpoints the embedded router listens on (port 0: a free port)")
     connect: list[str] = Field(default_factory=list, description="endpoints of a router to join instead")
     scouting: bool = Field(False, description="multicast scouting (off: loopback runs stay private)")
+    tls: ZenohTls = ZenohTls()
+    user: str | None = Field(None, description="user name for the router's authentication, <role>[-<name>] "
+                                               "(see corevla.security); the password comes from password_env")
+    password_env: str = Field("COREVLA_ZENOH_PASSWORD", pattern=r"^[A-Za-z_][A-Za-z0-9_]*$",
+                              description="environment variable holding the password of user")
+    users_file: Path | None = Field(None, description="router: zenoh user:password file; clients without a valid "
+                                                      "pair are refused")
+    acl: bool = Field(True, description="router with users_file: allow each user only its role's key expressions")
 
 
 class ScenariosSection(_Frozen):
@@ -220,7 +239,21 @@ class CorevlaConfig(_Frozen):
         return self.model_copy(update={"run": self.run.model_copy(update={"workdir": Path(workdir)})})
 
 
+MAX_CONFIG_BYTES = 1 << 20  # a config file beyond this is refused before it is read
+MAX_SET_BYTES = 64 << 10  # one --set KEY.PATH=VALUE beyond this is refused before it is parsed
+_SHOWN = reprlib.Repr()
+_SHOWN.maxlevel, _SHOWN.maxstring, _SHOWN.maxother = 3, 80, 80
+_SHOWN.maxlist = _SHOWN.maxtuple = _SHOWN.maxdict = _SHOWN.maxset = 6
+
+
+def _shown(value: Any) -> str:
+    """A bounded repr of a value from a config: a YAML alias bomb or a deep nesting prints short."""
+    return _SHOWN.repr(value)
+
+
 def _parse_set(item: str) -> tuple[list[str], Any]:
+    if len(item) > MAX_SET_BYTES:
+        raise ValueError(f"--set {item[:60]!r}…: {len(item)} characters is over the {MAX_SET_BYTES}-character limit")
     key, sep, raw = item.partition("=")
     if not sep or not key.strip():
         raise ValueError(f"--set {item!r}: expected KEY.PATH=VALUE, for example actor.count=4")
@@ -228,6 +261,8 @@ def _parse_set(item: str) -> tuple[list[str], Any]:
         value = yaml.safe_load(raw) if raw.strip() else ""
     except yaml.YAMLError as exc:
         raise ValueError(f"--set {item!r}: value is not valid YAML ({exc})") from exc
+    except RecursionError:  # PyYAML composes recursively
+        raise ValueError(f"--set {item[:60]!r}: value is nested too deeply") from None
     return key.strip().split("."), value
 
 
@@ -247,9 +282,9 @@ def describe_error(err: dict, root: type[BaseModel] | None = None) -> str:
     for an unknown key the keys allowed there."""
     loc = ".".join(str(p) for p in err["loc"])
     if err["type"] == "extra_forbidden":
-        return (f"{loc}: unknown key (value {err['input']!r}); allowed keys here: "
+        return (f"{loc}: unknown key (value {_shown(err['input'])}); allowed keys here: "
                 f"{', '.join(_allowed(err['loc'], root or CorevlaConfig))}")
-    return f"{loc}: {err['msg']} (got {err['input']!r})"
+    return f"{loc}: {err['msg']} (got {_shown(err['input'])})"
 
 
 def _allowed(loc: tuple, root: type[BaseModel]) -> list[str]:
@@ -293,10 +328,19 @@ def semantic_problems(scenarios: ScenariosSection | None, policy: str | None) ->
             parse_ref(policy[len(REGISTRY_PREFIX):])
         except CorevlaError as exc:
             problems.append(f"actor.policy: {exc}")
-    elif policy is not None and policy not in BUILTIN_POLICIES and not Path(policy).exists():
+    elif policy is not None and policy not in BUILTIN_POLICIES and not _is_path(policy):
         problems.append(f"actor.policy: {policy!r} is neither one of {', '.join(BUILTIN_POLICIES)}, an existing "
                         "checkpoint path, nor registry:REF (e.g. registry:@champion)")
     return problems
+
+
+def _is_path(text: str) -> bool:
+    """Whether ``text`` names an existing file or directory (False for one no OS could name:
+    a NUL byte, a name too long)."""
+    try:
+        return Path(text).exists()
+    except (OSError, ValueError):
+        return False
 
 
 def _loop_problems(cfg: CorevlaConfig) -> list[str]:
@@ -330,11 +374,19 @@ def read_yaml(path: str | Path | None, sets: list[str] | tuple[str, ...], option
     if path is not None:
         p = Path(path)
         try:
-            loaded = yaml.safe_load(p.read_text()) or {}
+            size = p.stat().st_size
+            if size > MAX_CONFIG_BYTES:
+                raise ConfigError([f"{option} {str(p)!r}: {size} bytes is over the {MAX_CONFIG_BYTES}-byte limit "
+                                   "of a config file"])
+            loaded = yaml.safe_load(p.read_text(encoding="utf-8")) or {}
         except OSError as exc:
             raise ConfigError([f"{option} {str(p)!r}: cannot read ({exc.strerror})"]) from exc
+        except UnicodeDecodeError as exc:
+            raise ConfigError([f"{option} {str(p)!r}: not UTF-8 text ({exc})"]) from exc
         except yaml.YAMLError as exc:
             raise ConfigError([f"{option} {str(p)!r}: not valid YAML ({exc})"]) from exc
+        except RecursionError:  # PyYAML composes recursively
+            raise ConfigError([f"{option} {str(p)!r}: YAML nested too deeply"]) from None
         if not isinstance(loaded, dict):
             raise ConfigError([f"{option} {str(p)!r}: expected a mapping at the top, got {type(loaded).__name__}"])
         data = loaded

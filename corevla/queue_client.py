@@ -10,6 +10,7 @@ report acknowledged just before a crash and resubmitted is not queued twice.
 from __future__ import annotations
 
 import logging
+import os
 import queue
 import threading
 import time
@@ -123,8 +124,20 @@ class Spool:
         self.dir = Path(directory)
         self.dir.mkdir(parents=True, exist_ok=True)
 
+    LEDGER = "flagged.log"  # every id ever spooled, one a line (what `corevla chaos` reconciles against)
+
     def put(self, report: FailureReport) -> Path:
-        return write_file_atomic(self.dir / f"{report.episode_id}.json", report.model_dump_json(by_alias=True).encode())
+        path = write_file_atomic(self.dir / f"{report.episode_id}.json", report.model_dump_json(by_alias=True).encode())
+        with open(self.dir / self.LEDGER, "a") as f:  # after the report is durable: a listed id is never lost
+            f.write(report.episode_id + "\n")
+            f.flush()
+            os.fsync(f.fileno())
+        return path
+
+    def flagged(self) -> list[str]:
+        """Every episode id this spool ever held (acknowledged or not), in order."""
+        p = self.dir / self.LEDGER
+        return [line for line in p.read_text().splitlines() if line] if p.is_file() else []
 
     def remove(self, episode_id: str) -> None:
         (self.dir / f"{episode_id}.json").unlink(missing_ok=True)

@@ -86,6 +86,9 @@ class GateVerdict(enum.StrEnum):
 class GateAnnotation(_Record):
     """The regression gate's verdict on a version, attached once it was gated."""
 
+    # sent to the registry and stored: NaN and infinity are not JSON (stored as null, unreadable)
+    model_config = ConfigDict(frozen=True, extra="forbid", populate_by_name=True, allow_inf_nan=False)
+
     verdict: GateVerdict
     report: str  # where the gate report lives (path or URL)
     at: float  # unix time [s]

@@ -10,13 +10,12 @@ Example:
 from __future__ import annotations
 
 import hashlib
-import json
 import logging
 from typing import Any, Callable
 
 import zenoh
 
-from corevla.errors import IntegrityError
+from corevla.errors import IntegrityError, ServiceUnavailable, WireError
 from corevla.registry_api import (
     DEFAULT_MODEL,
     AliasAtRequest,
@@ -40,11 +39,30 @@ from corevla.registry_api import (
     whoami,
 )
 from corevla.rpc import Request, RpcClient
+from corevla.schemas import decode, parse_json
 from corevla.transport import Keys
 
 log = logging.getLogger(__name__)
 
 DEFAULT_CHUNK = 1 << 20
+MAX_ATTACHMENT_BYTES = 4 << 10  # a blob reply's attachment is {"size", "offset"}: refused beyond this
+MAX_BLOB_BYTES = 2 << 30  # the service's upload limit (registry.service.MAX_UPLOAD_BYTES)
+
+
+def blob_size(attachment: bytes | None, sha256: str) -> int:
+    """The total size a blob reply's attachment announces; :class:`ServiceUnavailable` when it
+    is missing, over :data:`MAX_ATTACHMENT_BYTES`, not JSON, or not a size in 0..:data:`MAX_BLOB_BYTES`."""
+    what = f"the registry service's attachment to blob {sha256[:12]}"
+    if attachment is None:
+        raise ServiceUnavailable(f"{what} is missing; expected {{\"size\": N, \"offset\": O}}")
+    try:
+        doc = parse_json(attachment, what, limit=MAX_ATTACHMENT_BYTES)
+    except WireError as exc:
+        raise ServiceUnavailable(str(exc)) from None
+    size = doc.get("size") if isinstance(doc, dict) else None
+    if type(size) is not int or not 0 <= size <= MAX_BLOB_BYTES:
+        raise ServiceUnavailable(f"{what} announces size {size!r}; expected an integer in 0..{MAX_BLOB_BYTES}")
+    return size
 
 
 class RemoteRegistry:
@@ -119,7 +137,7 @@ class RemoteRegistry:
     def blob(self, sha256: str) -> bytes:
         """Download a blob in chunks (``window`` requests in flight) and check its SHA-256."""
         first = self.rpc.one(self.rpc.get("blob", sha256, f"offset=0;length={self.chunk_bytes}"), f"blob {sha256[:12]}")
-        size = int(json.loads(first.attachment.to_bytes())["size"])
+        size = blob_size(first.attachment.to_bytes() if first.attachment is not None else None, sha256)
         parts = [first.payload.to_bytes()]
         offsets = list(range(len(parts[0]), size, self.chunk_bytes))
         for i in range(0, len(offsets), self.window):
@@ -169,8 +187,8 @@ class RemoteRegistry:
 
         def handler(sample: zenoh.Sample) -> None:
             try:
-                move = AliasMove.model_validate_json(sample.payload.to_bytes())
-            except ValueError as exc:
+                move = decode(sample.payload.to_bytes(), AliasMove)
+            except WireError as exc:
                 log.warning("ignoring a malformed alias event on %s: %s", sample.key_expr, exc)
                 return
             callback(move)

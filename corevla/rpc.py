@@ -29,11 +29,14 @@ import zenoh
 from pydantic import BaseModel, ConfigDict
 
 from corevla.errors import CorevlaError, ServiceUnavailable, WireError, error_from_wire
+from corevla.schemas import parse_json
 from corevla.transport import ServiceKeys
 
 log = logging.getLogger(__name__)
 
 MAX_REQUEST_BYTES = 4 << 20  # a request larger than this is refused before it is parsed
+MAX_REPLY_BYTES = 1 << 30  # a client refuses a larger reply before parsing it (a page of takeovers: tens of MiB)
+MAX_ERROR_BYTES = 1 << 20  # a client refuses an error reply larger than this before it is parsed
 
 
 class Request(BaseModel):
@@ -86,6 +89,27 @@ def int_params(q: zenoh.Query) -> dict[str, int]:
         except ValueError:
             raise WireError(f"parameter {k}={v!r} is not an integer") from None
     return outd
+
+
+def parse_request(ops: dict[str, Op], name: str, raw: bytes) -> tuple[Op, Request]:
+    """The op ``name`` of ``ops`` and its request parsed from ``raw`` (what :class:`RpcServer`
+    does with every query before a handler runs): JSON only, at most :data:`MAX_REQUEST_BYTES`.
+
+    Raises:
+        WireError: an unknown op, a payload over the limit, not a JSON object, or not the op's request.
+    """
+    entry = ops.get(name)
+    if entry is None:
+        raise WireError(f"unknown op {name!r}; known: {', '.join(sorted(ops))}")
+    if len(raw) > MAX_REQUEST_BYTES:
+        raise WireError(f"op {name}: request of {len(raw)} bytes is over the {MAX_REQUEST_BYTES}-byte limit")
+    try:
+        return entry, entry.request.model_validate_json(raw or b"{}")
+    except pydantic.ValidationError as exc:
+        if exc.errors() and exc.errors()[0]["type"] in ("json_invalid", "model_type", "model_attributes_type"):
+            raise WireError(f"op {name}: the payload must be a JSON object of arguments "
+                            f"({validation_problems(exc, 1)})") from None
+        raise WireError(f"op {name}: {validation_problems(exc)}") from None
 
 
 RawHandler = Callable[[str, zenoh.Query], tuple[bytes, bytes | None]]
@@ -147,19 +171,7 @@ class RpcServer:
             q.reply_err(json.dumps(CorevlaError(f"{key}: storage error: {exc}").to_wire()).encode())
 
     def _rpc(self, name: str, q: zenoh.Query) -> Any:
-        entry = self.ops.get(name)
-        if entry is None:
-            raise WireError(f"unknown op {name!r}; known: {', '.join(sorted(self.ops))}")
-        raw = q.payload.to_bytes() if q.payload is not None else b""
-        if len(raw) > MAX_REQUEST_BYTES:
-            raise WireError(f"op {name}: request of {len(raw)} bytes is over the {MAX_REQUEST_BYTES}-byte limit")
-        try:
-            request = entry.request.model_validate_json(raw or b"{}")
-        except pydantic.ValidationError as exc:
-            if exc.errors() and exc.errors()[0]["type"] in ("json_invalid", "model_type", "model_attributes_type"):
-                raise WireError(f"op {name}: the payload must be a JSON object of arguments "
-                                f"({validation_problems(exc, 1)})") from None
-            raise WireError(f"op {name}: {validation_problems(exc)}") from None
+        entry, request = parse_request(self.ops, name, q.payload.to_bytes() if q.payload is not None else b"")
         return entry.handler(request)
 
     def close(self) -> None:
@@ -191,8 +203,8 @@ class RpcClient:
         if got.ok is None:
             raw = got.err.payload.to_bytes()
             try:
-                doc = json.loads(raw)
-            except ValueError:
+                doc = parse_json(raw, f"the {self.service}'s error reply to {what}", limit=MAX_ERROR_BYTES)
+            except WireError:
                 raise ServiceUnavailable(f"the {self.service} answered {what} with an unreadable error: "
                                          f"{raw[:200]!r}") from None
             raise error_from_wire(doc)
@@ -208,6 +220,7 @@ class RpcClient:
         payload = (request or Empty()).model_dump_json(by_alias=True).encode()
         sample = self.one(self.get("rpc", name, payload=payload), f"op {name}")
         try:
-            return json.loads(sample.payload.to_bytes())["result"]
-        except (ValueError, KeyError, TypeError) as exc:
+            return parse_json(sample.payload.to_bytes(), f"the {self.service}'s reply to {name}",
+                              limit=MAX_REPLY_BYTES)["result"]
+        except (WireError, KeyError, TypeError) as exc:
             raise ServiceUnavailable(f"the {self.service}'s reply to {name} is not a result object ({exc})") from exc

@@ -4,6 +4,8 @@ Every message is a frozen pydantic model with a ``schema`` tag (``corevla.<name>
 and is encoded as compact JSON. :func:`encode` refuses a message over
 :data:`MAX_MESSAGE_BYTES`; :func:`decode` turns bytes into a model or raises
 :class:`WireError` naming what was wrong, so a role can reply with an error and keep serving.
+Bytes from outside are only ever parsed as JSON (:func:`decode`, :func:`parse_json`), never
+unpickled; every parse is size-limited first.
 """
 
 from __future__ import annotations
@@ -19,6 +21,8 @@ from pydantic import BaseModel, ConfigDict, Field
 from corevla.errors import WireError
 
 MAX_MESSAGE_BYTES = 512 * 1024
+#: An episode id is also a file name (``<run>/failures/<id>.json``): no separators, no leading dot.
+EPISODE_ID_PATTERN = r"^[A-Za-z0-9_-][A-Za-z0-9_.-]{0,127}$"
 
 
 class FailureReason(enum.StrEnum):
@@ -38,7 +42,9 @@ class FailureReason(enum.StrEnum):
 
 
 class _Message(BaseModel):
-    model_config = ConfigDict(frozen=True, extra="forbid")
+    # NaN and infinity are not JSON: a message that took them would encode them as null, and the
+    # copy a receiver stores or forwards would no longer decode
+    model_config = ConfigDict(frozen=True, extra="forbid", allow_inf_nan=False)
 
 
 class ReplayKey(_Message):
@@ -86,7 +92,7 @@ class FailureReport(_Message):
     """A flagged episode, routed to the takeover queue: the worst detection and its replay key."""
 
     schema_: Literal["corevla.failure_report/1"] = Field("corevla.failure_report/1", alias="schema")
-    episode_id: str
+    episode_id: str = Field(pattern=EPISODE_ID_PATTERN)
     sender: str  # the actor that flagged it
     reason: FailureReason
     severity: float = Field(ge=0.0, le=1.0)
@@ -124,6 +130,19 @@ class EpisodeSummary(_Message):
     model_config = ConfigDict(frozen=True, extra="forbid", populate_by_name=True)
 
 
+class HeartbeatMessage(BaseModel):
+    """A role's progress heartbeat (``corevla.transport.Heartbeat``) as a reader sees it; fields
+    it does not know are ignored, so a sender may add some."""
+
+    model_config = ConfigDict(frozen=True, extra="ignore", allow_inf_nan=False)
+
+    role: str = Field(min_length=1, max_length=200)
+    id: str = Field(min_length=1, max_length=200)
+    seq: int = 0
+    time: float = 0.0  # unix time [s]
+    progress: dict[str, Any] = {}
+
+
 M = TypeVar("M", bound=BaseModel)
 
 
@@ -135,14 +154,38 @@ def encode(msg: BaseModel) -> bytes:
     return data
 
 
-def decode(data: bytes | str, model: type[M]) -> M:
-    """Parse and validate a message; raises :class:`WireError` naming every problem."""
-    size = len(data)
-    if size > MAX_MESSAGE_BYTES:
-        raise WireError(f"{model.__name__} message of {size} bytes is over the {MAX_MESSAGE_BYTES}-byte limit")
+def _as_bytes(data: bytes | bytearray | memoryview | str, what: str, limit: int) -> bytes:
+    """``data`` as bytes, refused before any copy or parse when over ``limit`` bytes."""
+    if len(data) > limit:  # a str has at least as many bytes as characters
+        raise WireError(f"{what} of {len(data)} bytes is over the {limit}-byte limit")
+    raw = data.encode("utf-8", "surrogatepass") if isinstance(data, str) else bytes(data)
+    if len(raw) > limit:
+        raise WireError(f"{what} of {len(raw)} bytes is over the {limit}-byte limit")
+    return raw
+
+
+def decode(data: bytes | str, model: type[M], *, limit: int = MAX_MESSAGE_BYTES) -> M:
+    """Parse and validate a message of at most ``limit`` bytes; raises :class:`WireError` naming every problem."""
+    raw = _as_bytes(data, f"{model.__name__} message", limit)
     try:
-        return model.model_validate_json(data)
+        return model.model_validate_json(raw)
     except pydantic.ValidationError as exc:
         from corevla.rpc import validation_problems
 
         raise WireError(f"malformed {model.__name__}: {validation_problems(exc)}") from exc
+
+
+def parse_json(data: bytes | str, what: str, *, limit: int = MAX_MESSAGE_BYTES) -> Any:
+    """The JSON value of ``data`` (bytes or text from outside, at most ``limit`` bytes).
+
+    Raises:
+        WireError: naming ``what``, when ``data`` is over the limit, not UTF-8, not JSON, or
+            nested too deeply to parse.
+    """
+    raw = _as_bytes(data, what, limit)
+    try:
+        return json.loads(raw)
+    except RecursionError:  # the C parser refuses, cleanly, beyond the interpreter's recursion limit
+        raise WireError(f"{what}: JSON nested too deeply to parse") from None
+    except ValueError as exc:  # JSONDecodeError, UnicodeDecodeError
+        raise WireError(f"{what}: not JSON ({exc})") from None

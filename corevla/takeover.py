@@ -73,12 +73,18 @@ class _Model(BaseModel):
     model_config = ConfigDict(frozen=True, extra="forbid", populate_by_name=True)
 
 
+class _Sent(_Model):
+    # what a worker sends: NaN and infinity are not JSON (they would be stored as null, and the
+    # stored answer would no longer read back)
+    model_config = ConfigDict(frozen=True, extra="forbid", populate_by_name=True, allow_inf_nan=False)
+
+
 def report_sha256(report: FailureReport) -> str:
     """The content hash a takeover record names its report by."""
     return hashlib.sha256(report.model_dump_json(by_alias=True).encode()).hexdigest()
 
 
-class AttentionTarget(_Model):
+class AttentionTarget(_Sent):
     """The object the takeover reacted to (e.g. lowest time to collision at the takeover point)."""
 
     uid: int | None
@@ -88,14 +94,14 @@ class AttentionTarget(_Model):
     how: str = "lowest-ttc"  # "failure-object", "lowest-ttc", "nearest", or "clicked" (a human)
 
 
-class TakeoverTry(_Model):
+class TakeoverTry(_Sent):
     start_step: int
     success: bool
     failure_reason: str | None
     steps: int
 
 
-class TakeoverRecord(_Model):
+class TakeoverRecord(_Sent):
     """A worker's answer to one failure report (the oracle's and the human's have this shape).
 
     The report itself is not repeated: ``episode_id`` and ``report_sha256`` name it (the queue

@@ -28,10 +28,14 @@ import json
 import socket
 import time
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import zenoh
 
 from corevla.errors import ConfigError
+
+if TYPE_CHECKING:
+    from corevla.config import ZenohSection
 
 
 @dataclass(frozen=True)
@@ -115,8 +119,11 @@ def concrete_endpoints(endpoints: list[str]) -> list[str]:
     return out
 
 
-def session_config(mode: str, listen: list[str] = (), connect: list[str] = (), scouting: bool = False) -> zenoh.Config:
-    """A zenoh config: ``mode`` peer / client / router, explicit endpoints, scouting off by default."""
+def session_config(mode: str, listen: list[str] = (), connect: list[str] = (), scouting: bool = False,
+                   security: "ZenohSection | None" = None) -> zenoh.Config:
+    """A zenoh config: ``mode`` peer / client / router, explicit endpoints, scouting off by default;
+    ``security`` (the ``zenoh`` config section) adds its TLS, user/password and access control
+    (:func:`corevla.security.apply`)."""
     if mode not in ("peer", "client", "router"):
         raise ConfigError([f"zenoh mode {mode!r}; expected peer, client or router"])
     cfg = zenoh.Config()
@@ -125,24 +132,44 @@ def session_config(mode: str, listen: list[str] = (), connect: list[str] = (), s
     cfg.insert_json5("connect/endpoints", json.dumps(list(connect)))
     cfg.insert_json5("scouting/multicast/enabled", json.dumps(bool(scouting)))
     cfg.insert_json5("scouting/gossip/enabled", json.dumps(bool(scouting)))
+    if security is not None:
+        from corevla import security as sec
+
+        sec.apply(cfg, security, mode)
     return cfg
 
 
-def open_session(mode: str, listen: list[str] = (), connect: list[str] = (), scouting: bool = False) -> zenoh.Session:
-    """Open a session; a connect endpoint that does not answer is a clear error."""
+def open_session(mode: str, listen: list[str] = (), connect: list[str] = (), scouting: bool = False,
+                 security: "ZenohSection | None" = None, *, config: zenoh.Config | None = None) -> zenoh.Session:
+    """Open a session; a connect endpoint that does not answer (or refuses our credentials or
+    certificate) is a clear error."""
     try:
-        return zenoh.open(session_config(mode, listen, connect, scouting))
+        return zenoh.open(config or session_config(mode, listen, connect, scouting, security))
     except zenoh.ZError as exc:
+        hint = ""
+        if connect and security is not None and (security.user or security.tls.root_ca):
+            hint = (" (or it refused this session's credentials or certificate: check zenoh.user, "
+                    f"${security.password_env} and zenoh.tls.root_ca)")
+        elif connect:
+            hint = " (is a router listening there? one with authentication refuses a client without zenoh.user)"
         raise ConfigError([f"cannot open a zenoh session (mode {mode}, listen {list(listen)}, "
-                           f"connect {list(connect)}): {exc}"]) from exc
+                           f"connect {list(connect)}): {exc}{hint}"]) from exc
 
 
-def open_client(connect: list[str], timeout: float = 60.0, scouting: bool = False) -> zenoh.Session:
-    """A client session, retrying while the router at ``connect`` is still starting (up to ``timeout`` s)."""
+def open_client(connect: list[str], timeout: float = 60.0, scouting: bool = False,
+                security: "ZenohSection | None" = None) -> zenoh.Session:
+    """A client session, retrying while the router at ``connect`` is still starting (up to ``timeout`` s).
+
+    A bad security setting (a missing certificate file, an unset password) fails at once;
+    refused credentials look like a router not yet up to zenoh, so they fail after ``timeout``.
+    """
     from corevla.retry import retry
 
-    return retry(lambda: open_session("client", connect=connect, scouting=scouting), on=(ConfigError,),
-                 max_wait_s=timeout, base_s=0.1, cap_s=1.0, what=f"connecting to {', '.join(connect)}")
+    zcfg = session_config("client", connect=connect, scouting=scouting, security=security)
+    return retry(lambda: open_session("client", connect=connect, scouting=scouting, security=security,
+                                      config=zcfg),
+                 on=(ConfigError,), max_wait_s=timeout, base_s=0.1, cap_s=1.0,
+                 what=f"connecting to {', '.join(connect)}")
 
 
 def put_reliable(session: zenoh.Session, key: str, payload: bytes) -> None:

@@ -249,9 +249,10 @@ def measure_pretrain(cfg: CorevlaConfig, plan: PretrainPlan, demos: Demonstratio
 
 
 def publish_pretrain(cfg: CorevlaConfig, registry: Registry, plan: PretrainPlan, demos: Demonstrations,
-                     fit: PretrainFit, measure: PretrainMeasure) -> PretrainPublication:
+                     fit: PretrainFit, measure: PretrainMeasure, *, set_champion: bool = True) -> PretrainPublication:
     """Keep the demonstrations (:func:`save_demos`), publish the clone with lineage (producer
-    ``pretrain``, the data manifest) and make it ``champion`` when the registry has none."""
+    ``pretrain``, the data manifest) and, with ``set_champion``, make it ``champion`` when the
+    registry has none (the learner role leaves that to the controller: only it moves ``champion``)."""
     lc = cfg.learner
     save_demos(cfg, demos.demos, demos.summaries, plan.nominal)
     hyper = {"epochs": lc.pretrain_epochs, "lr": lc.pretrain_lr, "batch_size": lc.batch_size, "seed": lc.seed,
@@ -267,7 +268,7 @@ def publish_pretrain(cfg: CorevlaConfig, registry: Registry, plan: PretrainPlan,
     record = registry.publish(weights_bytes(fit.net), plan.spec.model_dump(mode="json"), draft)
     champion = None
     key = f"{cfg.registry.model}@champion"
-    if key not in registry.aliases(cfg.registry.model):
+    if set_champion and key not in registry.aliases(cfg.registry.model):
         try:
             registry.set_alias("champion", record.label, expect="none", by="pretrain",
                                why="first version: the pre-stage clone")
@@ -279,7 +280,8 @@ def publish_pretrain(cfg: CorevlaConfig, registry: Registry, plan: PretrainPlan,
 
 
 def run_pretrain(cfg: CorevlaConfig, registry: Registry, *, episodes: int | None = None, device: str | None = None,
-                 say: Say | None = None, progress: ProgressFn | None = None) -> PretrainResult:
+                 say: Say | None = None, progress: ProgressFn | None = None,
+                 set_champion: bool = True) -> PretrainResult:
     """Plan, collect, clone + DAgger, measure, publish. Returns what ``corevla pretrain`` prints
     (:meth:`PretrainResult.to_json`).
 
@@ -291,7 +293,7 @@ def run_pretrain(cfg: CorevlaConfig, registry: Registry, *, episodes: int | None
     demos = collect_demonstrations(cfg, plan, say=say, progress=progress)
     fit = fit_pretrain(cfg, plan, demos, say=say, progress=progress)
     measure = measure_pretrain(cfg, plan, demos, fit, say=say, progress=progress)
-    pub = publish_pretrain(cfg, registry, plan, demos, fit, measure)
+    pub = publish_pretrain(cfg, registry, plan, demos, fit, measure, set_champion=set_champion)
     return PretrainResult(version=pub.version, champion=pub.champion, metrics=measure.metrics,
                           success=measure.success, dagger=fit.dagger, history=fit.history[-1] if fit.history else {},
                           states=demos.states + sum(d["states"] for d in fit.dagger), collect_s=demos.collect_s,

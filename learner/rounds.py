@@ -43,6 +43,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable, Sequence
 
+import pydantic
 import torch
 from tensordict import TensorDict
 
@@ -51,6 +52,7 @@ from corevla.durable import write_file_atomic
 from corevla.errors import BadInputError, IntegrityError
 from corevla.policy.checkpoint import weights_bytes
 from corevla.registry_api import Registry, SearchQuery, VersionDraft, VersionRecord, code_version, load_policy
+from corevla.rpc import validation_problems
 from corevla.scenarios import ScenarioSuite
 from corevla.scenarios.suite import FamilyKind
 from corevla.takeover import AnsweredTakeover, QueueItem, TakeoverQueue, all_answered
@@ -65,6 +67,7 @@ log = logging.getLogger(__name__)
 
 RETENTION_STATES = 4096  # at most this many nominal states in the retention set
 TAKEOVERS_FILE = "takeovers.jsonl"
+MAX_TAKEOVERS_FILE_BYTES = 256 << 20  # a --takeovers file beyond this is refused before it is read
 AGGREGATED_FILE = "aggregated.jsonl"
 Say = Callable[[str], None]
 
@@ -87,11 +90,19 @@ def read_takeovers(path: Path) -> list[AnsweredTakeover]:
         path = path / TAKEOVERS_FILE
     if not path.is_file():
         raise BadInputError(f"--takeovers {path}: no such file")
-    text = path.read_text()
+    size = path.stat().st_size
+    if size > MAX_TAKEOVERS_FILE_BYTES:
+        raise BadInputError(f"--takeovers {path}: {size} bytes is over the {MAX_TAKEOVERS_FILE_BYTES}-byte limit")
+    try:
+        text = path.read_text(encoding="utf-8")
+    except UnicodeDecodeError as exc:
+        raise BadInputError(f"--takeovers {path}: not UTF-8 text ({exc})") from None
     docs: list = []
     try:
         whole = json.loads(text)
         docs = whole if isinstance(whole, list) else [whole]
+    except RecursionError:  # the C parser refuses, cleanly, beyond the interpreter's recursion limit
+        raise BadInputError(f"--takeovers {path}: JSON nested too deeply to parse") from None
     except ValueError:
         for n, line in enumerate(text.splitlines(), 1):
             if line.strip():
@@ -99,6 +110,8 @@ def read_takeovers(path: Path) -> list[AnsweredTakeover]:
                     docs.append(json.loads(line))
                 except ValueError as exc:
                     raise BadInputError(f"{path}:{n}: not JSON ({exc})") from None
+                except RecursionError:
+                    raise BadInputError(f"{path}:{n}: JSON nested too deeply to parse") from None
     out = []
     for n, doc in enumerate(docs, 1):
         try:
@@ -108,9 +121,11 @@ def read_takeovers(path: Path) -> list[AnsweredTakeover]:
                     raise ValueError(f"queue item {item.id} is {item.state.value}, not answered")
                 doc = {"report": item.report, "record": item.record}
             out.append(AnsweredTakeover.model_validate(doc))
-        except ValueError as exc:
+        except pydantic.ValidationError as exc:  # its first line only says how many problems
             raise BadInputError(f"{path}: entry {n} is not an answered takeover (report and record): "
-                                f"{str(exc).splitlines()[0]}") from None
+                                f"{validation_problems(exc)}") from None
+        except ValueError as exc:
+            raise BadInputError(f"{path}: entry {n} is not an answered takeover (report and record): {exc}") from None
     return out
 
 

@@ -117,7 +117,7 @@ class LearnerWorker:
         if req is not None and req.get("job") == "pretrain":
             from learner.pretrain import run_pretrain
 
-            self._run(lambda: run_pretrain(self.cfg, self.registry, say=self.say,
+            self._run(lambda: run_pretrain(self.cfg, self.registry, say=self.say, set_champion=False,
                                            progress=lambda phase, d, t: self._beat(state="pretrain", phase=phase,
                                                                                    done=d, total=t)), req)
             return True

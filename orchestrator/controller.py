@@ -216,6 +216,11 @@ class Controller:
                 continue
             if not entry.get("ok"):
                 raise CorevlaError(f"the pre-stage failed: {entry.get('error')}")
+            try:  # the learner publishes; only the controller moves champion
+                self.registry.set_alias(CHAMPION, entry["version"], expect="none", by="controller",
+                                        why="first version: the pre-stage clone")
+            except AliasConflictError:  # set meanwhile (a restart after the move): theirs stands
+                pass
             self.state.bootstrapped = entry.get("version")
             self.state.bootstrap_s = time.time() - t0
             self.save()

@@ -34,12 +34,20 @@ from corevla.config import CorevlaConfig, dump_config
 from corevla.durable import write_file_atomic
 from corevla.errors import CorevlaError, ServiceUnavailable
 from corevla.retry import retry
-from corevla.schemas import EpisodeSummary, FailureReport, WireError, decode
+from corevla.schemas import EpisodeSummary, FailureReport, HeartbeatMessage, WireError, decode
 from corevla.takeover import ItemState, QueueStats, TakeoverQueue, WorkerKind
 from orchestrator import wiring
 from orchestrator.supervisor import RoleProcesses
 
 log = logging.getLogger(__name__)
+
+MAX_HEARTBEAT_BYTES = 64 << 10  # a heartbeat larger than this is refused before it is parsed
+
+
+def decode_heartbeat(data: bytes) -> HeartbeatMessage:
+    """A heartbeat sample's payload (:class:`~corevla.transport.Heartbeat`); :class:`WireError`
+    when it is over :data:`MAX_HEARTBEAT_BYTES`, not JSON, or lacks the role and id."""
+    return decode(data, HeartbeatMessage, limit=MAX_HEARTBEAT_BYTES)
 
 Say = Callable[[str], None]
 
@@ -166,7 +174,8 @@ def _run_processes(cfg: CorevlaConfig, run_dir: Path, progress, say: Say) -> Run
 
     keys = wiring.keys_of(cfg)
     if cfg.zenoh.connect:
-        session = open_session("client", connect=cfg.zenoh.connect, scouting=cfg.zenoh.scouting)
+        session = open_session("client", connect=cfg.zenoh.connect, scouting=cfg.zenoh.scouting,
+                               security=cfg.zenoh)
         endpoint = cfg.zenoh.connect[0]
     else:
         listen = concrete_endpoints(cfg.zenoh.listen)
@@ -447,8 +456,8 @@ def run_loop(cfg: CorevlaConfig, *, say: Say | None = None, on_tick: Callable[[L
                         controller.note_episode(ep.flagged)
                         episodes += 1
                     else:
-                        beat = json.loads(data)
-                        roles.beat(str(beat["role"]), str(beat["id"]))
+                        beat = decode_heartbeat(data)
+                        roles.beat(beat.role, beat.id)
                 except (WireError, ValueError, KeyError, TypeError) as exc:
                     log.warning("ignored a malformed %s message: %s", kind, exc)
             if stop.is_set():

@@ -61,16 +61,17 @@ def client_session(cfg: CorevlaConfig, connect: list[str] | None = None, *, wait
     if not eps:
         raise BadInputError("no zenoh endpoint to talk to: give --connect ENDPOINT (the one a service printed) "
                             "or set zenoh.connect")
-    return open_client(eps, timeout=wait_s, scouting=cfg.zenoh.scouting)
+    return open_client(eps, timeout=wait_s, scouting=cfg.zenoh.scouting, security=cfg.zenoh)
 
 
 def service_session(cfg: CorevlaConfig, listen: list[str] | None = None, connect: list[str] | None = None):
     """The session of a service role: a client of ``connect``, else a router on ``listen``
     (default ``zenoh.listen``; port 0 → a free port). Returns (session, endpoints, how)."""
     if connect:
-        return open_client(list(connect), scouting=cfg.zenoh.scouting), list(connect), "connected to"
+        return (open_client(list(connect), scouting=cfg.zenoh.scouting, security=cfg.zenoh), list(connect),
+                "connected to")
     eps = concrete_endpoints(list(listen or cfg.zenoh.listen))
-    return open_session("router", listen=eps, scouting=cfg.zenoh.scouting), eps, "listening on"
+    return open_session("router", listen=eps, scouting=cfg.zenoh.scouting, security=cfg.zenoh), eps, "listening on"
 
 
 # -- the durable services ---------------------------------------------------------------------
@@ -342,8 +343,10 @@ def run_learner_role(cfg: CorevlaConfig, connect: list[str] | None, *, method=No
             worker = build_learner(cfg, queue, registry, method=method, say=say, auto=auto, ident=ident)
             worker.serve(session, keys_of(cfg))
             try:
-                say(f"learner worker {worker.ident}: method {worker.method.value}, base {cfg.learner.base}, a round "
-                    f"at {cfg.learner.trigger_takeovers} answered takeovers; keys {keys_of(cfg).learner.rpc()}; ready")
+                when = (f"a round at {cfg.learner.trigger_takeovers} answered takeovers" if auto
+                        else "rounds when the controller asks")
+                say(f"learner worker {worker.ident}: method {worker.method.value}, base {cfg.learner.base}, {when}; "
+                    f"keys {keys_of(cfg).learner.rpc()}; ready")
                 return worker.run(once=once, stop=stop)
             finally:
                 worker.close()

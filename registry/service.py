@@ -59,6 +59,7 @@ from registry.store import RegistryStore, sha256_hex
 log = logging.getLogger(__name__)
 
 DEFAULT_CHUNK = 1 << 20
+MAX_CHUNK_BYTES = 16 << 20  # one blob or upload query carries at most this much (registry.chunk_kib <= 16384)
 MAX_UPLOAD_BYTES = 2 << 30
 _SHA_RE = re.compile(r"^[0-9a-f]{64}$")
 
@@ -172,9 +173,11 @@ class RegistryService:
     def _blob(self, sha: str, q: zenoh.Query) -> tuple[bytes, bytes]:
         self._sha(sha)
         p = int_params(q)
-        data = self.cache.get(self.store, sha)
         offset, length = p.get("offset", 0), p.get("length", DEFAULT_CHUNK)
-        if offset < 0 or length <= 0 or offset > len(data):
+        if not 0 < length <= MAX_CHUNK_BYTES:
+            raise WireError(f"blob {sha[:12]}: length={length}; expected 1..{MAX_CHUNK_BYTES} bytes per query")
+        data = self.cache.get(self.store, sha)
+        if offset < 0 or offset > len(data):
             raise WireError(f"blob {sha[:12]}: range offset={offset} length={length} outside 0..{len(data)}")
         return data[offset:offset + length], json.dumps({"size": len(data), "offset": offset}).encode()
 
@@ -185,6 +188,9 @@ class RegistryService:
         if offset is None or size is None or not (0 <= offset <= size <= MAX_UPLOAD_BYTES):
             raise WireError(f"upload {sha[:12]}: needs offset and size with 0 <= offset <= size <= {MAX_UPLOAD_BYTES}")
         chunk = q.payload.to_bytes() if q.payload is not None else b""
+        if len(chunk) > MAX_CHUNK_BYTES:
+            raise WireError(f"upload {sha[:12]}: a chunk of {len(chunk)} bytes is over the "
+                            f"{MAX_CHUNK_BYTES}-byte limit")
         if offset + len(chunk) > size:
             raise WireError(f"upload {sha[:12]}: chunk at {offset} of {len(chunk)} bytes runs past size {size}")
         if self.store.has_blob(sha):

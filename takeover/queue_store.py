@@ -310,6 +310,9 @@ class QueueStore:
             row = self._conn.execute("SELECT id, report FROM items WHERE state='claimed' AND lease_id=?",
                                      (record.lease_id,)).fetchone()
         if row is None:
+            again = self._answered_under(record)
+            if again is not None:  # a retried answer (the reply to the first was lost): the same result
+                return again
             raise LeaseError(f"answer for lease {record.lease_id!r}: no item is claimed under it (unknown, expired and "
                              "returned, or already answered)")
         item_id, report_json = row
@@ -330,6 +333,16 @@ class QueueStore:
                                              else f": {record.outcome_reason}")
             self._event(db, item_id, ItemState.ANSWERED, now, record.worker_id, detail)
         return self.show(item_id)
+
+    def _answered_under(self, record: TakeoverRecord) -> QueueItem | None:
+        """The item ``record`` answers when this very record was already committed (a retry)."""
+        with self._lock:
+            row = self._conn.execute("SELECT state, record FROM items WHERE id=?", (record.episode_id,)).fetchone()
+        if row is None or row[0] not in (ItemState.ANSWERED.value, ItemState.CONSUMED.value) or not row[1]:
+            return None
+        if json.loads(row[1]) != json.loads(record.model_dump_json(by_alias=True)):
+            return None  # another answer under a spent lease: refused
+        return self.show(record.episode_id)
 
     def answered(self, limit: int = 100, after: str | None = None) -> TakeoverPage:
         """A page of answered takeovers (report and record), highest priority first.

@@ -15,6 +15,7 @@ from typing import Callable
 
 from corevla.config import CorevlaConfig
 from corevla.errors import ServiceUnavailable
+from corevla.retry import retry
 from corevla.scenarios.suite import ScenarioSuite
 from corevla.takeover import (
     AnswerRejected,
@@ -28,6 +29,8 @@ from corevla.takeover import (
 )
 
 log = logging.getLogger(__name__)
+
+ANSWER_RETRY_S = 120.0  # how long an answer is retried while the queue is unreachable (a restart)
 
 AnswerFn = Callable[[Claim], TakeoverRecord]
 
@@ -103,7 +106,13 @@ class TakeoverWorker:
         while max_items is None or c["answered"] + c["refused"] + c["rejected"] < max_items:
             if stop is not None and stop.is_set():
                 break
-            claim = self.queue.claim(self.worker_id, self.kind)
+            try:
+                claim = self.queue.claim(self.worker_id, self.kind)
+            except ServiceUnavailable as exc:  # the queue is restarting: wait, never give up on it
+                self.say(f"{self.worker_id}: {exc}; trying again")
+                self._progress("waiting for the queue")
+                (stop.wait if stop is not None else time.sleep)(self.idle_poll_s)
+                continue
             if claim is None:
                 if until_empty:
                     break
@@ -141,8 +150,9 @@ class TakeoverWorker:
                 c["lost_leases"] += 1
                 self.say(f"{who}: lost the lease on {claim.item_id}: {keeper.lost}")
                 return "lost"
-            try:
-                self.queue.answer(record)
+            try:  # a retried answer is harmless: the queue returns the first one's result
+                retry(lambda: self.queue.answer(record), on=(ServiceUnavailable,), max_wait_s=ANSWER_RETRY_S,
+                      what=f"answering {claim.item_id}")
             except (AnswerRejected, LeaseError) as exc:
                 c["refused"] += 1
                 self.say(f"{who}: answer for {claim.item_id} refused: {exc}")

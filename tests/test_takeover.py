@@ -179,6 +179,20 @@ def test_an_answer_for_another_report_is_rejected(queue, failure):
         queue.answer(record_for(c, lease_id="forged"))
 
 
+def test_a_retried_answer_returns_the_first_result_and_a_stale_lease_is_still_refused(queue, failure):
+    queue.submit(failure)
+    c = queue.claim("w", WorkerKind.ORACLE)
+    record = record_for(c)
+    first = queue.answer(record)
+    again = queue.answer(record)  # the reply to the first was lost: the worker sends it again
+    assert again.state == first.state == ItemState.ANSWERED and again.id == first.id
+    assert queue.stats().depth["answered"] == 1
+    with pytest.raises(LeaseError):
+        queue.answer(record_for(c, lease_id="another-lease"))
+    with pytest.raises(LeaseError):  # a different answer under the spent lease is not a retry
+        queue.answer(record_for(c, takeover_actions=[2, 2]))
+
+
 def test_unknown_items_name_the_known_ones(queue, failure):
     queue.submit(failure)
     with pytest.raises(NotFoundError, match=f"did you mean {failure.episode_id}"):
@@ -322,8 +336,9 @@ def test_service_refuses_bad_input_and_keeps_serving(served, failure):
     served.client.extend(claim.lease_id)
     item = served.client.answer(rec)
     assert item.state == ItemState.ANSWERED and item.record.outcome == TakeoverOutcome.RECOVERED
-    with pytest.raises(LeaseError):  # answered already: the lease is gone
-        served.client.answer(rec)
+    assert served.client.answer(rec).state == ItemState.ANSWERED  # the same answer again (a retry): its result
+    with pytest.raises(LeaseError):  # another answer under the spent lease
+        served.client.answer(rec.model_copy(update={"worker_id": "someone-else"}))
 
 
 def test_an_answer_after_the_lease_expired_is_refused(tmp_path, failure):

@@ -24,9 +24,11 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+import zstandard
+from mcap.data_stream import ReadDataStream
 from mcap.reader import SeekingReader
-from mcap.records import Channel, Message, Metadata
-from mcap.stream_reader import StreamReader
+from mcap.records import Channel, Chunk, Message, Metadata
+from mcap.stream_reader import StreamReader, breakup_chunk
 from mcap.writer import LIBRARY_IDENTIFIER, CompressionType, Writer
 
 log = logging.getLogger(__name__)
@@ -34,6 +36,15 @@ log = logging.getLogger(__name__)
 __all__ = ["CompactScene", "EpisodeRecorder", "RecordedEpisode", "RecordingError", "read_episode"]
 
 METADATA_NAME = "corevla.replay_key"
+# Reading a file from outside: it is refused before it is read when larger than
+# MAX_RECORDING_BYTES, and a chunk is refused, not decompressed (nor allocated), when it declares
+# (or its zstd frame holds) more than MAX_CHUNK_BYTES, when the file's chunks together would
+# decompress to more than MAX_DECOMPRESSED_BYTES, or when it is compressed other than with zstd.
+MAX_RECORDING_BYTES = 512 << 20
+MAX_CHUNK_BYTES = 16 << 20  # the recorder closes a chunk after the first step past 64 KiB
+MAX_DECOMPRESSED_BYTES = 256 << 20
+_COMPRESSIONS = ("zstd", "")
+_ZSTD_UNKNOWN_SIZES = (zstandard.CONTENTSIZE_UNKNOWN, zstandard.CONTENTSIZE_ERROR)
 _MAGIC = b"\x89MCAP0\r\n"
 _MSG_OVERHEAD = 31  # opcode + length + channel id + sequence + log/publish time
 _COLORS = {"ego": (0.1, 0.8, 0.2), "obstacle": (0.9, 0.25, 0.1), "vehicle": (0.2, 0.45, 0.95)}
@@ -440,12 +451,47 @@ class _Collector:
         return [s for s in self.steps if s["vehicles"] is not None]
 
 
+class _ChunkGuard:
+    """Refuses a chunk before it is decompressed (see :data:`MAX_CHUNK_BYTES`); counts what
+    the file's chunks decompress to."""
+
+    def __init__(self) -> None:
+        self.total = 0
+
+    def check(self, chunk: Chunk, offset: int) -> None:
+        """Raise :class:`ValueError` naming the chunk at ``offset`` when it must not be decompressed."""
+        where = f"the chunk at byte {offset}"
+        if chunk.compression not in _COMPRESSIONS:
+            raise ValueError(f"{where} is compressed with {chunk.compression!r}; expected zstd or none")
+        size = chunk.uncompressed_size
+        if chunk.compression == "zstd":
+            try:
+                framed = zstandard.get_frame_parameters(chunk.data).content_size
+            except zstandard.ZstdError as exc:
+                raise ValueError(f"{where}: not a zstd frame ({exc})") from None
+            if framed not in _ZSTD_UNKNOWN_SIZES and framed != size:
+                raise ValueError(f"{where} declares {size} uncompressed bytes but its zstd frame holds {framed}")
+        else:
+            size = len(chunk.data)
+        if size > MAX_CHUNK_BYTES:
+            raise ValueError(f"{where} declares {size} uncompressed bytes; the limit is {MAX_CHUNK_BYTES}")
+        self.total += size
+        if self.total > MAX_DECOMPRESSED_BYTES:
+            raise ValueError(f"the chunks up to {where} decompress to {self.total} bytes; the limit for one episode "
+                             f"file is {MAX_DECOMPRESSED_BYTES}")
+
+
 def _read_indexed(f: io.BytesIO, col: _Collector) -> None:
-    """Read via the summary section; raises if the footer/index is missing or corrupt."""
+    """Read via the summary section; raises if the footer/index is missing or corrupt, or a
+    chunk it points to must not be decompressed (:class:`_ChunkGuard`)."""
     reader = SeekingReader(f, validate_crcs=True, record_size_limit=len(f.getbuffer()))
     summary = reader.get_summary()
     if summary is None or not summary.chunk_indexes:
         raise ValueError("no summary section / chunk index")
+    guard = _ChunkGuard()
+    for ci in summary.chunk_indexes:  # the reader reads each chunk exactly here: opcode, length, record
+        f.seek(ci.chunk_start_offset + 1 + 8)
+        guard.check(Chunk.read(ReadDataStream(f)), ci.chunk_start_offset)
     for rec in reader.iter_metadata():
         col.metadata(rec)
     for _schema, channel, msg in reader.iter_messages(log_time_order=False):
@@ -456,9 +502,19 @@ def _read_linear(f: io.BytesIO, path: Path, size: int, col: _Collector) -> str:
     """Read records in file order up to the first damage; returns a problem description."""
     channels: dict[int, Channel] = {}
     good_end = 0  # end offset of the last fully parsed top-level record
-    reader = StreamReader(f, validate_crcs=True, record_size_limit=max(size, 1))
+    reader = StreamReader(f, validate_crcs=True, record_size_limit=max(size, 1), emit_chunks=True)
+    guard = _ChunkGuard()
+
+    def records():
+        for rec in reader.records:
+            if isinstance(rec, Chunk):  # its records only after the whole chunk, and only once it is checked
+                guard.check(rec, good_end)  # the chunk starts where the last record ended
+                yield from breakup_chunk(rec, validate_crc=True)
+            else:
+                yield rec
+
     try:
-        for rec in reader.records:  # a chunk's records come only after the whole chunk
+        for rec in records():
             if isinstance(rec, Channel):
                 channels[rec.id] = rec
             elif isinstance(rec, Metadata):
@@ -483,10 +539,16 @@ def read_episode(path: str | os.PathLike) -> RecordedEpisode:
         path: MCAP file written by :class:`EpisodeRecorder`.
 
     Raises:
-        RecordingError: the file is missing, empty, not MCAP, or has no readable record.
+        RecordingError: the file is missing, empty, not MCAP, over :data:`MAX_RECORDING_BYTES`, or
+            has no readable record. A chunk that must not be decompressed (see
+            :data:`MAX_CHUNK_BYTES`) is damage: what precedes it is recovered.
     """
     path = Path(path)
     try:
+        size = path.stat().st_size
+        if size > MAX_RECORDING_BYTES:
+            raise RecordingError(f"{path}: {size} bytes is over the {MAX_RECORDING_BYTES}-byte limit of an episode "
+                                 "recording")
         data = path.read_bytes()  # episode files are small; BytesIO bounds every read
     except OSError as exc:
         raise RecordingError(f"{path}: cannot read file ({exc})") from exc

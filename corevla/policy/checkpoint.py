@@ -49,6 +49,9 @@ __all__ = [
 FORMAT = "corevla.policy/1"
 WEIGHTS_FILE = "weights.safetensors"
 SIDECAR_FILE = "policy.json"
+MAX_SIDECAR_BYTES = 1 << 20  # a policy.json beyond this is refused before it is read
+MAX_WEIGHTS_BYTES = 2 << 30  # weights beyond this are refused before they are read (the registry's upload limit)
+MAX_SAFETENSORS_HEADER_BYTES = 1 << 20  # the JSON header of the weights (a policy's is a few KiB)
 
 
 def file_sha256(path: str | os.PathLike[str]) -> str:
@@ -107,6 +110,9 @@ def save_checkpoint(
 
 def read_sidecar(sidecar: Path) -> dict[str, Any]:
     try:
+        size = sidecar.stat().st_size
+        if size > MAX_SIDECAR_BYTES:
+            raise IntegrityError(f"{sidecar}: sidecar of {size} bytes is over the {MAX_SIDECAR_BYTES}-byte limit")
         raw = sidecar.read_text(encoding="utf-8")
     except FileNotFoundError as exc:
         raise IntegrityError(f"{sidecar}: missing checkpoint sidecar {SIDECAR_FILE}") from exc
@@ -116,6 +122,8 @@ def read_sidecar(sidecar: Path) -> dict[str, Any]:
         doc = json.loads(raw)
     except json.JSONDecodeError as exc:
         raise IntegrityError(f"{sidecar}: invalid JSON: {exc}") from exc
+    except RecursionError:  # the C parser refuses, cleanly, beyond the interpreter's recursion limit
+        raise IntegrityError(f"{sidecar}: JSON nested too deeply to parse") from None
     if not isinstance(doc, dict):
         raise IntegrityError(f"{sidecar}: expected a JSON object, found {type(doc).__name__}")
     if doc.get("format") != FORMAT:
@@ -156,6 +164,7 @@ def net_from_bytes(spec: PolicySpec, data: bytes, expected_sha256: str, *, where
     found = hashlib.sha256(data).hexdigest()
     if found != expected:
         raise IntegrityError(f"{where}: SHA-256 mismatch: expected {expected}, found {found}", where, expected, found)
+    _check_safetensors_header(data, where)
     try:
         tensors = st_load(data)  # hashed bytes are exactly the ones deserialised
     except (SafetensorError, ValueError, RuntimeError) as exc:
@@ -181,6 +190,19 @@ def net_from_bytes(spec: PolicySpec, data: bytes, expected_sha256: str, *, where
     net.load_state_dict(tensors, strict=True)
     net.eval()
     return net
+
+
+def _check_safetensors_header(data: bytes, where: str) -> None:
+    """Refuse weights whose safetensors header (8-byte little-endian length, then JSON) is
+    missing, truncated or over :data:`MAX_SAFETENSORS_HEADER_BYTES`, before safetensors parses it."""
+    if len(data) < 8:
+        raise IntegrityError(f"{where}: {len(data)} bytes is too short for safetensors (an 8-byte header length first)")
+    n = int.from_bytes(data[:8], "little")
+    if n > MAX_SAFETENSORS_HEADER_BYTES:
+        raise IntegrityError(f"{where}: the safetensors header declares {n} bytes; the limit is "
+                             f"{MAX_SAFETENSORS_HEADER_BYTES}")
+    if 8 + n > len(data):
+        raise IntegrityError(f"{where}: the safetensors header declares {n} bytes but only {len(data) - 8} follow")
 
 
 def load_checkpoint(
@@ -215,6 +237,9 @@ def load_checkpoint(
 
     wpath = directory / WEIGHTS_FILE
     try:
+        size = wpath.stat().st_size
+        if size > MAX_WEIGHTS_BYTES:
+            raise IntegrityError(f"{wpath}: weights of {size} bytes are over the {MAX_WEIGHTS_BYTES}-byte limit")
         data = wpath.read_bytes()
     except FileNotFoundError as exc:
         raise IntegrityError(f"{wpath}: missing weights file {WEIGHTS_FILE}") from exc

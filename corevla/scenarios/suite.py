@@ -178,10 +178,13 @@ def load_user_family(path: str) -> ScenarioFamily:
         obj = getattr(importlib.import_module(module_name), attr)
     except Exception as exc:  # a user module may fail in any way while importing
         raise ConfigError([f"scenarios.extra: cannot import {path!r}: {type(exc).__name__}: {exc}"]) from exc
-    family = obj() if callable(obj) and not isinstance(obj, ScenarioFamily) else obj
+    try:
+        family = obj() if callable(obj) and not isinstance(obj, ScenarioFamily) else obj
+    except Exception as exc:  # the user's factory may fail in any way too
+        raise ConfigError([f"scenarios.extra: {path!r} failed when called: {type(exc).__name__}: {exc}"]) from exc
     if not isinstance(family, ScenarioFamily):
         raise ConfigError([f"scenarios.extra: {path!r} gave {type(family).__name__}; expected a ScenarioFamily"])
-    if not issubclass(family.env_class, CorevlaEnv):
+    if not (isinstance(family.env_class, type) and issubclass(family.env_class, CorevlaEnv)):
         raise ConfigError([f"scenarios.extra: {path!r}: env_class must subclass corevla.scenarios.CorevlaEnv"])
     return ScenarioFamily(**{**family.__dict__, "source": path})
 
