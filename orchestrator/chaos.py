@@ -103,6 +103,7 @@ class ChaosReport:
     verdicts: list[str] = field(default_factory=list)
     restarts: dict[str, int] = field(default_factory=dict)
     wall_s: float = 0.0
+    command: str = ""
 
     @property
     def ok(self) -> bool:
@@ -120,7 +121,7 @@ class ChaosReport:
         return out
 
     def to_json(self) -> dict[str, Any]:
-        return {"ok": self.ok, "duration_s": self.duration_s, "seed": self.seed, "wall_s": round(self.wall_s, 1),
+        return {"ok": self.ok, "command": self.command, "duration_s": self.duration_s, "seed": self.seed, "wall_s": round(self.wall_s, 1),
                 "faults_injected": len(self.faults), "faults_by_kind": self.by_kind(),
                 "faults": [f.__dict__ for f in self.faults],
                 "failures_flagged": self.flagged, "failures_in_queue": self.in_queue,
@@ -134,7 +135,7 @@ class ChaosReport:
         lines = [f"# corevla chaos: {'nothing lost' if self.ok else 'PROBLEMS'}", "",
                  f"{len(self.faults)} faults in {self.duration_s:g} s (seed {self.seed}); the whole run "
                  f"{self.wall_s:.0f} s; rounds finished {self.rounds_done}/{self.rounds_asked} "
-                 f"({', '.join(self.verdicts) or '-'}).", "",
+                 f"({', '.join(self.verdicts) or '-'}).", "", f"`{self.command}`", "",
                  "| fault | injected | recovered | time to recover, median | max |", "|---|---|---|---|---|"]
         for kind, d in self.by_kind().items():
             med = "-" if d["recover_s_median"] is None else f"{d['recover_s_median']:.1f} s"
@@ -185,6 +186,12 @@ class Chaos:
         self._gone: dict[str, float] = {}
         self._last_episode = 0.0
         self._lock = threading.Lock()
+
+    def command(self) -> str:
+        """The command line that reproduces this run (but for the workdir)."""
+        return (f"corevla chaos --duration {self.duration_s:g} --rounds {self.rounds} --actors {self.n_actors} "
+                f"--workers {self.n_workers} --seed {self.seed} --link-cut {self.link_cut_s:g}"
+                + (f" --config {self.config}" if self.config else "") + "".join(f" --set {s}" for s in self.sets))
 
     # -- processes ----------------------------------------------------------------------------
     def _cli(self, *args: str, workdir: str = "control") -> list[str]:
@@ -359,7 +366,8 @@ class Chaos:
 
     # -- the run ------------------------------------------------------------------------------
     def run(self) -> ChaosReport:
-        rep = ChaosReport(duration_s=self.duration_s, seed=self.seed, rounds_asked=self.rounds)
+        rep = ChaosReport(duration_s=self.duration_s, seed=self.seed, rounds_asked=self.rounds,
+                          command=self.command())
         t_start = time.monotonic()
         self.say(f"chaos in {self.dir}: router {self.control[0]}, actor site {self.site[0]}; logs in "
                  f"{self.dir / 'logs'}")
