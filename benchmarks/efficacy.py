@@ -63,6 +63,8 @@ def _log(path: Path):
 
 #: which waiting job a free worker takes first: the pool heads the sweep's chain of jobs, the
 #: short evaluations and sweep rounds come next, the long loops fill the gaps
+#: loop variants: a name for the report → (learner.method, extra config of the loop)
+VARIANTS = {"dpo-from-root": ("dpo", ["loop.refine_from=root"])}
 PRIORITY = {"pool": 0, "oracle": 1, "sweep": 2, "eval": 3, "loop": 4}
 
 
@@ -130,7 +132,9 @@ def job_loop(base: str, wd: str, method: str, seed: int, rounds: int, takeovers:
     _single_thread()
     wd_p = Path(wd)
     _seed_workdir(Path(base), wd_p)
-    sets = [f"learner.method={method}", f"learner.seed={seed}", f"loop.takeovers={takeovers}", "learner.processes=1",
+    learner_method, extra = VARIANTS.get(method, (method, []))
+    sets = [*extra, f"learner.method={learner_method}", f"learner.seed={seed}", f"loop.takeovers={takeovers}",
+            "learner.processes=1",
             "actor.count=1", "actor.record=false", "run.serial=true", _mix(COLLECTED), f"loop.gate_look_seeds={gate[0]}",
             f"loop.gate_max_seeds={gate[1]}"]
     cfg = load_config(None, sets, wd_p)

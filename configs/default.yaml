@@ -106,6 +106,7 @@ loop:
   takeovers: 8
   collect_s: 900.0
   bootstrap: true
+  refine_from: champion
   gate_families: []
   gate_look_seeds: 20
   gate_max_seeds: 40

@@ -203,6 +203,10 @@ class LoopSection(_Frozen):
     takeovers: int = Field(8, ge=1, description="answered takeovers that end a round's collection")
     collect_s: float = Field(900.0, gt=0, description="[s] collect at most this long, then learn from what was answered (at least one)")
     bootstrap: bool = Field(True, description="an empty registry is bootstrapped by the pre-stage")
+    refine_from: Literal["champion", "root"] = Field(
+        "champion", description="what a round's candidate is trained from: the champion, or the root of its lineage "
+                                "(the pre-stage) on every takeover aggregated so far; either way it is gated "
+                                "against the champion")
     gate_families: list[str] = Field(default_factory=list, description="families the round's gate drives (empty: those of the round's takeovers and the nominal ones)")
     gate_look_seeds: int = Field(20, ge=1, description="the round's gate: seeds per family per look")
     gate_max_seeds: int = Field(40, ge=1, description="the round's gate: seeds per family at most (with looks of 20, 40 lets a candidate that succeeds on every nominal seed, as the champion does, be shown non-inferior at the 0.10 margin; 30 could not)")

@@ -270,8 +270,17 @@ class Controller:
             else:
                 stop.wait(self.poll_s)
 
+    def refine_base(self, champion: str) -> str:
+        """What the round's candidate is trained from (``loop.refine_from``): the champion, or the
+        root of the champion's lineage (with ``learner.aggregate`` it learns from every takeover
+        of the rounds on that lineage)."""
+        if self.cfg.loop.refine_from == "champion":
+            return champion
+        ancestors = self.registry.lineage(champion).ancestors
+        return ancestors[-1] if ancestors else champion
+
     def learn(self, r: RoundState, stop: threading.Event) -> None:
-        req = RoundRequest(base=r.champion, ids=r.takeovers, request_id=r.request_id)
+        req = RoundRequest(base=self.refine_base(r.champion), ids=r.takeovers, request_id=r.request_id)
         while not stop.is_set():
             try:
                 self.learner.round(req)  # idempotent by request id

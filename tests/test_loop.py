@@ -234,3 +234,27 @@ def test_the_serial_loop_runs_the_same_rounds_in_one_process_and_resumes(bootstr
     streamed = {c.entity_path for c in RrdReader(live).stream().to_chunks()}
     assert {"/actors/actor-0/world/vehicles", "/loop/log"} <= streamed, sorted(streamed)
     assert any(e.startswith("/loop/queue/") for e in streamed) and "/loop/champion_version" in streamed
+
+
+def test_a_round_refines_the_champion_or_the_root_of_its_lineage(tmp_path):
+    """``loop.refine_from``: the candidate's starting point (a real registry: v1 → v2 → v3)."""
+    from corevla.config import load_config
+    from corevla.policy.checkpoint import weights_bytes
+    from corevla.policy.network import PolicySpec, build_policy
+    from corevla.registry_api import VersionDraft
+    from orchestrator.controller import Controller
+
+    reg = RegistryStore(tmp_path / "registry")
+    try:
+        spec = PolicySpec().model_dump(mode="json")
+        labels = []
+        for seed in range(3):
+            parents = [labels[-1]] if labels else []
+            labels.append(reg.publish(weights_bytes(build_policy(PolicySpec(), seed=seed)), spec,
+                                      VersionDraft(parents=parents)).label)
+        for how, expected in (("champion", labels[2]), ("root", labels[0])):
+            cfg = load_config(None, [f"loop.refine_from={how}"], tmp_path / how)
+            assert Controller(cfg, reg, None, None).refine_base(labels[2]) == expected
+            assert Controller(cfg, reg, None, None).refine_base(labels[0]) == labels[0]
+    finally:
+        reg.close()
