@@ -51,13 +51,10 @@ def submit(file: Annotated[str, typer.Argument(help="A FailureReport JSON file, 
            connect: ConnectOpt = None, config: ConfigOpt = None, set_: SetOpt = None, workdir: WorkdirOpt = None,
            as_json: JsonOpt = False) -> None:
     """Submit a failure report; returns once the queue has committed it (idempotent)."""
-    from corevla.schemas import FailureReport, decode
+    from corevla.schemas import FailureReport, decode, parse_json
 
-    raw = sys.stdin.read() if file == "-" else _read(file)
-    try:
-        doc = json.loads(raw)
-    except ValueError as exc:
-        raise WireError(f"{file}: not JSON ({exc})") from exc
+    raw = sys.stdin.buffer.read(MAX_SUBMIT_BYTES + 1) if file == "-" else _read(file, MAX_SUBMIT_BYTES)
+    doc = parse_json(raw, file, limit=MAX_SUBMIT_BYTES)
     if isinstance(doc, dict) and "failure_report" in doc:
         if doc["failure_report"] is None:
             raise WireError(f"{file}: a rollout output with no failure report (the episode was not flagged)")
@@ -75,9 +72,15 @@ def submit(file: Annotated[str, typer.Argument(help="A FailureReport JSON file, 
         out.print(f"{'queued' if ack.created else 'already queued'}: {ack.item_id} ({ack.state.value})")
 
 
-def _read(path: str) -> str:
+MAX_SUBMIT_BYTES = 16 << 20  # a report file (or a rollout's output) larger than this is refused unread
+
+
+def _read(path: str, limit: int) -> bytes:
     try:
-        return Path(path).read_text()
+        size = Path(path).stat().st_size
+        if size > limit:
+            raise WireError(f"{path}: {size} bytes is over the {limit}-byte limit of a report file")
+        return Path(path).read_bytes()
     except OSError as exc:
         raise BadInputError(f"{path}: cannot read ({exc.strerror})") from exc
 

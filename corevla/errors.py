@@ -211,7 +211,11 @@ def error_from_wire(doc: Any) -> CorevlaError:
     if not isinstance(doc, dict):
         return CorevlaError(str(doc))
     cls = _KINDS.get(str(doc.get("type")), CorevlaError)
-    return cls.from_wire(str(doc.get("message", "service error")), doc)
+    message = str(doc.get("message", "service error"))
+    try:
+        return cls.from_wire(message, doc)
+    except (TypeError, ValueError):  # its fields are not what the kind carries: keep the message
+        return CorevlaError(f"{message} (a malformed {str(doc.get('type'))[:40]!r} error reply)")
 
 
 def error_kinds() -> dict[str, type[CorevlaError]]:

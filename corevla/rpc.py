@@ -169,6 +169,11 @@ class RpcServer:
             q.reply_err(json.dumps(WireError(f"malformed request to {key}: {exc}").to_wire()).encode())
         except OSError as exc:
             q.reply_err(json.dumps(CorevlaError(f"{key}: storage error: {exc}").to_wire()).encode())
+        except Exception as exc:  # noqa: BLE001 - a bug in one handler: answer it, keep serving the rest
+            log.exception("unexpected error answering %s", key)
+            q.reply_err(json.dumps(CorevlaError(f"{key}: internal error ({type(exc).__name__}: {exc}); "
+                                                "the service keeps serving, its log has the traceback")
+                                   .to_wire()).encode())
 
     def _rpc(self, name: str, q: zenoh.Query) -> Any:
         entry, request = parse_request(self.ops, name, q.payload.to_bytes() if q.payload is not None else b"")

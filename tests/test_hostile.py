@@ -27,7 +27,7 @@ from mcap.records import Chunk, Header
 from corevla.config import MAX_CONFIG_BYTES, CorevlaConfig, load_config
 from corevla.episode.recording import (MAX_CHUNK_BYTES, MAX_RECORDING_BYTES, EpisodeRecorder, RecordingError,
                                        read_episode)
-from corevla.errors import BadInputError, ConfigError, IntegrityError, ReplayError, ServiceUnavailable, WireError
+from corevla.errors import BadInputError, ConfigError, CorevlaError, IntegrityError, ReplayError, ServiceUnavailable, WireError
 from corevla.policy.checkpoint import (MAX_SAFETENSORS_HEADER_BYTES, MAX_SIDECAR_BYTES, MAX_WEIGHTS_BYTES, SIDECAR_FILE,
                                        WEIGHTS_FILE, load_checkpoint, save_checkpoint)
 from corevla.policy.network import PolicySpec, build_policy
@@ -486,3 +486,56 @@ def test_no_code_of_the_project_can_unpickle():
     hits = [f"{p.relative_to(REPO)}:{n}: {line.strip()}" for p in files
             for n, line in enumerate(p.read_text().splitlines(), 1) if _UNSAFE.search(line)]
     assert hits == [], "code that can unpickle:\n" + "\n".join(hits)
+
+
+def test_a_handler_that_breaks_gets_an_error_reply_and_the_server_keeps_serving(tmp_path):
+    from corevla.rpc import Empty, RpcClient, RpcServer, op
+    from corevla.transport import ServiceKeys
+
+    ep = f"tcp/127.0.0.1:{free_port()}"
+    server = open_session("router", listen=[ep])
+    keys = ServiceKeys(f"corevla/h{free_port()}/svc")
+    rpc = RpcServer(server, keys, {"boom": op(Empty, lambda r: 1 / 0),
+                                   "ping": op(Empty, lambda r: "pong")}, workers=1)
+    client = open_session("client", connect=[ep])
+    try:
+        c = RpcClient(client, keys, timeout=5)
+        deadline = time.time() + 20
+        while True:
+            try:
+                assert c.call("ping") == "pong"
+                break
+            except ServiceUnavailable:
+                assert time.time() < deadline
+        with pytest.raises(CorevlaError, match="internal error .*ZeroDivisionError"):
+            c.call("boom")
+        assert c.call("ping") == "pong"  # one worker thread, still serving
+    finally:
+        rpc.close()
+        client.close()
+        server.close()
+
+
+@pytest.mark.parametrize("doc", [
+    {"type": "not_found", "message": "m", "known": 5},
+    {"type": "config", "message": "m", "problems": 7},
+    {"type": "integrity", "message": "m", "where": None},
+    {"type": "bad_request", "message": ["not", "text"]},
+])
+def test_a_hostile_error_reply_becomes_an_error_not_a_crash(doc):
+    from corevla.errors import error_from_wire
+
+    exc = error_from_wire(doc)
+    assert isinstance(exc, CorevlaError) and str(exc)
+
+
+def test_queue_submit_refuses_a_huge_or_deep_file(tmp_path, cli):
+    deep = tmp_path / "deep.json"
+    deep.write_text("[" * 100_000 + "]" * 100_000)
+    res = cli("queue", "submit", deep, "--workdir", tmp_path / "wd")
+    assert res.returncode == 2 and "nested too deeply" in res.stderr, res.stderr
+    huge = tmp_path / "huge.json"
+    with open(huge, "wb") as f:
+        f.truncate((16 << 20) + 1)  # sparse: cheap to make
+    res = cli("queue", "submit", huge, "--workdir", tmp_path / "wd")
+    assert res.returncode == 2 and "over the 16777216-byte limit" in " ".join(res.stderr.split()), res.stderr
