@@ -28,6 +28,9 @@ Everything is cached under ``--work`` (a rerun picks up where it stopped); resul
 Usage:
     python benchmarks/efficacy.py [--rounds 3] [--takeovers 20] [--seeds 0,1,2] [--jobs 2]
         [--methods dpo,bc,dpo-no-anchor] [--report-seeds 20] [--budgets 20,60,150] [--work DIR]
+
+``--methods`` also takes the loop variants of :data:`VARIANTS` (``dpo-from-root``: the default
+method with ``loop.refine_from=root``).
 """
 
 from __future__ import annotations
@@ -570,7 +573,7 @@ def targets(doc: dict) -> list[str]:
                            f"{pct(bc['stats']['collected']['success'])}, held-out "
                            f"{pct(eq['stats']['held-out']['success'])} vs {pct(bc['stats']['held-out']['success'])}, "
                            f"nominal {pct(eq['stats']['nominal']['success'])}")
-    for m in ("bc", "dpo-no-anchor"):
+    for m in ("bc", "dpo-no-anchor", *VARIANTS):
         if m in doc["methods"]:
             f2 = doc["methods"][m]["rounds"][-1]["champion"]
             out.append(f"- {m} after the last round: collected {pct(f2['collected']['success'])}, held-out "

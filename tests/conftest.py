@@ -84,3 +84,16 @@ def clear_env(suite):
     yield make
     for env in envs:
         env.close()
+
+
+@pytest.fixture(scope="session")
+def profile_prestage(tmp_path_factory) -> Path:
+    """The test profile's pre-stage (``corevla pretrain --config configs/test-profile.yaml``) in a
+    workdir of its own, made once a session: v1 as champion, and its demonstrations. Tests copy
+    its ``registry`` and ``learner/demos``, never write into it."""
+    wd = tmp_path_factory.mktemp("profile-prestage")
+    r = subprocess.run([COREVLA, "pretrain", "--config", REPO / "configs" / "test-profile.yaml", "--workdir", wd,
+                        "--json"], capture_output=True, text=True, timeout=600, env=_cli_env())
+    assert r.returncode == 0, r.stderr[-3000:]
+    return wd
+

@@ -29,13 +29,9 @@ RERUN = Path(sys.executable).with_name("rerun")  # the viewer binary rerun-sdk i
 
 
 @pytest.fixture(scope="module")
-def bootstrapped(tmp_path_factory):
+def bootstrapped(profile_prestage):
     """A workdir with the test profile's pre-stage v1 as champion (and its demonstrations)."""
-    wd = tmp_path_factory.mktemp("loop")
-    r = subprocess.run([COREVLA, "pretrain", "--config", PROFILE, "--workdir", wd, "--json"], capture_output=True,
-                       text=True, timeout=300, env=_cli_env())
-    assert r.returncode == 0, r.stderr
-    return wd
+    return profile_prestage
 
 
 def _workdir(bootstrapped: Path, tmp_path: Path) -> Path:

@@ -164,14 +164,10 @@ def hosts(tmp_path):
 
 
 @pytest.fixture
-def prestage(tmp_path):
-    """The test profile's pre-stage v1 (champion) and its demonstrations, made on the host (after
-    ``hosts``, so that a machine without namespaces skips before paying for it)."""
-    wd = tmp_path / "prestage"
-    r = subprocess.run([COREVLA, "pretrain", "--config", PROFILE, "--workdir", wd, "--json"], capture_output=True,
-                       text=True, timeout=600, env=_cli_env())
-    assert r.returncode == 0, r.stderr[-3000:]
-    return wd
+def prestage(hosts, profile_prestage):
+    """The test profile's pre-stage v1 (champion) and its demonstrations, made on the host once a
+    session (after ``hosts``, so that a machine without namespaces skips before paying for it)."""
+    return profile_prestage
 
 
 CONNECT_PROBE = """
