@@ -50,3 +50,65 @@ def test_a_chaos_run_loses_nothing(tmp_path, cli):
     assert {k for k, v in doc["faults_by_kind"].items() if v["injected"]} == set(FAULTS)
     assert doc["rounds_done"] == 2 and not doc["registry_verify_problems"]
     assert (tmp_path / "chaos" / "chaos.md").is_file()
+
+
+POOL_SCRIPT = """
+import os, sys, time
+sys.path.insert(0, sys.argv[1])
+from corevla.episode.evaluate import WorkerPool
+
+def task(x):
+    time.sleep(120)
+    return x
+
+if __name__ == "__main__":
+    with WorkerPool(None, processes=2) as pool:
+        print(os.getpid(), flush=True)
+        pool.map(task, [1, 2])
+"""
+
+
+def test_a_killed_parent_leaves_no_pool_workers_behind(tmp_path):
+    """kill -9 of a process in the middle of a pool's map (a gate, a controller): its workers go too."""
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    script = tmp_path / "pool.py"
+    script.write_text(POOL_SCRIPT)
+    parent = subprocess.Popen([sys.executable, str(script), str(REPO)], stdout=subprocess.PIPE, text=True)
+    try:
+        assert int(parent.stdout.readline()) == parent.pid
+        deadline, kids = time.monotonic() + 60, []
+        while len(kids) < 2 and time.monotonic() < deadline:  # the two workers (and the resource tracker)
+            kids = [int(p) for p in subprocess.run(["pgrep", "-P", str(parent.pid)], capture_output=True,
+                                                   text=True).stdout.split()]
+            time.sleep(0.2)
+        assert len(kids) >= 2, kids
+        time.sleep(3)  # the workers are inside their task
+        os.kill(parent.pid, signal.SIGKILL)
+        parent.wait(timeout=10)
+        deadline = time.monotonic() + 10
+        while time.monotonic() < deadline and any(_alive(k) for k in kids):
+            time.sleep(0.1)
+        assert not [k for k in kids if _alive(k)], "pool workers outlived their parent"
+    finally:
+        if parent.poll() is None:
+            parent.kill()
+
+
+def _alive(pid: int) -> bool:
+    import os
+
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    try:  # a zombie (not yet reaped by init) is dead too
+        with open(f"/proc/{pid}/stat") as f:
+            return f.read().split(")")[-1].split()[0] != "Z"
+    except OSError:
+        return False
+    return True

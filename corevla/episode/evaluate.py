@@ -17,6 +17,7 @@ import hashlib
 import logging
 import multiprocessing as mp
 import os
+import sys
 from collections import Counter
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass
@@ -72,9 +73,26 @@ class PolicyRef:
 _WORKER: dict[str, Any] = {}
 
 
+def die_with_parent() -> None:
+    """Linux: have the kernel kill this process when the thread that spawned it ends, so a
+    ``kill -9`` of a gate or a controller leaves no pool workers behind (``PR_SET_PDEATHSIG``).
+    Elsewhere a no-op. A pool's workers are spawned by the thread that enters the pool and maps
+    on it, which outlives them."""
+    if not sys.platform.startswith("linux"):
+        return
+    import ctypes
+    import signal
+
+    parent = os.getppid()
+    ctypes.CDLL(None, use_errno=True).prctl(1, int(signal.SIGKILL))  # 1: PR_SET_PDEATHSIG
+    if os.getppid() != parent:  # the parent died before the request took hold
+        os._exit(1)
+
+
 def _init_worker(ref: PolicyRef | dict[str, PolicyRef] | None, extra_families: tuple[str, ...],
                  detectors: dict | None, one_thread: bool = True) -> None:
     if one_thread:  # a spawned worker: one torch thread each, the pool is the parallelism
+        die_with_parent()
         import torch
 
         torch.set_num_threads(1)
