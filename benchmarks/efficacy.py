@@ -404,6 +404,12 @@ def ci(lo_hi) -> str:
     return "" if lo is None or math.isnan(lo) else f" [{100 * max(lo, 0):.0f}, {100 * min(hi, 1):.0f}]"
 
 
+def _ll(cell: dict) -> str:
+    """A mean log-likelihood, or "-" where the group had no states."""
+    v = cell.get("log_likelihood")
+    return "-" if v is None or (isinstance(v, float) and math.isnan(v)) else f"{v:.3f}"
+
+
 def write_report(doc: dict, out: Path) -> None:
     out.parent.mkdir(parents=True, exist_ok=True)
     Path(str(out) + ".json").write_text(json.dumps(doc, indent=1, default=float))
@@ -474,8 +480,7 @@ def write_report(doc: dict, out: Path) -> None:
                   "|---|---|---|---|---|"]
         for key, row in ol["checkpoints"].items():
             c, h = row.get("collected", {}), row.get("held-out", {})
-            lines.append(f"| {key} | {pct(c.get('agreement'))} | {c.get('log_likelihood', math.nan):.3f} | "
-                         f"{pct(h.get('agreement'))} | {h.get('log_likelihood', math.nan):.3f} |")
+            lines.append(f"| {key} | {pct(c.get('agreement'))} | {_ll(c)} | {pct(h.get('agreement'))} | {_ll(h)} |")
     lines += ["", "## Targets", "", *doc["targets"], ""]
     Path(str(out) + ".md").write_text("\n".join(lines))
 
@@ -673,7 +678,7 @@ def main() -> None:
 
     prestage = group_stats([load_eval("v1")])
     command = ("python benchmarks/efficacy.py"  # what decides the results (not the cache or the output folder)
-               + "".join(f" --{k.replace('_', '-')} {v}" for k, v in vars(args).items()
+               + "".join(f" --{k.replace('_', '-')} {v if v != '' else chr(34) * 2}" for k, v in vars(args).items()
                          if k not in ("work", "out", "jobs") and v != ap.get_default(k)))
     doc: dict = {"command": command, "machine": _machine(),
                  "args": {"rounds": args.rounds, "takeovers": args.takeovers, "seeds": seeds,
