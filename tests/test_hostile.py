@@ -395,22 +395,31 @@ def test_files_that_are_not_recordings_are_refused(tmp_path, evil, bombs, marker
     assert not _unpickled(marker)
 
 
+def _each_refused(folder: Path, cases: dict, suffix: str, load, error: type) -> None:
+    """Each case's bytes, written to a file, are refused by ``load`` with ``error`` matching its why."""
+    for name, (data, why) in cases.items():
+        path = folder / f"{name}{suffix}"
+        path.write_bytes(data)
+        with pytest.raises(error, match=why):
+            load(path)
+
+
+def _oversized_refused(path: Path, limit: int, load, error: type) -> None:
+    """A (sparse) file one byte over ``limit`` is refused before it is read."""
+    path.write_bytes(b" ")
+    os.truncate(path, limit + 1)
+    with pytest.raises(error, match=f"over the {limit}-byte limit"):
+        load(path)
+
+
 def test_a_replay_key_file_is_size_limited_json(tmp_path, evil, bombs, marker):
     cases = {"pickle": (evil, "as JSON"), "gzip": (bombs["gzip"], "as JSON"), "zstd": (bombs["zstd"], "as JSON"),
              "deep": (b"[" * 100_000, "nested too deeply"),
              "deep-object": (b'{"a":' * 100_000, "nested too deeply"),
              "not-a-key": (json.dumps({"replay_key": {**wire_docs.replay_key(), "seed": "x"}}).encode(),
                            "not a replay key, failure report or rollout output: seed: Input should be a valid integer")}
-    for name, (data, why) in cases.items():
-        path = tmp_path / f"{name}.json"
-        path.write_bytes(data)
-        with pytest.raises(ReplayError, match=why):
-            load_replay_source(path)
-    big = tmp_path / "big.json"
-    big.write_bytes(b" ")
-    os.truncate(big, MAX_KEY_FILE_BYTES + 1)
-    with pytest.raises(ReplayError, match=f"over the {MAX_KEY_FILE_BYTES}-byte limit"):
-        load_replay_source(big)
+    _each_refused(tmp_path, cases, ".json", load_replay_source, ReplayError)
+    _oversized_refused(tmp_path / "big.json", MAX_KEY_FILE_BYTES, load_replay_source, ReplayError)
     with pytest.raises(ReplayError, match="cannot read"):
         load_replay_source(tmp_path)  # a folder
     good = tmp_path / "good.json"
@@ -456,16 +465,8 @@ def test_a_takeovers_file_is_size_limited_json(tmp_path, evil, bombs, marker):
              "deep-line": (b"{}\n" + b"[" * 100_000, "nested too deeply"),
              "not-answered": (json.dumps({"report": wire_docs.failure_report(), "record": wire_docs.takeover_record()}
                                          ).encode(), "entry 1 is not an answered takeover")}
-    for name, (data, why) in cases.items():
-        path = tmp_path / f"{name}.jsonl"
-        path.write_bytes(data)
-        with pytest.raises(BadInputError, match=why):
-            read_takeovers(path)
-    big = tmp_path / "big.jsonl"
-    big.write_bytes(b" ")
-    os.truncate(big, MAX_TAKEOVERS_FILE_BYTES + 1)
-    with pytest.raises(BadInputError, match=f"over the {MAX_TAKEOVERS_FILE_BYTES}-byte limit"):
-        read_takeovers(big)
+    _each_refused(tmp_path, cases, ".jsonl", read_takeovers, BadInputError)
+    _oversized_refused(tmp_path / "big.jsonl", MAX_TAKEOVERS_FILE_BYTES, read_takeovers, BadInputError)
     good = tmp_path / "good.jsonl"
     good.write_text(json.dumps(wire_docs.answered_takeover()) + "\n")
     assert len(read_takeovers(good)) == 1
