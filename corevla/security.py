@@ -169,16 +169,15 @@ def access_control(prefix: str, users: list[str]) -> dict[str, Any]:
         subjects.append({"id": role, "usernames": sorted(names)})
         ids = []
         for side, flow in (("send", "ingress"), ("receive", "egress")):
-            merged: dict[str, list[str]] = {}
+            merged: dict[str, set[str]] = {}
             for table in (ROLE_RULES[role][side], COMMON_RULES[side]):
                 for kind, keys in table.items():
                     for k in (MESSAGES if kind == "*" else (kind,)):
-                        merged.setdefault(k, [])
-                        merged[k] += [key.replace("{P}", root) for key in keys if key not in merged[k]]
+                        merged.setdefault(k, set()).update(key.replace("{P}", root) for key in keys)
             for kind, keys in sorted(merged.items()):
                 rid = f"{role}-{side}-{kind}"
                 rules.append({"id": rid, "messages": [kind], "flows": [flow], "permission": "allow",
-                              "key_exprs": sorted(set(keys))})
+                              "key_exprs": sorted(keys)})
                 ids.append(rid)
         policies.append({"id": f"{role}-policy", "rules": ids, "subjects": [role]})
     return {"enabled": True, "default_permission": "deny", "rules": rules, "subjects": subjects,

@@ -84,6 +84,11 @@ class Fault:
     at_s: float  # since the chaos began
     recovered_s: float | None = None  # until the role (or the link) was back; None: not seen back
     note: str = ""
+    since: float | None = field(default=None, repr=False)  # monotonic time it took effect (None: nothing to wait for)
+
+    def to_json(self) -> dict[str, Any]:
+        return {"kind": self.kind, "target": self.target, "at_s": self.at_s, "recovered_s": self.recovered_s,
+                "note": self.note}
 
 
 @dataclass
@@ -123,7 +128,7 @@ class ChaosReport:
     def to_json(self) -> dict[str, Any]:
         return {"ok": self.ok, "command": self.command, "duration_s": self.duration_s, "seed": self.seed, "wall_s": round(self.wall_s, 1),
                 "faults_injected": len(self.faults), "faults_by_kind": self.by_kind(),
-                "faults": [f.__dict__ for f in self.faults],
+                "faults": [f.to_json() for f in self.faults],
                 "failures_flagged": self.flagged, "failures_in_queue": self.in_queue,
                 "failures_lost": len(self.lost), "lost_ids": self.lost, "still_spooled": self.still_spooled,
                 "duplicates_consumed": len(self.duplicates_consumed), "duplicate_ids": self.duplicates_consumed,
@@ -183,7 +188,6 @@ class Chaos:
         self.roles: dict[str, Role] = {}
         self.n_actors, self.n_workers = actors, workers
         self._alive: dict[str, float] = {}  # "<role>/<id>" -> when its token last appeared
-        self._gone: dict[str, float] = {}
         self._last_episode = 0.0
         self._lock = threading.Lock()
 
@@ -278,11 +282,9 @@ class Chaos:
 
         def on_token(sample) -> None:
             key = str(sample.key_expr)[len(prefix):]
-            with self._lock:
-                if sample.kind == zenoh.SampleKind.PUT:
+            if sample.kind == zenoh.SampleKind.PUT:  # a token's removal needs nothing: the next PUT is the news
+                with self._lock:
                     self._alive[key] = time.monotonic()
-                else:
-                    self._gone[key] = time.monotonic()
 
         def on_episode(_sample) -> None:
             with self._lock:
@@ -291,10 +293,12 @@ class Chaos:
         return [session.liveliness().declare_subscriber(prefix + "**", on_token, history=True),
                 session.declare_subscriber(self.keys.episode(), on_episode)]
 
-    def _back(self, role: Role, since: float) -> bool:
+    def _back_at(self, role: Role, since: float) -> float | None:
+        """When ``role``'s liveliness token last appeared after ``since`` (None: not yet)."""
         with self._lock:
-            return any(k.split("/")[0] == role.role and (role.ident == "*" or k.split("/", 1)[-1] == role.ident)
-                       and t > since for k, t in self._alive.items())
+            seen = [t for k, t in self._alive.items() if t > since and k.split("/")[0] == role.role
+                    and (role.ident == "*" or k.split("/", 1)[-1] == role.ident)]
+        return max(seen) if seen else None
 
     def wait_champion(self, session, timeout_s: float) -> None:
         from corevla.errors import CorevlaError
@@ -331,20 +335,16 @@ class Chaos:
             router.signal(signal.SIGSTOP)
             time.sleep(self.link_cut_s)
             router.signal(signal.SIGCONT)
-            f = Fault("link", "actor site", at, note=f"cut for {self.link_cut_s:g} s")
-            f._since = time.monotonic()  # type: ignore[attr-defined]
-            return f
+            return Fault("link", "actor site", at, note=f"cut for {self.link_cut_s:g} s", since=time.monotonic())
         names = [n for n, r in self.roles.items() if (n.startswith(f"{kind}-") or n == kind) and r.alive()]
         if not names:
             return Fault(kind, "-", at, note="nothing of this kind was running (finished or restarting)")
         name = self.rng.choice(names)
         self.roles[name].signal(signal.SIGKILL)
-        f = Fault(kind, name, at)
-        f._since = time.monotonic()  # type: ignore[attr-defined]
-        return f
+        return Fault(kind, name, at, since=time.monotonic())
 
     def recovered(self, f: Fault) -> bool:
-        since = getattr(f, "_since", None)
+        since = f.since
         if since is None or f.recovered_s is not None:
             return True
         if f.kind == "link":
@@ -357,12 +357,10 @@ class Chaos:
         if role.finished:
             f.recovered_s, f.note = 0.0, "finished its rounds before it came back"
             return True
-        if self._back(role, since):
-            with self._lock:
-                t = max(t for k, t in self._alive.items() if k.split("/")[0] == role.role and t > since)
-            f.recovered_s = t - since
-            return True
-        return False
+        back = self._back_at(role, since)
+        if back is not None:
+            f.recovered_s = back - since
+        return back is not None
 
     # -- the run ------------------------------------------------------------------------------
     def run(self) -> ChaosReport:
