@@ -23,6 +23,7 @@ zenoh:
 scenarios:
   extra: []
   mix: {}
+  fast_road: true
 detectors:
   collision:
     enabled: true

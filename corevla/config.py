@@ -81,6 +81,9 @@ class ZenohSection(_Frozen):
 class ScenariosSection(_Frozen):
     extra: list[str] = Field(default_factory=list, description="user families, as 'package.module:attribute'")
     mix: dict[str, float] = Field(default_factory=dict, description="family -> sampling weight for actors (empty: all families, equal weight)")
+    fast_road: bool = Field(True, description="simulate on the fast road (the same trajectories to the bit, about 2x the steps/s); "
+                                              "false: highway-env's stock road. Process-wide: a loaded config sets it for "
+                                              "the process and the processes it starts")
 
 
 class CollisionDetector(_Frozen):
@@ -475,7 +478,10 @@ def read_yaml(path: str | Path | None, sets: list[str] | tuple[str, ...], option
 
 def load_config(path: str | Path | None = None, sets: list[str] | tuple[str, ...] = (),
                 workdir: str | Path | None = None) -> CorevlaConfig:
-    """Load and validate a config: defaults ← YAML file ← ``--set`` overrides ← ``--workdir``."""
+    """Load and validate a config: defaults ← YAML file ← ``--set`` overrides ← ``--workdir``.
+
+    It also sets the one process-wide simulation switch, ``scenarios.fast_road`` (see
+    :mod:`corevla.scenarios.road`), for this process and the ones it starts."""
     data, problems = read_yaml(path, sets, "--config")
     try:
         cfg = CorevlaConfig.model_validate(data)
@@ -489,6 +495,9 @@ def load_config(path: str | Path | None = None, sets: list[str] | tuple[str, ...
     problems += _backend_problems(cfg)
     if problems:
         raise ConfigError(problems)
+    from corevla.scenarios.road import use_fast_road
+
+    use_fast_road(cfg.scenarios.fast_road)
     return cfg
 
 

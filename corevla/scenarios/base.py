@@ -12,12 +12,12 @@ import numpy as np
 from highway_env import utils
 from highway_env.envs.common.abstract import AbstractEnv
 from highway_env.envs.common.action import action_factory
-from highway_env.road.road import Road, RoadNetwork
-from highway_env.vehicle.behavior import IDMVehicle
+from highway_env.road.road import RoadNetwork
 from highway_env.vehicle.objects import Obstacle
 
 from corevla.scenarios.observation import OcclusionKinematicsObservation
-from corevla.scenarios.vehicles import BoundedEgoVehicle
+from corevla.scenarios.road import make_road
+from corevla.scenarios.vehicles import BoundedEgoVehicle, TrafficVehicle
 
 LANE_WIDTH = 4.0  # [m]
 TARGET_SPEEDS = [0.0, 5.0, 10.0, 15.0, 20.0, 25.0, 30.0]  # [m/s]
@@ -85,7 +85,7 @@ class CorevlaEnv(AbstractEnv):
         net = RoadNetwork.straight_road_network(
             self.config["lanes_count"], length=self.config["road_length"], speed_limit=30.0
         )
-        self.road = Road(network=net, np_random=self.np_random, record_history=False)
+        self.road = make_road(net, self.np_random)
 
     def lane(self, lane_id: int):
         """The straight lane ``lane_id`` of the main road."""
@@ -132,7 +132,7 @@ class CorevlaEnv(AbstractEnv):
             else:
                 continue
             lane = self.lane(lane_id)
-            v = IDMVehicle(self.road, lane.position(x, 0.0), lane.heading_at(x),
+            v = TrafficVehicle(self.road, lane.position(x, 0.0), lane.heading_at(x),
                            float(self.np_random.uniform(*cfg["speed"])))
             v.target_speed = v.speed
             v.randomize_behavior()

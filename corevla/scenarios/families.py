@@ -10,12 +10,12 @@ from __future__ import annotations
 
 import numpy as np
 from highway_env.road.lane import LineType, SineLane, StraightLane
-from highway_env.road.road import Road, RoadNetwork
-from highway_env.vehicle.behavior import IDMVehicle
+from highway_env.road.road import RoadNetwork
 from highway_env.vehicle.objects import Obstacle
 
 from corevla.scenarios.base import LANE_WIDTH, CorevlaEnv
-from corevla.scenarios.vehicles import ScriptedVehicle, StalledVehicle, Trigger, WalkingObstacle
+from corevla.scenarios.road import make_road
+from corevla.scenarios.vehicles import ScriptedVehicle, StalledVehicle, TrafficVehicle, Trigger, WalkingObstacle
 
 
 def _u(rng: np.random.Generator, lo: float, hi: float) -> float:
@@ -81,14 +81,14 @@ class _MergeRoadEnv(CorevlaEnv):
         net.add_lane("j", "k", ramp)
         net.add_lane("k", "b", bend)
         net.add_lane("b", "c", merge)
-        self.road = Road(network=net, np_random=self.np_random, record_history=False)
+        self.road = make_road(net, self.np_random)
         self.add(Obstacle(self.road, merge.position(merge.length, 0.0)))
         self.ramp = ramp
 
     def lane(self, lane_id: int):
         return self.road.network.get_lane(("a", "b", lane_id))
 
-    def ramp_vehicle(self, x: float, speed: float, cls=IDMVehicle):
+    def ramp_vehicle(self, x: float, speed: float, cls=TrafficVehicle):
         """A vehicle on the ramp at ramp coordinate x [m], routed into the highway."""
         v = cls(self.road, self.ramp.position(x, 0.0), 0.0, speed)
         v.target_speed = speed
@@ -159,7 +159,7 @@ class StalledRevealEnv(CorevlaEnv):
                             (int(sc["swerve_to"]), x_stall - 120.0, x_stall + 40.0)]
         for side, dx in ((lane_id - 1, sc.get("box_left")), (lane_id + 1, sc.get("box_right"))):
             if dx is not None and 0 <= side < self.config["lanes_count"]:
-                v = IDMVehicle(self.road, _lane_pos(side, x0 + float(dx)), 0.0, ego.speed, enable_lane_change=False)
+                v = TrafficVehicle(self.road, _lane_pos(side, x0 + float(dx)), 0.0, ego.speed, enable_lane_change=False)
                 v.target_speed = ego.speed
                 self.add(v)
 
@@ -245,7 +245,7 @@ class HardBrakeEnv(CorevlaEnv):
         # Boxed in: a car beside the ego in each adjacent lane.
         for side, dx in zip(sides, (float(sc["box_left"]), float(sc["box_right"]))):
             if 0 <= side < self.config["lanes_count"]:
-                v = IDMVehicle(self.road, _lane_pos(side, x0 + dx), 0.0, ego.speed, enable_lane_change=False)
+                v = TrafficVehicle(self.road, _lane_pos(side, x0 + dx), 0.0, ego.speed, enable_lane_change=False)
                 v.target_speed = speed
                 self.add(v)
 

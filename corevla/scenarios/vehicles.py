@@ -12,6 +12,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+from highway_env import utils
 from highway_env.vehicle.behavior import IDMVehicle
 from highway_env.vehicle.controller import MDPVehicle
 from highway_env.vehicle.kinematics import Vehicle
@@ -21,7 +22,79 @@ EGO_MAX_BRAKE = -8.0
 EGO_MAX_ACCEL = 3.0
 
 
-class BoundedEgoVehicle(MDPVehicle):
+def clip(x, lo, hi) -> np.float64:
+    """``np.clip`` of one number, without numpy's per-call dispatch: the same decisions in the
+    same order (NaN passes; ``x if x > lo else lo``, then ``y if y < hi else hi``) and the
+    same result type."""
+    if x != x:
+        return np.float64(x)
+    y = x if x > lo else lo
+    return np.float64(y if y < hi else hi)
+
+
+def fast_maths(vehicle) -> bool:
+    """Whether ``vehicle`` drives on the fast road (:mod:`corevla.scenarios.road`)."""
+    return getattr(vehicle.road, "fast_maths", False)
+
+
+class FastSteering:
+    """highway-env's lane-following steering with :func:`clip` for ``np.clip`` on the fast
+    road (the stock method elsewhere). Every other operation is the stock one, in its order,
+    so the angle is the same to the bit (the equivalence test checks it on every family)."""
+
+    def steering_control(self, target_lane_index) -> float:
+        if not fast_maths(self):
+            return super().steering_control(target_lane_index)
+        lane = self.road.network.get_lane(target_lane_index)
+        s, r = lane.local_coordinates(self.position)
+        future_heading = lane.heading_at(s + self.speed * self.TAU_PURSUIT)
+        heading_command = np.arcsin(clip(-self.KP_LATERAL * r / utils.not_zero(self.speed), -1, 1))
+        heading_ref = future_heading + clip(heading_command, -np.pi / 4, np.pi / 4)
+        heading_rate = self.KP_HEADING * utils.wrap_to_pi(heading_ref - self.heading)
+        slip = np.arcsin(clip(self.LENGTH / 2 / utils.not_zero(self.speed) * heading_rate, -1, 1))
+        angle = np.arctan(2 * np.tan(slip))
+        return float(clip(angle, -self.MAX_STEERING_ANGLE, self.MAX_STEERING_ANGLE))
+
+
+class TrafficVehicle(FastSteering, IDMVehicle):
+    """The suite's IDM + MOBIL traffic: highway-env's :class:`IDMVehicle`, with its per-frame
+    decision (``act``) and IDM acceleration written with :func:`clip` on the fast road; the
+    stock methods run on the stock road."""
+
+    def act(self, action: dict | str | None = None) -> None:
+        if not fast_maths(self):
+            return super().act(action)
+        if self.crashed:
+            return
+        self.follow_road()
+        if self.enable_lane_change:
+            self.change_lane_policy()
+        steering = clip(self.steering_control(self.target_lane_index), -self.MAX_STEERING_ANGLE,
+                        self.MAX_STEERING_ANGLE)
+        front, rear = self.road.neighbour_vehicles(self, self.lane_index)
+        acc = self.acceleration(ego_vehicle=self, front_vehicle=front, rear_vehicle=rear)
+        if self.lane_index != self.target_lane_index:  # changing lanes: mind both lanes
+            front, rear = self.road.neighbour_vehicles(self, self.target_lane_index)
+            acc = min(acc, self.acceleration(ego_vehicle=self, front_vehicle=front, rear_vehicle=rear))
+        Vehicle.act(self, {"steering": steering, "acceleration": clip(acc, -self.ACC_MAX, self.ACC_MAX)})
+
+    def acceleration(self, ego_vehicle, front_vehicle=None, rear_vehicle=None) -> float:
+        if not fast_maths(self):
+            return super().acceleration(ego_vehicle, front_vehicle, rear_vehicle)
+        if not ego_vehicle or not isinstance(ego_vehicle, Vehicle):
+            return 0
+        target = getattr(ego_vehicle, "target_speed", 0)
+        if ego_vehicle.lane and ego_vehicle.lane.speed_limit is not None:
+            target = clip(target, 0, ego_vehicle.lane.speed_limit)
+        acc = self.COMFORT_ACC_MAX * (1 - np.power(max(ego_vehicle.speed, 0) / abs(utils.not_zero(target)),
+                                                   self.DELTA))
+        if front_vehicle:
+            d = ego_vehicle.lane_distance_to(front_vehicle)
+            acc -= self.COMFORT_ACC_MAX * np.power(self.desired_gap(ego_vehicle, front_vehicle) / utils.not_zero(d), 2)
+        return acc
+
+
+class BoundedEgoVehicle(FastSteering, MDPVehicle):
     """The ego: a meta-action vehicle whose acceleration is clipped to physical limits.
 
     The limits (``max_brake``, ``max_accel`` in m/s²) are instance attributes so a scenario
@@ -34,7 +107,7 @@ class BoundedEgoVehicle(MDPVehicle):
     def clip_actions(self) -> None:
         super().clip_actions()
         if not self.crashed:
-            acc = float(np.clip(self.action["acceleration"], self.max_brake, self.max_accel))
+            acc = float(clip(self.action["acceleration"], self.max_brake, self.max_accel))
             if self.speed <= 0.0 and acc < 0.0:
                 acc = 0.0
             self.action["acceleration"] = acc
@@ -74,7 +147,7 @@ class Trigger:
         return False
 
 
-class ScriptedVehicle(IDMVehicle):
+class ScriptedVehicle(TrafficVehicle):
     """An IDM vehicle that performs one scripted manoeuvre when its trigger fires.
 
     Manoeuvres (any combination):
@@ -155,7 +228,7 @@ class ScriptedVehicle(IDMVehicle):
         if self.ignore_others or (self.blind_until_fired and not self.fired):
             self.follow_road()
             steering = float(
-                np.clip(self.steering_control(self.target_lane_index), -self.MAX_STEERING_ANGLE,
+                clip(self.steering_control(self.target_lane_index), -self.MAX_STEERING_ANGLE,
                         self.MAX_STEERING_ANGLE)
             )
             acc = self.COMFORT_ACC_MAX * (1.0 - (max(self.speed, 0.0) / max(self.target_speed, 0.1)) ** 4)
