@@ -9,8 +9,9 @@ order that alternates, so both see the same machine. Parts (``--parts``, all by 
   every episode's trajectory digest (a SHA-256 chain over every step's state) is the same;
 - ``oracle``: the lookahead oracle driving whole episodes, ``--oracle-seeds`` gate seeds per family;
 - ``answers``: oracle answers per minute per worker on real ``idm`` failures of the long-tail
-  families (``takeover/oracle.py``'s ``oracle_answer``, the worker's algorithm), and whether
-  the answers are the same;
+  families (``takeover/oracle.py``'s ``oracle_answer``, the worker's algorithm): before (the
+  stock road, every lookahead on a fresh copy), with the fast road alone, and after (the fast
+  road and the planner's reused rollouts), and whether the three answers are the same;
 - ``prestage``: the default pre-stage (``corevla pretrain``) wall time, and whether the weights are the same;
 - ``gate``: one gate decision's wall time (``orchestrator/gate.py``, idm against itself on the
   default gate families), and whether its verdict and episodes are the same;
@@ -90,8 +91,12 @@ def job_episodes(family: str, seeds: list[int], policy: str, checkpoint: str | N
     return {"family": family, "policy": policy, "rows": rows}
 
 
+ANSWER_SETTINGS = {"before": (False, False), "fast road": (True, False), "after": (True, True)}  # (fast, reuse)
+
+
 def job_answers(reports: list[dict]) -> dict:
-    """The oracle worker's answer to each report on both roads: seconds, and the same answer."""
+    """The oracle worker's answer to each report in each of :data:`ANSWER_SETTINGS` (the order
+    rotates): seconds, and the same answer in all."""
     from corevla.config import CorevlaConfig
     from corevla.scenarios.road import use_fast_road
     from corevla.scenarios.suite import ScenarioSuite
@@ -102,21 +107,24 @@ def job_answers(reports: list[dict]) -> dict:
     _single_thread()
     cfg = CorevlaConfig()
     suite = ScenarioSuite.default()
+    names = list(ANSWER_SETTINGS)
     rows = []
     for k, doc in enumerate(reports):
         report = FailureReport.model_validate(doc)
         claim = Claim(item_id=report.episode_id, lease_id="bench", lease_expires=time.time() + 3600, attempts=1,
                       report=report, takeover_before_s=cfg.queue.takeover_before_s)
         got = {}
-        for fast in ((False, True) if k % 2 == 0 else (True, False)):
+        for name in names[k % 3:] + names[:k % 3]:
+            fast, reuse = ANSWER_SETTINGS[name]
             use_fast_road(fast)
             t0 = time.perf_counter()
             rec = oracle_answer(claim, suite, cfg.detectors, worker_id="bench", horizon=cfg.takeover.horizon,
-                                earlier_s=cfg.takeover.earlier_s, max_tries=cfg.takeover.max_tries)
-            got[fast] = (time.perf_counter() - t0, (rec.start_step, tuple(rec.takeover_actions), rec.digest,
+                                earlier_s=cfg.takeover.earlier_s, max_tries=cfg.takeover.max_tries, reuse=reuse)
+            got[name] = (time.perf_counter() - t0, (rec.start_step, tuple(rec.takeover_actions), rec.digest,
                                                     rec.outcome.value))
-        rows.append({"family": report.replay_key.family, "stock_s": got[False][0], "fast_s": got[True][0],
-                     "same": got[True][1] == got[False][1], "outcome": got[True][1][3]})
+        answers = {g[1] for g in got.values()}
+        rows.append({"family": report.replay_key.family, **{f"{n}_s": got[n][0] for n in names},
+                     "same": len(answers) == 1, "outcome": got["after"][1][3]})
     return {"rows": rows}
 
 
@@ -221,8 +229,10 @@ def summarise_episodes(jobs: list[dict]) -> dict:
 
 
 def table(doc: dict) -> str:
+    cmds = doc.get("commands") or {}
+    runs = sorted(set(cmds.values())) or [f"python benchmarks/simulation.py{doc.get('args', '')}"]
     lines = ["# The fast simulation path", "",
-             f"`python benchmarks/simulation.py{doc.get('args', '')}` on {doc['machine']}. Each comparison runs "
+             "Measured with " + " and ".join(f"`{c}`" for c in runs) + f" on {doc['machine']}. Each comparison runs "
              "highway-env's stock road and the fast road in the same process, seed by seed, alternating which goes "
              "first. A digest is the SHA-256 chain over every step's state (uid, x, y, heading, speed, crashed of "
              "every object, and the time): the same digest is the same trajectory to the bit.", ""]
@@ -248,16 +258,18 @@ def table(doc: dict) -> str:
     ans = doc.get("answers")
     if ans:
         rows = ans["rows"]
-        stock = sum(r["stock_s"] for r in rows)
-        fast = sum(r["fast_s"] for r in rows)
+        names = [n for n in ANSWER_SETTINGS if f"{n}_s" in rows[0]]
+        secs = {n: sum(r[f"{n}_s"] for r in rows) for n in names}
         same = sum(r["same"] for r in rows)
+        recovered = sum(r["outcome"] == "recovered" for r in rows)
         lines += ["## Oracle answers", "",
-                  f"{len(rows)} real `idm` failures of the long-tail families, each answered by the oracle worker's "
-                  f"algorithm on both roads: {same}/{len(rows)} the same answer (takeover point, actions, digest, "
-                  f"outcome).", "",
-                  "| | stock road | fast road |", "|---|---|---|",
-                  f"| answers per minute per worker | {60 * len(rows) / stock:.1f} | {60 * len(rows) / fast:.1f} |",
-                  f"| seconds per answer (mean) | {stock / len(rows):.2f} | {fast / len(rows):.2f} |", ""]
+                  f"{len(rows)} real `idm` failures of the long-tail families ({recovered} recovered), each answered "
+                  f"by the oracle worker's algorithm in every setting: {same}/{len(rows)} the same answer (takeover "
+                  "point, actions, digest, outcome). Before: the stock road, every lookahead simulated on a fresh "
+                  "copy; after: the fast road, and the planner continues the rollout of the action it took.", "",
+                  "| | " + " | ".join(names) + " |", "|---|" + "---|" * len(names),
+                  "| answers per minute per worker | " + " | ".join(f"{60 * len(rows) / secs[n]:.1f}" for n in names) + " |",
+                  "| seconds per answer (mean) | " + " | ".join(f"{secs[n] / len(rows):.2f}" for n in names) + " |", ""]
     for part, title in (("prestage", "Pre-stage (the default config)"), ("gate", "One gate decision (idm against idm)")):
         d = doc.get(part)
         if d:
@@ -313,6 +325,7 @@ def main() -> None:
     doc["machine"] = (f"{torch.get_num_threads()} cores, {platform.machine()}, Python {platform.python_version()}")
     shown = [a for a in sys.argv[1:] if a != "--out" and not a.startswith(str(RESULTS))]
     doc["args"] = (" " + " ".join(shown)) if shown else ""
+    doc.setdefault("commands", {}).update({p: "python benchmarks/simulation.py" + doc["args"] for p in parts})
     t_all = time.time()
     from corevla.scenarios.suite import ScenarioSuite
 

@@ -18,7 +18,7 @@ from corevla.takeover import Claim, TakeoverOutcome, TakeoverRecord, TakeoverTry
 
 
 def oracle_answer(claim: Claim, suite, detectors: DetectorsSection, *, worker_id: str, horizon: int = 16,
-                  earlier_s: float = 2.0, max_tries: int = 4, heartbeat=None) -> TakeoverRecord:
+                  earlier_s: float = 2.0, max_tries: int = 4, heartbeat=None, reuse: bool = True) -> TakeoverRecord:
     """Answer one claimed report with the lookahead oracle.
 
     Args:
@@ -27,6 +27,8 @@ def oracle_answer(claim: Claim, suite, detectors: DetectorsSection, *, worker_id
         earlier_s: how much earlier each further try starts [s].
         max_tries: takeover points tried before answering "unrecoverable".
         heartbeat: called between tries (e.g. to extend the lease).
+        reuse: let the planner continue its kept rollout between decisions (the same answer,
+            fewer simulated steps; off only to measure what it saves).
     """
     t0 = time.time()
     report = claim.report
@@ -37,7 +39,7 @@ def oracle_answer(claim: Claim, suite, detectors: DetectorsSection, *, worker_id
     best = None
     for _ in range(max_tries):
         seen = {}
-        res = run_takeover(report, start, LookaheadPlanner(horizon=horizon), suite, detectors,
+        res = run_takeover(report, start, LookaheadPlanner(horizon=horizon, reuse=reuse), suite, detectors,
                            on_handover=lambda env: seen.setdefault("target", attention_target(env, involved)))
         reason = res.failure_reason.value if res.failure_reason else None
         tries.append(TakeoverTry(start_step=start, success=res.success, failure_reason=reason, steps=res.steps))

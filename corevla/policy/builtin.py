@@ -86,6 +86,7 @@ class IDMPolicy:
     """
 
     name = version = "idm"
+    stateless = True  # its action is a function of the env alone (the oracle's rollouts rely on it)
     # IDM / MOBIL parameters: highway-env's IDMVehicle defaults.
     A_MAX, B_COMF = IDMVehicle.COMFORT_ACC_MAX, -IDMVehicle.COMFORT_ACC_MIN  # [m/s²]
     D0, T_HEAD, DELTA = IDMVehicle.DISTANCE_WANTED, IDMVehicle.TIME_WANTED, IDMVehicle.DELTA
