@@ -68,6 +68,21 @@ def _log(path: Path):
 #: short evaluations and sweep rounds come next, the long loops fill the gaps
 #: loop variants: a name for the report → (learner.method, extra config of the loop)
 VARIANTS = {"dpo-from-root": ("dpo", ["loop.refine_from=root"])}
+#: ``--grid``: one-round variants of the default (method, config overrides), run beside the
+#: budget sweep at each of ``--budgets`` on the same pool: which term or setting helps when a
+#: round has more takeovers
+GRID = {
+    "dpo-no-trajectory": ("dpo", ["learner.trajectory_pairs=false"]),
+    "dpo-anchor-only": ("dpo", ["learner.kl=0"]),
+    "dpo-kl-only": ("dpo", ["learner.anchor=0"]),
+    "dpo-beta-0.1": ("dpo", ["learner.beta=0.1"]),
+    "dpo-beta-2": ("dpo", ["learner.beta=2"]),
+    "dpo-lr-1e-4": ("dpo", ["learner.lr=0.0001"]),
+    "dpo-epochs-60": ("dpo", ["learner.epochs=60"]),
+    "dpo-smoothing-0.2": ("dpo", ["learner.label_smoothing=0.2"]),
+    "dpo-ipo": ("dpo", ["learner.loss=ipo"]),
+    "dpo-no-anchor": ("dpo-no-anchor", []),
+}
 PRIORITY = {"pool": 0, "oracle": 1, "sweep": 2, "eval": 3, "loop": 4}
 
 
@@ -250,9 +265,9 @@ EQUAL_STEPS = "dpo-equal-steps"  # the default method at bc's optimiser steps (b
 
 
 def job_sweep(base: str, pool_wd: str, wd: str, method: str, budget: int, seeds: int, epochs: int | None = None,
-              label: str | None = None) -> dict:
+              label: str | None = None, sets: tuple[str, ...] = ()) -> dict:
     """One round from v1 on the pool's first ``budget`` takeovers (``epochs``: ``learner.epochs``
-    for this round), then its report evaluation."""
+    for this round; ``sets``: more config overrides), then its report evaluation."""
     from corevla.config import load_config
     from learner.rounds import run_round
     from orchestrator import wiring
@@ -263,7 +278,7 @@ def job_sweep(base: str, pool_wd: str, wd: str, method: str, budget: int, seeds:
     if done.is_file():
         return json.loads(done.read_text())
     _seed_workdir(Path(base), wd_p)
-    cfg = load_config(None, [f"learner.method={method}", "learner.processes=1"]
+    cfg = load_config(None, [f"learner.method={method}", "learner.processes=1", *sets]
                       + ([f"learner.epochs={epochs}"] if epochs else []), wd_p)
     takeovers = pool_takeovers(Path(pool_wd), COLLECTED)[:budget]
     registry = wiring.open_registry_store(cfg)
@@ -273,7 +288,7 @@ def job_sweep(base: str, pool_wd: str, wd: str, method: str, budget: int, seeds:
         registry.close()
     ev = job_eval(str(cfg.registry.store_root(cfg.run.workdir)), res.version, seeds, str(wd_p / "eval.json"))
     doc = {"method": label or method, "budget": len(takeovers), "version": res.version, "wall_s": res.wall_s,
-           "epochs": cfg.learner.epochs,
+           "epochs": cfg.learner.epochs, "sets": list(sets),
            "metrics": res.metrics, "steps": _steps(res.history), "eval": "eval.json",
            "eval_wall_s": ev["wall_s"]}
     done.write_text(json.dumps(doc, default=float))
@@ -476,6 +491,10 @@ def write_report(doc: dict, out: Path) -> None:
                 f"{g[x]['successes']}/{g[x]['episodes']} {pct(g[x]['success'])}{ci(g[x]['success_episodes_ci'])}"
                 for x in GROUPS)
                 + f" | {s['steps'] if s['steps'] is not None else '-'} ({s.get('epochs', '-')}) | {s['wall_s']:.0f} s |")
+        varied = {s["method"]: s["sets"] for s in doc["sweep"] if s.get("sets")}
+        if varied:
+            lines += ["", "Variants (`--grid`), the default method with: "
+                      + "; ".join(f"`{m}` {' '.join(v)}" for m, v in varied.items()) + "."]
     if doc.get("open_loop", {}).get("checkpoints"):
         ol = doc["open_loop"]
         lines += ["", "## Open loop: the pool's takeover states (never trained on by these checkpoints)", "",
@@ -626,6 +645,7 @@ def main() -> None:
     ap.add_argument("--methods", default="dpo,bc,dpo-no-anchor")
     ap.add_argument("--report-seeds", type=int, default=20, help="report seeds per family")
     ap.add_argument("--budgets", default="20,60,150", help="budget sweep (empty: none)")
+    ap.add_argument("--grid", default="", help=f"one-round variants at each budget: all, or some of {', '.join(GRID)}")
     ap.add_argument("--pool-episodes", type=int, default=180, help="v1 episodes that fill the takeover pool")
     ap.add_argument("--gate-look-seeds", type=int, default=20, help="the loops' gate: seeds per family per look")
     ap.add_argument("--gate-max-seeds", type=int, default=40, help="the loops' gate: seeds per family at most")
@@ -636,6 +656,9 @@ def main() -> None:
     seeds = [int(s) for s in args.seeds.split(",") if s != ""]
     methods = [m for m in args.methods.split(",") if m]
     budgets = [int(b) for b in args.budgets.split(",") if b]
+    grid = list(GRID) if args.grid == "all" else [g for g in args.grid.split(",") if g]
+    if any(g not in GRID for g in grid):
+        ap.error(f"--grid: unknown {', '.join(g for g in grid if g not in GRID)}; expected all or some of {', '.join(GRID)}")
     work = Path(args.work).resolve()
     base = work / "base"
     t0 = time.time()
@@ -689,6 +712,11 @@ def main() -> None:
                         for m in ("dpo", "bc"):
                             jobs.add(("sweep", m, b), job_sweep, str(base), str(pool_wds[0]),
                                      str(work / "sweep" / f"{m}-{b}"), m, b, args.report_seeds)
+                        for g in grid:
+                            g_method, g_sets = GRID[g]
+                            jobs.add(("sweep", g, b), job_sweep, str(base), str(pool_wds[0]),
+                                     str(work / "sweep" / f"{g}-{b}"), g_method, b, args.report_seeds, None, g,
+                                     tuple(g_sets))
             elif what[0] == "eval" and what[1] == "idm":
                 say(f"eval idm: {sum(r['success'] for r in res['rows'])}/{len(res['rows'])}")
                 jobs.add(("oracle",), job_oracle, str(evals / "idm.json"), str(evals / "oracle.json"))

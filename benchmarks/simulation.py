@@ -15,7 +15,9 @@ order that alternates, so both see the same machine. Parts (``--parts``, all by 
 - ``prestage``: the default pre-stage (``corevla pretrain``) wall time, and whether the weights are the same;
 - ``gate``: one gate decision's wall time (``orchestrator/gate.py``, idm against itself on the
   default gate families), and whether its verdict and episodes are the same;
-- ``actors``: the embedded run with 1 and 2 actor processes (aggregate decision steps/s).
+- ``actors``: the embedded run with 1 and 2 actor processes (aggregate decision steps/s);
+- ``scaling``: N processes on N cores, each driving the same episodes (:data:`SCALING_WORK`,
+  ``idm``, fast road) from a started pool, N = 1 and 2: the aggregate rate against N x one's.
 
 A run of some parts updates those parts in ``<out>.json`` and rewrites ``<out>.md`` from it
 (default ``benchmarks/results/simulation``).
@@ -39,7 +41,8 @@ from pathlib import Path
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 RESULTS = Path(__file__).parent / "results"
-PARTS = ("steps", "oracle", "answers", "prestage", "gate", "actors")
+PARTS = ("steps", "oracle", "answers", "prestage", "gate", "actors", "scaling")
+SCALING_WORK = [("highway-dense", 4), ("cut-in", 4), ("jam-tail", 4)]  # (family, gate seeds): one actor's share
 DENSE = ("highway-dense", "construction-zone", "merge-ramp", "jam-tail")  # 10+ IDM vehicles in view, queues
 
 
@@ -208,6 +211,46 @@ def part_actors(episodes: int, workdir: Path, say) -> dict:
     return res
 
 
+def job_share(_: int) -> dict:
+    """One actor's share of :data:`SCALING_WORK`: decision steps and seconds."""
+    from corevla.config import CorevlaConfig
+    from corevla.episode.rollout import run_episode
+    from corevla.policy.builtin import make_policy
+    from corevla.scenarios.road import use_fast_road
+    from corevla.scenarios.suite import ScenarioSuite
+
+    _single_thread()
+    use_fast_road(True)
+    suite, det, pol = ScenarioSuite.default(), CorevlaConfig().detectors, make_policy("idm")
+    t0 = time.perf_counter()
+    steps = sum(run_episode(suite.get(f), s, pol, det).steps for f, n in SCALING_WORK for s in suite.get(f).seeds.gate[:n])
+    return {"steps": steps, "wall_s": time.perf_counter() - t0}
+
+
+def _warm(_: int) -> int:
+    import importlib
+
+    for name in ("torch", "corevla.episode.rollout", "corevla.policy.builtin"):  # paid before the clock starts
+        importlib.import_module(name)
+    return 0
+
+
+def part_scaling(say) -> dict:
+    out = {}
+    for n in (1, 2):
+        with ProcessPoolExecutor(n, mp_context=get_context("spawn")) as pool:
+            list(pool.map(_warm, range(n)))
+            t0 = time.perf_counter()
+            shares = list(pool.map(job_share, range(n)))
+            wall = time.perf_counter() - t0
+        steps = sum(r["steps"] for r in shares)
+        out[str(n)] = {"processes": n, "steps": steps, "wall_s": wall, "steps_per_s": steps / wall,
+                       "per_process_steps_per_s": [r["steps"] / r["wall_s"] for r in shares]}
+        say(f"  {n} process(es): {steps / wall:.1f} steps/s")
+    out["efficiency"] = out["2"]["steps_per_s"] / (2 * out["1"]["steps_per_s"])
+    return out
+
+
 # -- summary -----------------------------------------------------------------------------------
 def summarise_episodes(jobs: list[dict]) -> dict:
     by: dict = {}
@@ -230,9 +273,12 @@ def summarise_episodes(jobs: list[dict]) -> dict:
 
 def table(doc: dict) -> str:
     cmds = doc.get("commands") or {}
-    runs = sorted(set(cmds.values())) or [f"python benchmarks/simulation.py{doc.get('args', '')}"]
+    runs: dict[str, list[str]] = {}
+    for part, cmd in cmds.items():
+        runs.setdefault(cmd, []).append(part)
+    said = [f"`{c}` ({', '.join(ps)})" for c, ps in runs.items()] or [f"`python benchmarks/simulation.py{doc.get('args', '')}`"]
     lines = ["# The fast simulation path", "",
-             "Measured with " + " and ".join(f"`{c}`" for c in runs) + f" on {doc['machine']}. Each comparison runs "
+             "Measured with " + " and ".join(said) + f" on {doc['machine']}. Each comparison runs "
              "highway-env's stock road and the fast road in the same process, seed by seed, alternating which goes "
              "first. A digest is the SHA-256 chain over every step's state (uid, x, y, heading, speed, crashed of "
              "every object, and the time): the same digest is the same trajectory to the bit.", ""]
@@ -244,11 +290,13 @@ def table(doc: dict) -> str:
         tot_e = tot_s = 0
         for policy, fams in eps.items():
             for fam, d in fams.items():
-                lines.append(f"| {policy} | {fam} | {d['episodes']} | {d['same']}/{d['episodes']} | "
+                same = f"{d['same']}/{d['episodes']}" if d["same"] == d["episodes"] else f"**{d['same']}/{d['episodes']}**"
+                lines.append(f"| {policy} | {fam} | {d['episodes']} | {same} | "
                              f"{d['stock_steps_per_s']:.1f} | {d['fast_steps_per_s']:.1f} | ×{d['speedup']:.2f} |")
                 tot_e += d["episodes"]
                 tot_s += d["same"]
-        lines += ["", f"Digests the same on {tot_s} of {tot_e} episodes."]
+        lines += ["", f"Digests the same on {tot_s} of {tot_e} episodes"
+                  + (f" (**{tot_e - tot_s} episode(s) differ**)." if tot_s < tot_e else ".")]
         for policy, fams in eps.items():
             dense = [fams[f]["speedup"] for f in DENSE if f in fams]
             lines.append(f"`{policy}`: slowest family ×{min(d['speedup'] for d in fams.values()):.2f}"
@@ -287,6 +335,18 @@ def table(doc: dict) -> str:
                   "|---|---|---|"]
         for n, d in (("1", one), ("2", two)):
             lines.append(f"| {n} | {d['aggregate_steps_per_s']:.1f} | {d['per_actor_steps_per_s']:.1f} |")
+        lines.append("")
+    sc = doc.get("scaling")
+    if sc:
+        work = ", ".join(f"{f} ×{n}" for f, n in SCALING_WORK)
+        lines += ["## Simulation processes on cores (fast road)", "",
+                  f"Each process drives the same episodes ({work} gate seeds, `idm`), from a started pool; the clock "
+                  "runs from handing out the work to the last result.", "",
+                  "| processes | aggregate decision steps/s | each process | against N × one |", "|---|---|---|---|"]
+        for n in ("1", "2"):
+            d = sc[n]
+            lines.append(f"| {n} | {d['steps_per_s']:.1f} | " + ", ".join(f"{x:.1f}" for x in d["per_process_steps_per_s"])
+                         + f" | {d['steps_per_s'] / (int(n) * sc['1']['steps_per_s']):.0%} |")
         lines.append("")
     return "\n".join(lines) + "\n"
 
@@ -371,6 +431,8 @@ def main() -> None:
             doc["gate"] = part_gate(args.gate_look_seeds, args.gate_max_seeds, say)
         if "actors" in parts:
             doc["actors"] = {str(k): v for k, v in part_actors(args.actor_episodes, Path(tmp), say).items()}
+        if "scaling" in parts:
+            doc["scaling"] = part_scaling(say)
     doc.setdefault("wall_s", {})
     for p in parts:
         doc["wall_s"][p] = time.time() - t_all  # cumulative within this run

@@ -208,3 +208,46 @@ def test_the_backends_benchmark_quick_run(tmp_path):
     assert doc["commit_floor"]["pg_commit_p50_ms"] > 0 and doc["commit_floor"]["fsync_4k_p50_ms"] > 0
     assert all(ok for ok, _ in backends.checks(doc))
     assert (tmp_path / "backends.md").read_text().startswith("# Backends")
+
+
+# -- benchmarks/simulation.py ---------------------------------------------------------------------
+def test_the_committed_simulation_report_is_what_its_json_makes_and_every_digest_agrees():
+    import simulation
+
+    doc = json.loads((RESULTS / "simulation.json").read_text())
+    assert (RESULTS / "simulation.md").read_text() == simulation.table(doc)
+    episodes = [d for fams in doc["episodes"].values() for d in fams.values()]
+    assert {"idm", "network", "oracle"} <= set(doc["episodes"])
+    assert all(d["same"] == d["episodes"] > 0 for d in episodes)
+    assert sum(d["episodes"] for d in doc["episodes"]["idm"].values()) == 900  # every gate seed of every family
+    assert all(r["same"] for r in doc["answers"]["rows"])
+    assert doc["prestage"]["same"] and doc["gate"]["same"]
+
+
+def test_the_simulation_report_flags_a_digest_that_differs():
+    import simulation
+
+    jobs = [{"family": "cut-in", "policy": "idm", "rows": [
+        {"seed": 1, "steps": 50, "stock_s": 1.0, "fast_s": 0.5, "same": True, "success": True},
+        {"seed": 2, "steps": 50, "stock_s": 1.0, "fast_s": 0.5, "same": False, "success": True}]}]
+    doc = {"machine": "test", "episodes": simulation.summarise_episodes(jobs)}
+    d = doc["episodes"]["idm"]["cut-in"]
+    assert (d["episodes"], d["same"], d["speedup"]) == (2, 1, 2.0)
+    md = simulation.table(doc)
+    assert "| idm | cut-in | 2 | **1/2** |" in md and "**1 episode(s) differ**" in md
+
+
+@pytest.mark.slow
+def test_the_simulation_benchmark_quick_run(tmp_path):
+    """``benchmarks/simulation.py --quick --parts steps,answers`` (about 2 minutes)."""
+    import subprocess
+
+    from tests.conftest import REPO
+
+    res = subprocess.run([sys.executable, "benchmarks/simulation.py", "--quick", "--parts", "steps,answers", "--out",
+                          str(tmp_path / "sim")], cwd=REPO, capture_output=True, text=True, timeout=900)
+    assert res.returncode == 0, res.stdout[-3000:] + res.stderr[-3000:]
+    doc = json.loads((tmp_path / "sim.json").read_text())
+    assert set(doc["episodes"]) == {"idm", "network"}
+    assert all(d["same"] == d["episodes"] == 2 for fams in doc["episodes"].values() for d in fams.values())
+    assert len(doc["answers"]["rows"]) == 7 and all(r["same"] for r in doc["answers"]["rows"])
