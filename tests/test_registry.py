@@ -522,13 +522,19 @@ REGISTRY_COMMANDS = ["ls", "show", "lineage", "search", "diff", "alias", "at", "
 
 
 def test_registry_help_documents_every_command(cli):
+    """The group's help through the installed command; each command's own help in-process (the
+    same typer app, without a process start per command)."""
+    from typer.testing import CliRunner
+
+    from cli import app
+
     r = cli("registry", "--help")
     assert r.returncode == 0
     for cmd in REGISTRY_COMMANDS:
         assert f" {cmd} " in squash(r.stdout), cmd
     for sub in (*REGISTRY_COMMANDS, "alias set", "alias history"):
-        h = cli("registry", *sub.split(), "--help")
-        assert h.returncode == 0 and "Usage" in h.stdout, sub
+        h = CliRunner().invoke(app, ["registry", *sub.split(), "--help"], env={"COLUMNS": "200", "NO_COLOR": "1"})
+        assert h.exit_code == 0 and "Usage" in h.output, sub
 
 
 def test_registry_cli_local_store(cli, tmp_path):
