@@ -62,14 +62,13 @@ def use_fast_road(enabled: bool) -> None:
 
 
 def make_road(network: RoadNetwork, np_random, fast: bool | None = None) -> Road:
-    """The road of a family's env: :class:`FastRoad` on a :class:`FastRoadNetwork` (sharing
-    ``network``'s lanes) unless the switch (or ``fast``) says no; then the stock road on ``network``."""
+    """The road of a family's env: :class:`FastRoad` unless the switch (or ``fast``) says no,
+    then the stock road. On the fast road a plain ``network`` becomes a
+    :class:`FastRoadNetwork` (the same object, its class changed: it adds only a cache)."""
     if not (fast_road_enabled() if fast is None else fast):
         return Road(network=network, np_random=np_random, record_history=False)
     if type(network) is RoadNetwork:
-        fast_net = FastRoadNetwork()
-        fast_net.graph = network.graph
-        network = fast_net
+        network.__class__ = FastRoadNetwork
     return FastRoad(network=network, np_random=np_random, record_history=False)
 
 
@@ -90,10 +89,6 @@ class FastRoadNetwork(RoadNetwork):
     frame) takes the distances to all lanes along +x in one numpy pass, with the stock
     arithmetic, operation for operation; other lanes use their own ``distance_with_heading``."""
 
-    def add_lane(self, _from: str, _to: str, lane) -> None:
-        super().add_lane(_from, _to, lane)
-        self.__dict__.pop("_closest", None)
-
     def __getstate__(self) -> dict:
         state = self.__dict__.copy()
         state.pop("_closest", None)
@@ -101,7 +96,8 @@ class FastRoadNetwork(RoadNetwork):
 
     def _closest_table(self):
         table = self.__dict__.get("_closest")
-        if table is None or table[0] is not self.graph:
+        built_for = (id(self.graph), sum(len(ls) for to in self.graph.values() for ls in to.values()))
+        if table is None or table[0] != built_for:
             indexes, lanes = [], []
             for _from, to_dict in self.graph.items():
                 for _to, lane_list in to_dict.items():
@@ -109,19 +105,18 @@ class FastRoadNetwork(RoadNetwork):
                         indexes.append((_from, _to, _id))
                         lanes.append(lane)
             axis = [axis_lane(lane) for lane in lanes]
-            on_axis = np.array([a is not None for a in axis], dtype=bool)
             x0 = np.array([a[0] if a else 0.0 for a in axis])
             y0 = np.array([a[1] if a else 0.0 for a in axis])
             length = np.array([float(lane.length) if a else 0.0 for lane, a in zip(lanes, axis)])
             others = [(k, lane) for k, (lane, a) in enumerate(zip(lanes, axis)) if a is None]
             first_axis = next((lane for lane, a in zip(lanes, axis) if a is not None), None)
-            table = (self.graph, indexes, on_axis, x0, y0, length, others, first_axis)
+            table = (built_for, indexes, x0, y0, length, others, first_axis)
             self.__dict__["_closest"] = table
         return table
 
     def get_closest_lane_index(self, position: np.ndarray, heading: float | None = None):
         """The index of the lane closest to ``position`` (and ``heading``), as the stock search picks it."""
-        _, indexes, on_axis, x0, y0, length, others, first_axis = self._closest_table()
+        _, indexes, x0, y0, length, others, first_axis = self._closest_table()
         if first_axis is None:
             return super().get_closest_lane_index(position, heading)
         s = position[0] - x0
