@@ -219,7 +219,8 @@ def test_the_committed_simulation_report_is_what_its_json_makes_and_every_digest
     episodes = [d for fams in doc["episodes"].values() for d in fams.values()]
     assert {"idm", "network", "oracle"} <= set(doc["episodes"])
     assert all(d["same"] == d["episodes"] > 0 for d in episodes)
-    assert sum(d["episodes"] for d in doc["episodes"]["idm"].values()) == 900  # every gate seed of every family
+    for policy in ("idm", "network", "oracle"):  # every gate seed of every family
+        assert sum(d["episodes"] for d in doc["episodes"][policy].values()) == 900, policy
     assert all(r["same"] for r in doc["answers"]["rows"])
     assert doc["prestage"]["same"] and doc["gate"]["same"]
 
