@@ -59,23 +59,7 @@ def stuck(env, speed: float = 0.5, lookahead: float = 40.0) -> bool:
 
 def lookahead(env, first: tuple[int, ...], default, horizon: int) -> Outcome:
     """Roll ``first`` then ``default`` on a copy of ``env`` for ``horizon`` decision steps."""
-    sim = copy.deepcopy(env)
-    x0 = float(sim.vehicle.position[0])
-    stuck_steps = 0
-    for k in range(horizon):
-        a = first[k] if k < len(first) else default.act(None, sim).action
-        _, _, terminated, truncated, _ = sim.step(a)
-        ego = sim.vehicle
-        if ego.crashed:
-            return Outcome(True, k, float(ego.position[0]) - x0, "collision")
-        if not ego.on_road:
-            return Outcome(True, k, float(ego.position[0]) - x0, "offroad")
-        stuck_steps = stuck_steps + 1 if stuck(sim) else 0
-        if stuck_steps * (1.0 / sim.config["policy_frequency"]) >= STUCK_FAIL_S:
-            return Outcome(True, k, float(ego.position[0]) - x0, "stuck")
-        if terminated or truncated:
-            break
-    return Outcome(False, horizon, float(sim.vehicle.position[0]) - x0, None)
+    return Rollout(env, first, default).outcome(0, horizon)
 
 
 STUCK_FAIL_S = 4.0  # [s] stuck behind a stationary object this long is a failure
