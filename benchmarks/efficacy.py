@@ -30,7 +30,9 @@ Usage:
         [--methods dpo,bc,dpo-no-anchor] [--report-seeds 20] [--budgets 20,60,150] [--work DIR]
 
 ``--methods`` also takes the loop variants of :data:`VARIANTS` (``dpo-from-root``: the default
-method with ``loop.refine_from=root``).
+method with ``loop.refine_from=root``; ``dpo-beta-0.1``: with ``learner.beta=0.1``; ``dpo-steps``: with
+``learner.steps_per_takeover=0.5``, so that a round's optimiser steps grow with its aggregated takeovers;
+``dpo-beta-0.1-steps``: both).
 """
 
 from __future__ import annotations
@@ -67,7 +69,11 @@ def _log(path: Path):
 #: which waiting job a free worker takes first: the pool heads the sweep's chain of jobs, the
 #: short evaluations and sweep rounds come next, the long loops fill the gaps
 #: loop variants: a name for the report → (learner.method, extra config of the loop)
-VARIANTS = {"dpo-from-root": ("dpo", ["loop.refine_from=root"])}
+VARIANTS = {"dpo-from-root": ("dpo", ["loop.refine_from=root"]),
+            "dpo-beta-0.1": ("dpo", ["learner.beta=0.1"]),
+            # a round's steps grow with the takeovers it learns from (the loop's aggregated rounds)
+            "dpo-steps": ("dpo", ["learner.steps_per_takeover=0.5"]),
+            "dpo-beta-0.1-steps": ("dpo", ["learner.beta=0.1", "learner.steps_per_takeover=0.5"])}
 #: ``--grid``: one-round variants of the default (method, config overrides), run beside the
 #: budget sweep at each of ``--budgets`` on the same pool: which term or setting helps when a
 #: round has more takeovers

@@ -111,6 +111,7 @@ learner:
   anchor: 1.0
   kl: 1.0
   epochs: 20
+  steps_per_takeover: 0.0
   lr: 0.0003
   max_grad_norm: 1.0
   trajectory_pairs: true

@@ -247,6 +247,7 @@ class LearnerSection(_Frozen):
     anchor: float = Field(1.0, ge=0, description="alpha: weight of the NLL of the takeover actions (behaviour-cloning anchor)")
     kl: float = Field(1.0, ge=0, description="lambda: weight of KL(pi || pi_ref) on the retention set of nominal states")
     epochs: int = Field(20, ge=1, description="passes over the per-state pairs in one round")
+    steps_per_takeover: float = Field(0.0, ge=0, description="optimiser steps per epoch per takeover learned from (own and aggregated), at least, in DPO rounds: a round on more takeovers takes more steps (0: off: an epoch is one pass over the pairs, at least 10 batches)")
     lr: float = Field(3e-4, gt=0, description="Adam learning rate of a round")
     max_grad_norm: float = Field(1.0, gt=0, description="gradient clipping")
     trajectory_pairs: bool = Field(True, description="also contrast the takeover continuation with the policy's own failing one")

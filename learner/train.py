@@ -72,6 +72,7 @@ class RoundParams:
     batch_size: int = 256
     trajectory_batch: int = 4
     min_steps_per_epoch: int = 10  # a few dozen takeovers give fewer pairs than one batch: still take steps
+    steps_per_takeover: float = 0.0  # and at least this many batches per takeover learned from (0: off)
     max_grad_norm: float = 1.0
     seed: int = 0
 
@@ -92,7 +93,7 @@ class RoundParams:
         anchor, kl = (0.0, 0.0) if method is Method.DPO_NO_ANCHOR else (lc.anchor, lc.kl)
         return cls(method=method, loss=lc.loss, beta=lc.beta, label_smoothing=lc.label_smoothing, anchor=anchor,
                    kl=kl, epochs=lc.epochs, lr=lc.lr, batch_size=lc.batch_size, max_grad_norm=lc.max_grad_norm,
-                   seed=lc.seed)
+                   steps_per_takeover=lc.steps_per_takeover, seed=lc.seed)
 
     def as_dict(self) -> dict[str, Any]:
         """The fields as plain JSON values (the enums as their strings), in field order."""
@@ -210,11 +211,26 @@ def _with_reference(reference, pairs, retention: TensorDict | None, device) -> t
     return state, traj, ret
 
 
+def steps_per_epoch(hp: RoundParams, state_pairs: int, takeovers: int) -> int:
+    """Batches in one epoch of a round: one pass over ``state_pairs``, at least
+    ``hp.min_steps_per_epoch``, and at least ``hp.steps_per_takeover`` x ``takeovers`` (rounded up).
+
+    Example:
+        >>> steps_per_epoch(RoundParams(), 600, 20), steps_per_epoch(RoundParams(), 3000, 60)
+        (10, 12)
+        >>> steps_per_epoch(RoundParams(steps_per_takeover=0.5), 600, 20), steps_per_epoch(RoundParams(steps_per_takeover=0.5), 3000, 60)
+        (10, 30)
+    """
+    one_pass = math.ceil(state_pairs / min(hp.batch_size, state_pairs))
+    return max(one_pass, hp.min_steps_per_epoch, math.ceil(hp.steps_per_takeover * takeovers - 1e-9))
+
+
 def dpo_round(policy, reference, pairs, retention: TensorDict | None, hp: RoundParams, *, device: str = "cpu",
               on_epoch: EpochLog | None = None) -> list[dict]:
     """One refinement round on ``pairs`` (a :class:`learner.pairs.PairSet`); trains ``policy`` in place.
 
-    An epoch is one pass over the per-state pairs, at least ``min_steps_per_epoch`` batches.
+    An epoch is one pass over the per-state pairs, at least ``min_steps_per_epoch`` batches and at
+    least ``steps_per_takeover`` batches per takeover the pairs came from (:func:`steps_per_epoch`).
 
     Loss per step (:func:`learner.losses.refinement_loss`) = preference loss on a batch of
     per-state pairs (weighted), + the same on a few trajectory pairs (summed log-likelihoods), +
@@ -233,7 +249,7 @@ def dpo_round(policy, reference, pairs, retention: TensorDict | None, hp: RoundP
     rb_traj = replay_buffer(traj, hp.trajectory_batch) if traj is not None else None
     history = []
     n_state = int(state.batch_size[0])
-    steps = max(math.ceil(n_state / min(hp.batch_size, n_state)), hp.min_steps_per_epoch)
+    steps = steps_per_epoch(hp, n_state, len(pairs.manifest["takeovers"]))
     for epoch in range(1, hp.epochs + 1):
         t0 = time.perf_counter()
         sums: dict[str, torch.Tensor] = {}

@@ -35,7 +35,8 @@ from learner.demos import collect, nominal_tasks
 from learner.losses import gather_logp, preference_loss, refinement_loss
 from learner.pairs import PairSet
 from learner.rounds import pending_rounds, read_takeovers, run_round
-from learner.train import RoundParams, TrainingDiverged, bc_eval, clone, dpo_round, drift, fit_bc, pair_accuracy
+from learner.train import (RoundParams, TrainingDiverged, bc_eval, clone, dpo_round, drift, fit_bc, pair_accuracy,
+                           steps_per_epoch)
 from registry.store import RegistryStore
 from takeover.oracle import oracle_answer
 from tests.conftest import COREVLA, _cli_env
@@ -147,6 +148,26 @@ def test_rounds_are_deterministic_for_a_seed():
     assert weights_bytes(a) == weights_bytes(b)
     assert [r["loss"] for r in ha] == [r["loss"] for r in hb]
     assert weights_bytes(a) != weights_bytes(c)
+
+
+def test_steps_per_takeover_gives_a_round_on_more_takeovers_more_steps():
+    """An epoch is one pass over the pairs, at least 10 batches; with ``steps_per_takeover`` also at
+    least that many batches per takeover the pairs came from (own and aggregated)."""
+    reference = build_policy(SPEC, seed=0).eval()
+    pairs, keep = synthetic_pairs(reference), retention_states()
+    many = PairSet(state=pairs.state, trajectory=None, anchor=pairs.anchor,
+                   manifest={"takeovers": [{"id": f"t{i}"} for i in range(60)]})
+    off = dpo_round(clone(reference), reference, many, keep, RoundParams(epochs=2))
+    on = dpo_round(clone(reference), reference, many, keep, RoundParams(epochs=2, steps_per_takeover=0.5))
+    assert [r["steps"] for r in off] == [10, 10]  # 96 pairs: one batch a pass, the floor of 10
+    assert [r["steps"] for r in on] == [30, 30]  # 0.5 x 60 takeovers
+    assert steps_per_epoch(RoundParams(steps_per_takeover=0.5), 96, 20) == 10  # 20 takeovers: the floor still binds
+    assert steps_per_epoch(RoundParams(steps_per_takeover=0.5), 5000, 20) == 20  # a pass over 5,000 pairs is longer
+    assert steps_per_epoch(RoundParams(steps_per_takeover=0.3), 96, 45) == 14  # rounded up
+    cfg = load_config(None, ["learner.steps_per_takeover=0.5"])
+    assert RoundParams.from_config(cfg, "dpo").steps_per_takeover == 0.5
+    with pytest.raises(CorevlaError, match="steps_per_takeover"):
+        load_config(None, ["learner.steps_per_takeover=-1"])
 
 
 def test_nan_loss_stops_the_round_naming_the_batch():
@@ -268,7 +289,7 @@ def test_method_hyper_parameters_from_config_zero_the_ablation_and_stay_plain_js
     assert doc["method"] == "dpo-no-anchor" and doc["loss"] == "ipo"
     assert type(doc["method"]) is str and type(doc["loss"]) is str  # plain JSON values: round ids hash them
     assert list(doc) == ["method", "loss", "beta", "label_smoothing", "anchor", "kl", "epochs", "lr", "batch_size",
-                         "trajectory_batch", "min_steps_per_epoch", "max_grad_norm", "seed"]
+                         "trajectory_batch", "min_steps_per_epoch", "steps_per_takeover", "max_grad_norm", "seed"]
     assert RoundParams(**json.loads(json.dumps(doc))) == ablation  # a manifest read back from disk
     assert RoundParams(method="bc").method is Method.BC
     with pytest.raises(ValueError, match="method 'ppo': expected one of dpo, bc, dpo-no-anchor"):
