@@ -32,7 +32,8 @@ Usage:
 ``--methods`` also takes the loop variants of :data:`VARIANTS` (``dpo-from-root``: the default
 method with ``loop.refine_from=root``; ``dpo-beta-0.1``: with ``learner.beta=0.1``; ``dpo-steps``: with
 ``learner.steps_per_takeover=0.5``, so that a round's optimiser steps grow with its aggregated takeovers;
-``dpo-beta-0.1-steps``: both).
+``dpo-beta-0.1-steps``: both; ``dpo-before-6``: with ``queue.takeover_before_s=6``, the takeover starting 6 s
+before the failure instead of 3).
 """
 
 from __future__ import annotations
@@ -73,7 +74,9 @@ VARIANTS = {"dpo-from-root": ("dpo", ["loop.refine_from=root"]),
             "dpo-beta-0.1": ("dpo", ["learner.beta=0.1"]),
             # a round's steps grow with the takeovers it learns from (the loop's aggregated rounds)
             "dpo-steps": ("dpo", ["learner.steps_per_takeover=0.5"]),
-            "dpo-beta-0.1-steps": ("dpo", ["learner.beta=0.1", "learner.steps_per_takeover=0.5"])}
+            "dpo-beta-0.1-steps": ("dpo", ["learner.beta=0.1", "learner.steps_per_takeover=0.5"]),
+            # the takeover starts 6 s before the failure instead of 3: is the mistake earlier?
+            "dpo-before-6": ("dpo", ["queue.takeover_before_s=6"])}
 #: ``--grid``: one-round variants of the default (method, config overrides), run beside the
 #: budget sweep at each of ``--budgets`` on the same pool: which term or setting helps when a
 #: round has more takeovers
