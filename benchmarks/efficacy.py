@@ -29,11 +29,11 @@ Usage:
     python benchmarks/efficacy.py [--rounds 3] [--takeovers 20] [--seeds 0,1,2] [--jobs 2]
         [--methods dpo,bc,dpo-no-anchor] [--report-seeds 20] [--budgets 20,60,150] [--work DIR]
 
-``--methods`` also takes the loop variants of :data:`VARIANTS` (``dpo-from-root``: the default
-method with ``loop.refine_from=root``; ``dpo-beta-0.1``: with ``learner.beta=0.1``; ``dpo-steps``: with
-``learner.steps_per_takeover=0.5``, so that a round's optimiser steps grow with its aggregated takeovers;
-``dpo-beta-0.1-steps``: both; ``dpo-before-6``: with ``queue.takeover_before_s=6``, the takeover starting 6 s
-before the failure instead of 3).
+``--methods`` also takes the loop variants of :data:`VARIANTS`: ``dpo-from-root`` (the default method with
+``loop.refine_from=root``), ``dpo-no-aggregate`` (with ``learner.aggregate=false``); the default before this report chose ``learner.beta=0.1`` and
+``learner.steps_per_takeover=0.5``: ``dpo-beta-0.5`` (beta 0.5, fixed steps), ``dpo-beta-0.5-steps``,
+``dpo-fixed-steps`` (beta 0.1, fixed steps), ``dpo-no-anchor-beta-0.5``; and ``dpo-beta-0.5-before-6``
+(the previous default with ``queue.takeover_before_s=6``: the takeover starts 6 s before the failure).
 """
 
 from __future__ import annotations
@@ -67,16 +67,18 @@ def _log(path: Path):
     return say
 
 
-#: which waiting job a free worker takes first: the pool heads the sweep's chain of jobs, the
-#: short evaluations and sweep rounds come next, the long loops fill the gaps
 #: loop variants: a name for the report → (learner.method, extra config of the loop)
-VARIANTS = {"dpo-from-root": ("dpo", ["loop.refine_from=root"]),
-            "dpo-beta-0.1": ("dpo", ["learner.beta=0.1"]),
-            # a round's steps grow with the takeovers it learns from (the loop's aggregated rounds)
-            "dpo-steps": ("dpo", ["learner.steps_per_takeover=0.5"]),
-            "dpo-beta-0.1-steps": ("dpo", ["learner.beta=0.1", "learner.steps_per_takeover=0.5"]),
-            # the takeover starts 6 s before the failure instead of 3: is the mistake earlier?
-            "dpo-before-6": ("dpo", ["queue.takeover_before_s=6"])}
+VARIANTS = {
+    "dpo-from-root": ("dpo", ["loop.refine_from=root"]),
+    "dpo-no-aggregate": ("dpo", ["learner.aggregate=false"]),  # a round learns from its own takeovers only
+    # the default before the loop run that chose beta 0.1 with steps that grow with the takeovers
+    "dpo-beta-0.5": ("dpo", ["learner.beta=0.5", "learner.steps_per_takeover=0"]),
+    "dpo-beta-0.5-steps": ("dpo", ["learner.beta=0.5"]),
+    "dpo-fixed-steps": ("dpo", ["learner.steps_per_takeover=0"]),
+    "dpo-no-anchor-beta-0.5": ("dpo-no-anchor", ["learner.beta=0.5", "learner.steps_per_takeover=0"]),
+    # the takeover starts 6 s before the failure instead of 3: is the mistake earlier?
+    "dpo-beta-0.5-before-6": ("dpo", ["learner.beta=0.5", "learner.steps_per_takeover=0", "queue.takeover_before_s=6"]),
+}
 #: ``--grid``: one-round variants of the default (method, config overrides), run beside the
 #: budget sweep at each of ``--budgets`` on the same pool: which term or setting helps when a
 #: round has more takeovers
@@ -84,7 +86,7 @@ GRID = {
     "dpo-no-trajectory": ("dpo", ["learner.trajectory_pairs=false"]),
     "dpo-anchor-only": ("dpo", ["learner.kl=0"]),
     "dpo-kl-only": ("dpo", ["learner.anchor=0"]),
-    "dpo-beta-0.1": ("dpo", ["learner.beta=0.1"]),
+    "dpo-beta-0.5": ("dpo", ["learner.beta=0.5"]),
     "dpo-beta-2": ("dpo", ["learner.beta=2"]),
     "dpo-lr-1e-4": ("dpo", ["learner.lr=0.0001"]),
     "dpo-epochs-60": ("dpo", ["learner.epochs=60"]),
@@ -92,6 +94,8 @@ GRID = {
     "dpo-ipo": ("dpo", ["learner.loss=ipo"]),
     "dpo-no-anchor": ("dpo-no-anchor", []),
 }
+#: which waiting job a free worker takes first: the pool heads the sweep's chain of jobs, the
+#: short evaluations and sweep rounds come next, the long loops fill the gaps
 PRIORITY = {"pool": 0, "oracle": 1, "sweep": 2, "eval": 3, "loop": 4}
 
 

@@ -106,12 +106,12 @@ learner:
   method: dpo
   base: '@champion'
   loss: sigmoid
-  beta: 0.5
+  beta: 0.1
   label_smoothing: 0.0
   anchor: 1.0
   kl: 1.0
   epochs: 20
-  steps_per_takeover: 0.0
+  steps_per_takeover: 0.5
   lr: 0.0003
   max_grad_norm: 1.0
   trajectory_pairs: true

@@ -20,7 +20,7 @@ import torch
 import torch.nn.functional as F
 from tensordict import TensorDict
 
-from corevla.config import CorevlaConfig, Method, PreferenceLoss
+from corevla.config import CorevlaConfig, LearnerSection, Method, PreferenceLoss
 from corevla.errors import BadInputError, CorevlaError, ExitCode
 from learner.data import replay_buffer, seeded
 from learner.losses import gather_logp, kl_to_reference, refinement_loss, weighted_mean
@@ -46,6 +46,9 @@ def _member(enum_cls: type[enum.Enum], value: Any, field: str) -> Any:
         raise ValueError(f"{field} {value!r}: expected one of {allowed}") from None
 
 
+_DEFAULTS = LearnerSection()  # the config's defaults are the round's: one home for them
+
+
 @dataclass(frozen=True)
 class RoundParams:
     """The hyper-parameters of one refinement round (recorded in the candidate's lineage).
@@ -62,19 +65,19 @@ class RoundParams:
     """
 
     method: Method = Method.DPO  # dpo | dpo-no-anchor | bc
-    loss: PreferenceLoss = PreferenceLoss.SIGMOID
-    beta: float = 0.5
-    label_smoothing: float = 0.0
-    anchor: float = 1.0  # alpha
-    kl: float = 1.0  # lambda
-    epochs: int = 20
-    lr: float = 3e-4
-    batch_size: int = 256
+    loss: PreferenceLoss = _DEFAULTS.loss
+    beta: float = _DEFAULTS.beta
+    label_smoothing: float = _DEFAULTS.label_smoothing
+    anchor: float = _DEFAULTS.anchor  # alpha
+    kl: float = _DEFAULTS.kl  # lambda
+    epochs: int = _DEFAULTS.epochs
+    lr: float = _DEFAULTS.lr
+    batch_size: int = _DEFAULTS.batch_size
     trajectory_batch: int = 4
     min_steps_per_epoch: int = 10  # a few dozen takeovers give fewer pairs than one batch: still take steps
-    steps_per_takeover: float = 0.0  # and at least this many batches per takeover learned from (0: off)
-    max_grad_norm: float = 1.0
-    seed: int = 0
+    steps_per_takeover: float = _DEFAULTS.steps_per_takeover  # and at least this many batches per takeover learned from
+    max_grad_norm: float = _DEFAULTS.max_grad_norm
+    seed: int = _DEFAULTS.seed
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "method", _member(Method, self.method, "method"))
@@ -216,7 +219,8 @@ def steps_per_epoch(hp: RoundParams, state_pairs: int, takeovers: int) -> int:
     ``hp.min_steps_per_epoch``, and at least ``hp.steps_per_takeover`` x ``takeovers`` (rounded up).
 
     Example:
-        >>> steps_per_epoch(RoundParams(), 600, 20), steps_per_epoch(RoundParams(), 3000, 60)
+        >>> off = RoundParams(steps_per_takeover=0)
+        >>> steps_per_epoch(off, 600, 20), steps_per_epoch(off, 3000, 60)
         (10, 12)
         >>> steps_per_epoch(RoundParams(steps_per_takeover=0.5), 600, 20), steps_per_epoch(RoundParams(steps_per_takeover=0.5), 3000, 60)
         (10, 30)

@@ -252,3 +252,20 @@ def test_the_simulation_benchmark_quick_run(tmp_path):
     assert set(doc["episodes"]) == {"idm", "network"}
     assert all(d["same"] == d["episodes"] == 2 for fams in doc["episodes"].values() for d in fams.values())
     assert len(doc["answers"]["rows"]) == 7 and all(r["same"] for r in doc["answers"]["rows"])
+
+
+# -- the committed efficacy report ----------------------------------------------------------------
+def test_the_committed_efficacy_report_is_what_its_json_makes_and_the_readme_quotes_it(tmp_path):
+    """The loop run behind the default: the Markdown is the JSON's, every method ran 3 rounds on
+    3 training seeds, and the README's headline figures are the JSON's."""
+    doc = json.loads((RESULTS / "efficacy.json").read_text())
+    efficacy.write_report(doc, tmp_path / "efficacy")
+    assert (tmp_path / "efficacy.md").read_text() == (RESULTS / "efficacy.md").read_text()
+    assert doc["args"]["rounds"] >= 3 and doc["args"]["seeds"] == [0, 1, 2]
+    assert {"dpo", "bc", "dpo-no-anchor"} <= set(doc["methods"])
+    readme = (RESULTS.parents[1] / "README.md").read_text()
+    assert doc["command"] in readme
+    final = doc["methods"]["dpo"]["rounds"][-1]["champion"]
+    for group in ("collected", "held-out", "nominal"):
+        g = final[group]
+        assert f"{g['successes']}/{g['episodes']} **{efficacy.pct(g['success'])}**" in readme, group

@@ -157,15 +157,17 @@ def test_steps_per_takeover_gives_a_round_on_more_takeovers_more_steps():
     pairs, keep = synthetic_pairs(reference), retention_states()
     many = PairSet(state=pairs.state, trajectory=None, anchor=pairs.anchor,
                    manifest={"takeovers": [{"id": f"t{i}"} for i in range(60)]})
-    off = dpo_round(clone(reference), reference, many, keep, RoundParams(epochs=2))
+    off = dpo_round(clone(reference), reference, many, keep, RoundParams(epochs=2, steps_per_takeover=0))
     on = dpo_round(clone(reference), reference, many, keep, RoundParams(epochs=2, steps_per_takeover=0.5))
     assert [r["steps"] for r in off] == [10, 10]  # 96 pairs: one batch a pass, the floor of 10
     assert [r["steps"] for r in on] == [30, 30]  # 0.5 x 60 takeovers
     assert steps_per_epoch(RoundParams(steps_per_takeover=0.5), 96, 20) == 10  # 20 takeovers: the floor still binds
     assert steps_per_epoch(RoundParams(steps_per_takeover=0.5), 5000, 20) == 20  # a pass over 5,000 pairs is longer
     assert steps_per_epoch(RoundParams(steps_per_takeover=0.3), 96, 45) == 14  # rounded up
-    cfg = load_config(None, ["learner.steps_per_takeover=0.5"])
-    assert RoundParams.from_config(cfg, "dpo").steps_per_takeover == 0.5
+    cfg = load_config(None, ["learner.steps_per_takeover=0.25"])
+    assert RoundParams.from_config(cfg, "dpo").steps_per_takeover == 0.25
+    # the defaults of a round are the config's (0.5 and beta 0.1, chosen by the efficacy loop run)
+    assert RoundParams.from_config(load_config(None, []), "dpo") == RoundParams() and RoundParams().steps_per_takeover == 0.5
     with pytest.raises(CorevlaError, match="steps_per_takeover"):
         load_config(None, ["learner.steps_per_takeover=-1"])
 
