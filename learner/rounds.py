@@ -456,7 +456,7 @@ def resume_round(cfg: CorevlaConfig, registry: Registry, directory: Path, *, que
                  device: str | None = None, say: Say | None = None) -> RoundResult:
     """Rerun an unfinished round from its manifest (same base, method, hyper-parameters, takeovers)."""
     manifest = json.loads((Path(directory) / "manifest.json").read_text())
-    hp = RoundParams(**manifest["hyperparams"])
+    hp = RoundParams.from_manifest(manifest["hyperparams"])
     agg = Path(directory) / AGGREGATED_FILE
     earlier = read_takeovers(agg) if agg.is_file() and agg.stat().st_size else []
     return run_round(cfg, registry, read_takeovers(directory), base=manifest["base"], method=manifest["method"],

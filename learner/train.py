@@ -99,12 +99,24 @@ class RoundParams:
                    steps_per_takeover=lc.steps_per_takeover, seed=lc.seed)
 
     def as_dict(self) -> dict[str, Any]:
-        """The fields as plain JSON values (the enums as their strings), in field order."""
+        """The fields as plain JSON values (the enums as their strings), in field order.
+
+        ``steps_per_takeover`` at 0 (off) is left out: a round from before the field existed keeps
+        its round id, and :meth:`from_manifest` reads a missing value as 0.
+        """
         out = {}
         for f in fields(self):
             v = getattr(self, f.name)
+            if f.name == "steps_per_takeover" and v == 0:
+                continue
             out[f.name] = v.value if isinstance(v, enum.Enum) else v
         return out
+
+    @classmethod
+    def from_manifest(cls, hyperparams: dict[str, Any]) -> RoundParams:
+        """The parameters a round's manifest recorded (:meth:`as_dict`; a missing
+        ``steps_per_takeover`` is 0: the round ran without it)."""
+        return cls(**{"steps_per_takeover": 0.0, **hyperparams})
 
 
 def check_device(name: str) -> torch.device:

@@ -292,7 +292,10 @@ def test_method_hyper_parameters_from_config_zero_the_ablation_and_stay_plain_js
     assert type(doc["method"]) is str and type(doc["loss"]) is str  # plain JSON values: round ids hash them
     assert list(doc) == ["method", "loss", "beta", "label_smoothing", "anchor", "kl", "epochs", "lr", "batch_size",
                          "trajectory_batch", "min_steps_per_epoch", "steps_per_takeover", "max_grad_norm", "seed"]
-    assert RoundParams(**json.loads(json.dumps(doc))) == ablation  # a manifest read back from disk
+    assert RoundParams.from_manifest(json.loads(json.dumps(doc))) == ablation  # a manifest read back from disk
+    # off, steps_per_takeover is left out of the id (rounds from before it keep theirs) and reads back as off
+    off = RoundParams(steps_per_takeover=0)
+    assert "steps_per_takeover" not in off.as_dict() and RoundParams.from_manifest(off.as_dict()) == off
     assert RoundParams(method="bc").method is Method.BC
     with pytest.raises(ValueError, match="method 'ppo': expected one of dpo, bc, dpo-no-anchor"):
         RoundParams.from_config(cfg, "ppo")
