@@ -30,10 +30,11 @@ Usage:
         [--methods dpo,bc,dpo-no-anchor] [--report-seeds 20] [--budgets 20,60,150] [--work DIR]
 
 ``--methods`` also takes the loop variants of :data:`VARIANTS`: ``dpo-from-root`` (the default method with
-``loop.refine_from=root``), ``dpo-no-aggregate`` (with ``learner.aggregate=false``); the default before this report chose ``learner.beta=0.1`` and
-``learner.steps_per_takeover=0.5``: ``dpo-beta-0.5`` (beta 0.5, fixed steps), ``dpo-beta-0.5-steps``,
-``dpo-fixed-steps`` (beta 0.1, fixed steps), ``dpo-no-anchor-beta-0.5``; and ``dpo-beta-0.5-before-6``
-(the previous default with ``queue.takeover_before_s=6``: the takeover starts 6 s before the failure).
+``loop.refine_from=root``) and ``dpo-no-aggregate`` (``learner.aggregate=false``); the defaults before the
+loop run that chose beta 0.1 and ``learner.steps_per_takeover=0.5``: ``dpo-beta-0.5`` (beta 0.5, fixed
+steps), ``dpo-beta-0.5-steps``, ``dpo-fixed-steps`` (beta 0.1, fixed steps), ``dpo-no-anchor-beta-0.5``; and
+``dpo-beta-0.5-before-6`` (beta 0.5 with ``queue.takeover_before_s=6``: the takeover starts 6 s before the
+failure).
 """
 
 from __future__ import annotations

@@ -238,7 +238,8 @@ def steps_per_epoch(hp: RoundParams, state_pairs: int, takeovers: int) -> int:
         (10, 30)
     """
     one_pass = math.ceil(state_pairs / min(hp.batch_size, state_pairs))
-    return max(one_pass, hp.min_steps_per_epoch, math.ceil(hp.steps_per_takeover * takeovers - 1e-9))
+    per_takeover = math.ceil(hp.steps_per_takeover * takeovers - 1e-9)  # 0.1 x 30 is 3.0000000000000004: 3, not 4
+    return max(one_pass, hp.min_steps_per_epoch, per_takeover)
 
 
 def dpo_round(policy, reference, pairs, retention: TensorDict | None, hp: RoundParams, *, device: str = "cpu",
