@@ -79,6 +79,8 @@ VARIANTS = {
     "dpo-no-anchor-beta-0.5": ("dpo-no-anchor", ["learner.beta=0.5", "learner.steps_per_takeover=0"]),
     # the takeover starts 6 s before the failure instead of 3: is the mistake earlier?
     "dpo-beta-0.5-before-6": ("dpo", ["learner.beta=0.5", "learner.steps_per_takeover=0", "queue.takeover_before_s=6"]),
+    # the gate at its configured default size (20 seeds a family a look, up to 40), whatever --gate-*-seeds say
+    "dpo-gate-20": ("dpo", ["loop.gate_look_seeds=20", "loop.gate_max_seeds=40"]),
 }
 #: ``--grid``: one-round variants of the default (method, config overrides), run beside the
 #: budget sweep at each of ``--budgets`` on the same pool: which term or setting helps when a
@@ -89,6 +91,8 @@ GRID = {
     "dpo-kl-only": ("dpo", ["learner.anchor=0"]),
     "dpo-beta-0.5": ("dpo", ["learner.beta=0.5"]),
     "dpo-beta-2": ("dpo", ["learner.beta=2"]),
+    "dpo-beta-0.03": ("dpo", ["learner.beta=0.03"]),
+    "dpo-steps-1": ("dpo", ["learner.steps_per_takeover=1"]),
     "dpo-lr-1e-4": ("dpo", ["learner.lr=0.0001"]),
     "dpo-epochs-60": ("dpo", ["learner.epochs=60"]),
     "dpo-smoothing-0.2": ("dpo", ["learner.label_smoothing=0.2"]),
@@ -154,6 +158,15 @@ def _seed_workdir(base: Path, wd: Path) -> None:
         shutil.copytree(base / "learner" / "demos", wd / "learner" / "demos")
 
 
+def loop_sets(method: str, seed: int, takeovers: int, gate: tuple[int, int]) -> list[str]:
+    """The config overrides of one loop: the benchmark's, then the variant's (last, so that a
+    variant may also change the budget or the gate)."""
+    learner_method, extra = VARIANTS.get(method, (method, []))
+    return [f"learner.method={learner_method}", f"learner.seed={seed}", f"loop.takeovers={takeovers}",
+            "learner.processes=1", "actor.count=1", "actor.record=false", "run.serial=true", _mix(COLLECTED),
+            f"loop.gate_look_seeds={gate[0]}", f"loop.gate_max_seeds={gate[1]}", *extra]
+
+
 # -- jobs (each in a worker process) ------------------------------------------------------------
 def job_loop(base: str, wd: str, method: str, seed: int, rounds: int, takeovers: int, gate: tuple[int, int]) -> dict:
     """R rounds of the loop for one method and training seed (resumes a workdir that has some)."""
@@ -164,11 +177,7 @@ def job_loop(base: str, wd: str, method: str, seed: int, rounds: int, takeovers:
     _single_thread()
     wd_p = Path(wd)
     _seed_workdir(Path(base), wd_p)
-    learner_method, extra = VARIANTS.get(method, (method, []))
-    sets = [*extra, f"learner.method={learner_method}", f"learner.seed={seed}", f"loop.takeovers={takeovers}",
-            "learner.processes=1",
-            "actor.count=1", "actor.record=false", "run.serial=true", _mix(COLLECTED), f"loop.gate_look_seeds={gate[0]}",
-            f"loop.gate_max_seeds={gate[1]}"]
+    sets = loop_sets(method, seed, takeovers, gate)
     cfg = load_config(None, sets, wd_p)
     done = sum(r.phase == Phase.DONE for r in Controller.load_state(cfg).rounds)
     t0 = time.time()
@@ -241,6 +250,8 @@ def job_pool(base: str, wd: str, families: list[str], episodes: int, seed: int) 
     _single_thread()
     wd_p = Path(wd)
     if (wd_p / "pool.done").is_file():
+        if not (wd_p / POOL_EXPORT).is_file():  # a cache from before the export
+            _export_pool(wd_p)
         return json.loads((wd_p / "pool.done").read_text())
     _seed_workdir(Path(base), wd_p)
     cfg = load_config(None, ["run.serial=true", f"run.seed={seed}", "actor.count=1", f"actor.episodes={episodes}",
@@ -248,12 +259,17 @@ def job_pool(base: str, wd: str, families: list[str], episodes: int, seed: int) 
     rep = run_embedded(cfg, say=_log(wd_p / "pool.log"))
     doc = {"families": families, "episodes": len(rep.episodes),
            "answered": rep.queue_stats.depth.get("answered", 0) if rep.queue_stats else 0}
+    _export_pool(wd_p)
     (wd_p / "pool.done").write_text(json.dumps(doc))
     return doc
 
 
-def pool_takeovers(wd: Path, families: list[str] | None = None) -> list:
-    """The pool's recovered takeovers, dealt round-robin across families (each family in id order)."""
+POOL_EXPORT = "takeovers.jsonl"
+
+
+def _export_pool(wd: Path) -> None:
+    """The pool's recovered takeovers, one JSON line each, in ``wd/takeovers.jsonl``: the sweep's
+    rounds run two at a time and read this file, since the queue has one owning process at a time."""
     from corevla.config import load_config
     from corevla.takeover import TakeoverOutcome, all_answered
     from orchestrator import wiring
@@ -263,6 +279,17 @@ def pool_takeovers(wd: Path, families: list[str] | None = None) -> list:
         taken = [t for t in all_answered(store) if t.record.outcome == TakeoverOutcome.RECOVERED]
     finally:
         store.close()
+    tmp = wd / (POOL_EXPORT + ".tmp")
+    tmp.write_text("".join(t.model_dump_json(by_alias=True) + "\n" for t in taken))
+    tmp.replace(wd / POOL_EXPORT)
+
+
+def pool_takeovers(wd: Path, families: list[str] | None = None) -> list:
+    """The pool's recovered takeovers, dealt round-robin across families (each family in id order)."""
+    from corevla.takeover import AnsweredTakeover
+
+    taken = [AnsweredTakeover.model_validate_json(line)
+             for line in (wd / POOL_EXPORT).read_text().splitlines() if line]
     by_family: dict[str, list] = defaultdict(list)
     for t in sorted(taken, key=lambda t: t.episode_id):
         by_family[t.report.replay_key.family].append(t)

@@ -138,6 +138,50 @@ def test_the_scheduler_runs_the_most_urgent_waiting_job_first():
     assert started == ["first loop", "the pool", "a sweep round", "an evaluation", "second loop"] == done
 
 
+def test_a_loop_variant_may_change_the_budget_and_the_gate(tmp_path):
+    """A variant's settings come after the benchmark's, so ``dpo-gate-20`` drives the default gate
+    whatever ``--gate-*-seeds`` say, and a plain method keeps the benchmark's gate."""
+    from corevla.config import load_config
+
+    gate20 = load_config(None, efficacy.loop_sets("dpo-gate-20", 1, 20, (10, 20)), tmp_path)
+    assert (gate20.loop.gate_look_seeds, gate20.loop.gate_max_seeds) == (20, 40)
+    assert (gate20.learner.method.value, gate20.learner.seed, gate20.loop.takeovers) == ("dpo", 1, 20)
+    plain = load_config(None, efficacy.loop_sets("bc", 2, 20, (10, 20)), tmp_path)
+    assert (plain.loop.gate_look_seeds, plain.loop.gate_max_seeds, plain.learner.method.value) == (10, 20, "bc")
+    old = load_config(None, efficacy.loop_sets("dpo-beta-0.5", 0, 20, (10, 20)), tmp_path)
+    assert (old.learner.beta, old.learner.steps_per_takeover, old.loop.gate_look_seeds) == (0.5, 0.0, 10)
+    assert set(old.scenarios.mix) == set(efficacy.COLLECTED)
+
+
+def test_the_sweep_reads_the_pool_from_its_export_while_another_process_owns_the_queue(tmp_path):
+    """Two sweep rounds start at once: each reads the pool's export, not the queue, which one
+    process owns at a time; the takeovers are dealt round-robin across families, each in id order."""
+    from corevla.config import load_config
+    from corevla.schemas import FailureReport
+    from corevla.takeover import AnsweredTakeover, report_sha256
+    from orchestrator import wiring
+    from tests.wire_docs import answered_takeover
+
+    docs = []
+    for i, fam in enumerate(["cut-in", "cut-in", "cut-in", "hard-brake", "stalled-reveal"]):
+        d = answered_takeover()
+        d["report"]["episode_id"] = d["record"]["episode_id"] = f"{i:024x}"
+        d["report"]["replay_key"]["family"] = fam
+        d["record"]["report_sha256"] = report_sha256(FailureReport.model_validate(d["report"]))
+        docs.append(AnsweredTakeover.model_validate(d))
+    (tmp_path / efficacy.POOL_EXPORT).write_text("".join(t.model_dump_json(by_alias=True) + "\n"
+                                                         for t in reversed(docs)))
+    owner = wiring.open_queue_store(load_config(None, [], tmp_path))  # the queue is held by this process
+    try:
+        dealt = efficacy.pool_takeovers(tmp_path, ["stalled-reveal", "cut-in", "hard-brake"])
+    finally:
+        owner.close()
+    assert [(t.report.replay_key.family, t.episode_id[-1]) for t in dealt] == [
+        ("stalled-reveal", "4"), ("cut-in", "0"), ("hard-brake", "3"), ("cut-in", "1"), ("cut-in", "2")]
+    efficacy._export_pool(tmp_path)  # the real (empty) queue: the export holds what it holds
+    assert efficacy.pool_takeovers(tmp_path) == []
+
+
 # -- benchmarks/backends.py -------------------------------------------------------------------------
 RESULTS = Path(__file__).resolve().parents[1] / "benchmarks" / "results"
 
