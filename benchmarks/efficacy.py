@@ -34,7 +34,8 @@ Usage:
 loop run that chose beta 0.1 and ``learner.steps_per_takeover=0.5``: ``dpo-beta-0.5`` (beta 0.5, fixed
 steps), ``dpo-beta-0.5-steps``, ``dpo-fixed-steps`` (beta 0.1, fixed steps), ``dpo-no-anchor-beta-0.5``; and
 ``dpo-beta-0.5-before-6`` (beta 0.5 with ``queue.takeover_before_s=6``: the takeover starts 6 s before the
-failure).
+failure); ``dpo-gate-20`` (the default method with the gate at its configured size, 20 seeds a family a look
+up to 40, whatever ``--gate-look-seeds`` and ``--gate-max-seeds`` say).
 """
 
 from __future__ import annotations
