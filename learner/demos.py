@@ -5,6 +5,10 @@ With no driver the demonstrator drives (behaviour cloning data). With a driver (
 being trained) the clone drives and the demonstrator labels every state it visits, with the
 demonstrator's action executed instead at a rate ``beta`` (DAgger, Ross et al. 2011): the
 clone learns what to do in the situations its own mistakes lead to.
+
+The demonstrator is ``idm`` unless ``expert="oracle"`` (the lookahead oracle of
+:mod:`corevla.search`, which the takeover workers drive): ``benchmarks/ceiling.py`` clones it on
+the long-tail families to measure how far the policy network can go there.
 """
 
 from __future__ import annotations
@@ -18,14 +22,27 @@ from tensordict import TensorDict
 from corevla.episode.evaluate import PolicyRef, Progress, run_pool, worker_state
 
 
-def _episode(task: tuple[str, int, float, int]) -> dict:
-    from corevla.policy.builtin import IDMPolicy
+EXPERTS = ("idm", "oracle")
 
-    family, seed, beta, coin_seed = task
+
+def _expert(name: str):
+    if name == "idm":
+        from corevla.policy.builtin import IDMPolicy
+
+        return IDMPolicy()
+    if name == "oracle":
+        from corevla.search import LookaheadPlanner
+
+        return LookaheadPlanner()
+    raise ValueError(f"demonstrator {name!r}: expected one of {', '.join(EXPERTS)}")
+
+
+def _episode(task: tuple[str, int, float, int, str]) -> dict:
+    family, seed, beta, coin_seed, expert_name = task
     w = worker_state()
     fam = w["suite"].get(family)
     driver = w["policy"]
-    expert = IDMPolicy()
+    expert = _expert(expert_name)
     expert.reset(seed)
     if driver is not None:
         driver.reset(seed)
@@ -50,14 +67,17 @@ def _episode(task: tuple[str, int, float, int]) -> dict:
 
 def collect(tasks: Sequence[tuple[str, int]], *, driver: PolicyRef | None = None, beta: float = 1.0,
             coin_seed: int = 0, processes: int = 1, extra_families: Iterable[str] = (),
-            progress: Progress | None = None) -> tuple[TensorDict, list[dict]]:
-    """Label the states of one episode per (family, seed) with the demonstrator's action.
+            progress: Progress | None = None, expert: str = "idm") -> tuple[TensorDict, list[dict]]:
+    """Label the states of one episode per (family, seed) with the demonstrator's action
+    (``expert``: ``idm`` or ``oracle``).
 
     Returns the states as a TensorDict (``observation`` (M, F, N, D) float32, ``action`` (M,)
     int64, ``episode`` (M,) index into ``tasks``, ``step`` (M,)) and one summary per episode
     (family, seed, steps, success of the driven episode).
     """
-    runs = run_pool(_episode, [(f, int(s), float(beta), int(coin_seed)) for f, s in tasks], policy=driver,
+    if expert not in EXPERTS:
+        raise ValueError(f"demonstrator {expert!r}: expected one of {', '.join(EXPERTS)}")
+    runs = run_pool(_episode, [(f, int(s), float(beta), int(coin_seed), expert) for f, s in tasks], policy=driver,
                     processes=processes, extra_families=extra_families, progress=progress)
     obs = np.concatenate([r["obs"] for r in runs]) if runs else np.zeros((0, 1, 1, 1), np.float32)
     labels = np.concatenate([r["labels"] for r in runs]) if runs else np.zeros(0, np.int64)

@@ -319,6 +319,20 @@ def test_behaviour_cloning_reduces_held_out_loss(suite):
     assert hist[-1]["loss"] < hist[0]["loss"]
 
 
+def test_the_oracle_demonstrates_where_idm_fails_and_an_unknown_demonstrator_is_refused(suite):
+    """``expert="oracle"`` labels with the lookahead oracle (the ceiling benchmark clones it on the
+    long tail): on collection seeds of cut-in where idm crashes, the oracle drives them through."""
+    fam = [suite.get("cut-in")]
+    tasks = nominal_tasks(fam, 3)
+    by_idm, s_idm = collect(tasks, processes=1)
+    by_oracle, s_oracle = collect(tasks, processes=1, expert="oracle")
+    assert all(s["success"] for s in s_oracle) and not all(s["success"] for s in s_idm), (s_idm, s_oracle)
+    assert by_oracle["observation"].shape[1:] == (F, N, D)
+    assert set(by_oracle["action"].unique().tolist()) <= set(range(A))
+    with pytest.raises(ValueError, match="demonstrator 'human': expected one of idm, oracle"):
+        collect(tasks, expert="human")
+
+
 # -- real takeovers, rounds and the registry -------------------------------------------------
 SMALL = ["learner.dagger_rounds=1", "learner.dagger_episodes=4", "learner.pretrain_epochs=4",
          "learner.eval_seeds=1", "learner.epochs=4", "learner.retention_episodes=4"]

@@ -1,0 +1,172 @@
+"""How far can the policy network go on the long tail, given abundant expert data?
+
+The efficacy targets ask the refined student to pass its teacher on the collected long-tail
+families (80%). This measures the ceiling that refinement works under: the same policy network
+(the pre-stage's architecture, observation and action space), trained by behaviour cloning and
+DAgger with the *lookahead oracle* (the takeover workers' driver) as the demonstrator on the
+collected families' collection seeds, beside the pre-stage's ``idm`` demonstrations on the
+nominal ones. It is the most data the loop could ever hand the learner on those families:
+whole episodes, every state labelled, against the loop's 20 takeovers a round. Each stage is
+driven on the report seeds of every family (the efficacy benchmark's episodes), so the rows read
+beside ``benchmarks/results/efficacy.md``.
+
+Usage:
+    python benchmarks/ceiling.py [--episodes 150] [--dagger-rounds 2] [--dagger-episodes 150]
+        [--report-seeds 10] [--jobs 2] [--out benchmarks/results/ceiling]
+
+Writes ``ceiling.json`` and ``ceiling.md``. Deterministic for its arguments (seeded fits, seeded
+episodes).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+from efficacy import COLLECTED, GROUPS, HELD_OUT, _machine, ci, group_stats, pct  # noqa: E402
+
+RESULTS = Path(__file__).parent / "results"
+
+
+def evaluate_stage(cfg, net, label: str, seeds: int) -> dict:
+    """``net`` on the first ``seeds`` report seeds of every family: rows as the efficacy benchmark keeps them."""
+    from corevla.episode.evaluate import PolicyRef
+    from orchestrator.bench import ResolvedPolicy, Suite, run_bench
+
+    res = run_bench(cfg, ResolvedPolicy(PolicyRef.of_network(net, label), label),
+                    Suite(name=f"report-{label}", seed_set="report", seeds=seeds))
+    return {"label": label, "wall_s": res.wall_s,
+            "rows": [{k: r[k] for k in ("family", "seed", "success", "failure_reason", "metrics") if k in r}
+                     for r in res.rows]}
+
+
+def run(args) -> dict:
+    import torch
+
+    from corevla.config import load_config
+    from corevla.episode.evaluate import PolicyRef
+    from corevla.policy.network import build_policy
+    from learner.demos import collect, nominal_tasks
+    from learner.pretrain import plan_pretrain
+    from learner.train import fit_bc
+
+    t_start = time.perf_counter()
+
+    def say(msg: str) -> None:
+        print(f"[{(time.perf_counter() - t_start) / 60:5.1f} min] {msg}", flush=True)
+
+    cfg = load_config(None, [f"learner.processes={args.jobs}"])
+    lc = cfg.learner
+    plan = plan_pretrain(cfg)
+    suite = plan.suite
+    longtail = [suite.get(n) for n in COLLECTED]
+    stages, data = [], []
+    say(f"idm demonstrations: {plan.episodes} episodes on {', '.join(f.name for f in plan.nominal)}")
+    td, _ = collect(plan.tasks, processes=args.jobs)
+    data.append(td)
+    say(f"oracle demonstrations: {args.episodes} episodes on {', '.join(COLLECTED)}")
+    td, summ = collect(nominal_tasks(longtail, args.episodes), processes=args.jobs, expert="oracle")
+    data.append(td)
+    oracle_success = sum(s["success"] for s in summ) / len(summ)
+    states = {"idm (nominal)": int(data[0].batch_size[0]), "oracle (collected)": int(td.batch_size[0])}
+    net = build_policy(plan.spec, seed=lc.seed)
+    train = torch.cat(data)
+    say(f"behaviour cloning on {int(train.batch_size[0])} states")
+    fit_bc(net, train, epochs=lc.pretrain_epochs, lr=lc.pretrain_lr, batch_size=lc.batch_size, seed=lc.seed)
+    net = net.cpu().eval()
+    ev = evaluate_stage(cfg, net, "ceiling-bc", args.report_seeds)
+    stages.append({"stage": "behaviour cloning", "states": int(train.batch_size[0]), "eval": ev})
+    say(f"behaviour cloning: collected {pct(group_stats([ev])['collected']['success'])}")
+    lt_offset = math.ceil(args.episodes / len(longtail))
+    nom_offset = math.ceil(plan.episodes / len(plan.nominal))
+    for r in range(1, args.dagger_rounds + 1):
+        beta = 0.5 ** r
+        driver = PolicyRef.of_network(net, f"ceiling-dagger-{r}")
+        say(f"DAgger round {r}: the clone drives {args.dagger_episodes} episodes on the collected families "
+            f"(the oracle labels) and {lc.dagger_episodes} nominal (idm labels); expert executed at rate {beta:.2f}")
+        td_lt, s_lt = collect(nominal_tasks(longtail, args.dagger_episodes, offset=lt_offset), driver=driver,
+                              beta=beta, coin_seed=lc.seed + r, processes=args.jobs, expert="oracle")
+        td_nom, _ = collect(nominal_tasks(plan.nominal, lc.dagger_episodes, offset=nom_offset), driver=driver,
+                            beta=beta, coin_seed=lc.seed + r, processes=args.jobs)
+        lt_offset += math.ceil(args.dagger_episodes / len(longtail))
+        nom_offset += math.ceil(lc.dagger_episodes / len(plan.nominal))
+        for t in (td_lt, td_nom):
+            t["episode"] = t["episode"] + 10_000 * r
+        train = torch.cat([train, td_lt, td_nom])
+        fit_bc(net, train, epochs=lc.pretrain_epochs, lr=lc.pretrain_lr, batch_size=lc.batch_size, seed=lc.seed + r)
+        net = net.cpu().eval()
+        ev = evaluate_stage(cfg, net, f"ceiling-dagger-{r}", args.report_seeds)
+        stages.append({"stage": f"DAgger round {r}", "states": int(train.batch_size[0]), "eval": ev,
+                       "clone_success_collecting": sum(s["success"] for s in s_lt) / len(s_lt)})
+        say(f"DAgger round {r}: collected {pct(group_stats([ev])['collected']['success'])}")
+    for s in stages:
+        s["stats"] = group_stats([s["eval"]])
+        s["families"] = {f: sum(bool(r["success"]) for r in s["eval"]["rows"] if r["family"] == f)
+                         for f in suite.names()}
+    return {"command": command(args), "machine": _machine(), "groups": GROUPS,
+            "args": {"episodes": args.episodes, "dagger_rounds": args.dagger_rounds,
+                     "dagger_episodes": args.dagger_episodes, "report_seeds": args.report_seeds},
+            "demonstration_states": states, "oracle_success_demonstrating": oracle_success,
+            "stages": stages, "wall_s": time.perf_counter() - t_start}
+
+
+def command(args) -> str:
+    defaults = {"episodes": 150, "dagger_rounds": 2, "dagger_episodes": 150, "report_seeds": 10}
+    return "python benchmarks/ceiling.py" + "".join(f" --{k.replace('_', '-')} {getattr(args, k)}"
+                                                    for k, v in defaults.items() if getattr(args, k) != v)
+
+
+def write_report(doc: dict, out: Path) -> None:
+    out.parent.mkdir(parents=True, exist_ok=True)
+    Path(str(out) + ".json").write_text(json.dumps(doc, indent=1, default=float))
+    a = doc["args"]
+    lines = ["# The network's ceiling on the long tail: cloning the oracle", "",
+             f"Command: `{doc['command']}` on {doc['machine']}; {doc['wall_s'] / 60:.0f} minutes.", "",
+             f"The pre-stage's network, trained from scratch by behaviour cloning on {a['episodes']} episodes the "
+             f"lookahead oracle drove on the collected families ({', '.join(COLLECTED)}; collection seeds; the "
+             f"oracle succeeded on {pct(doc['oracle_success_demonstrating'])} of them) and the pre-stage's idm "
+             f"demonstrations on the nominal ones, then {a['dagger_rounds']} DAgger rounds of "
+             f"{a['dagger_episodes']} collected-family episodes each (the clone drives, the oracle labels; with the pre-stage's nominal DAgger episodes, idm labelling). "
+             f"Held out, never demonstrated: {', '.join(HELD_OUT)}. Each stage on {a['report_seeds']} report seeds "
+             "a family, [95% Wilson interval].", "",
+             "| stage | states | collected SR | held-out SR | nominal SR | collected DS |",
+             "|---|---|---|---|---|---|"]
+    for s in doc["stages"]:
+        st = s["stats"]
+        cell = lambda g: f"{st[g]['successes']}/{st[g]['episodes']} {pct(st[g]['success'])}{ci(st[g]['success_episodes_ci'])}"  # noqa: E731
+        lines.append(f"| {s['stage']} | {s['states']:,} | {cell('collected')} | {cell('held-out')} | "
+                     f"{cell('nominal')} | {st['collected']['driving_score']:.3f} |")
+    fams = list(doc["stages"][0]["families"])
+    lines += ["", "Per family (successes of " + str(a["report_seeds"]) + "):", "",
+              "| stage | " + " | ".join(fams) + " |", "|---|" + "---|" * len(fams)]
+    for s in doc["stages"]:
+        lines.append(f"| {s['stage']} | " + " | ".join(str(s["families"][f]) for f in fams) + " |")
+    Path(str(out) + ".md").write_text("\n".join(lines) + "\n")
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--episodes", type=int, default=150, help="oracle episodes on the collected families")
+    ap.add_argument("--dagger-rounds", type=int, default=2)
+    ap.add_argument("--dagger-episodes", type=int, default=150, help="collected-family episodes per DAgger round")
+    ap.add_argument("--report-seeds", type=int, default=10, help="report seeds per family")
+    ap.add_argument("--jobs", type=int, default=2, help="worker processes")
+    ap.add_argument("--out", default=str(RESULTS / "ceiling"))
+    args = ap.parse_args()
+    for k in ("episodes", "dagger_episodes", "report_seeds", "jobs"):
+        if getattr(args, k) < 1:
+            ap.error(f"--{k.replace('_', '-')} {getattr(args, k)}: expected at least 1")
+    doc = run(args)
+    write_report(doc, Path(args.out))
+    print(f"wrote {args.out}.md and {args.out}.json")
+
+
+if __name__ == "__main__":
+    main()
