@@ -313,3 +313,48 @@ def test_the_committed_efficacy_report_is_what_its_json_makes_and_the_readme_quo
     for group in ("collected", "held-out", "nominal"):
         g = final[group]
         assert f"{g['successes']}/{g['episodes']} **{efficacy.pct(g['success'])}**" in readme, group
+
+
+@pytest.mark.parametrize("name", ["efficacy-sweep", "efficacy-grid", "efficacy-gate-20"])
+def test_the_committed_efficacy_studies_are_what_their_json_makes_and_the_readme_names_them(tmp_path, name):
+    """The budget sweep, the grid and the loop at the default gate: each Markdown is its JSON's,
+    and the README quotes the command that made it."""
+    doc = json.loads((RESULTS / f"{name}.json").read_text())
+    efficacy.write_report(doc, tmp_path / name)
+    assert (tmp_path / f"{name}.md").read_text() == (RESULTS / f"{name}.md").read_text()
+    readme = " ".join((RESULTS.parents[1] / "README.md").read_text().split())
+    assert " ".join(doc["command"].split()) in readme, doc["command"]
+
+
+def test_the_committed_ceiling_report_is_what_its_json_makes_and_the_readme_quotes_it(tmp_path):
+    """The oracle-cloning ceiling: behaviour cloning then two DAgger rounds, each driven on the
+    efficacy benchmark's report episodes; the README quotes its command and its last stage."""
+    import ceiling
+
+    doc = json.loads((RESULTS / "ceiling.json").read_text())
+    ceiling.write_report(doc, tmp_path / "ceiling")
+    assert (tmp_path / "ceiling.md").read_text() == (RESULTS / "ceiling.md").read_text()
+    assert [s["stage"] for s in doc["stages"]] == ["behaviour cloning", "DAgger round 1", "DAgger round 2"]
+    seeds = doc["args"]["report_seeds"]
+    for s in doc["stages"]:
+        assert [s["stats"][g]["episodes"] for g in ("collected", "held-out", "nominal")] == [5 * seeds, 2 * seeds,
+                                                                                            2 * seeds]
+    readme = " ".join((RESULTS.parents[1] / "README.md").read_text().split())
+    assert doc["command"] in readme
+    last = doc["stages"][-1]["stats"]["collected"]
+    assert f"{last['successes']}/{last['episodes']} {efficacy.pct(last['success'])}" in readme
+
+
+@pytest.mark.slow
+def test_the_ceiling_benchmark_quick_run(tmp_path):
+    """A tiny run end to end: oracle demonstrations, a fit, one DAgger round, the report."""
+    import subprocess
+
+    out = tmp_path / "ceiling"
+    subprocess.run([sys.executable, str(RESULTS.parent / "ceiling.py"), "--episodes", "3", "--dagger-rounds", "1",
+                    "--dagger-episodes", "3", "--report-seeds", "1", "--jobs", "2", "--out", str(out)],
+                   check=True, timeout=900)
+    doc = json.loads(out.with_suffix(".json").read_text())
+    assert [s["stage"] for s in doc["stages"]] == ["behaviour cloning", "DAgger round 1"]
+    assert doc["stages"][1]["states"] > doc["stages"][0]["states"] > doc["demonstration_states"]["oracle (collected)"]
+    assert "cloning the oracle" in out.with_suffix(".md").read_text()
