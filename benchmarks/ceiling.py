@@ -27,8 +27,10 @@ import sys
 import time
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+# efficacy's helpers, then the project ahead of them (benchmarks/learner.py must not shadow the
+# learner package, here nor in the worker processes that inherit this path)
 sys.path.insert(0, str(Path(__file__).resolve().parent))
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from efficacy import COLLECTED, GROUPS, HELD_OUT, _machine, ci, group_stats, pct  # noqa: E402
 

@@ -329,8 +329,12 @@ def test_the_committed_efficacy_studies_are_what_their_json_makes_and_the_readme
 def test_the_committed_ceiling_report_is_what_its_json_makes_and_the_readme_quotes_it(tmp_path):
     """The oracle-cloning ceiling: behaviour cloning then two DAgger rounds, each driven on the
     efficacy benchmark's report episodes; the README quotes its command and its last stage."""
+    from importlib.machinery import PathFinder
+
     import ceiling
 
+    # the path it leaves (which worker processes inherit) finds the learner package, not benchmarks/learner.py
+    assert PathFinder.find_spec("learner", sys.path).submodule_search_locations
     doc = json.loads((RESULTS / "ceiling.json").read_text())
     ceiling.write_report(doc, tmp_path / "ceiling")
     assert (tmp_path / "ceiling.md").read_text() == (RESULTS / "ceiling.md").read_text()
