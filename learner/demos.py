@@ -75,8 +75,7 @@ def collect(tasks: Sequence[tuple[str, int]], *, driver: PolicyRef | None = None
     int64, ``episode`` (M,) index into ``tasks``, ``step`` (M,)) and one summary per episode
     (family, seed, steps, success of the driven episode).
     """
-    if expert not in EXPERTS:
-        raise ValueError(f"demonstrator {expert!r}: expected one of {', '.join(EXPERTS)}")
+    _expert(expert)  # an unknown demonstrator is refused here, before any episode
     runs = run_pool(_episode, [(f, int(s), float(beta), int(coin_seed), expert) for f, s in tasks], policy=driver,
                     processes=processes, extra_families=extra_families, progress=progress)
     obs = np.concatenate([r["obs"] for r in runs]) if runs else np.zeros((0, 1, 1, 1), np.float32)
