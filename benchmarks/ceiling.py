@@ -12,7 +12,14 @@ beside ``benchmarks/results/efficacy.md``.
 
 Usage:
     python benchmarks/ceiling.py [--episodes 150] [--dagger-rounds 2] [--dagger-episodes 150]
-        [--report-seeds 10] [--jobs 2] [--out benchmarks/results/ceiling]
+        [--report-seeds 10] [--embed-dim 64] [--hidden 128] [--heads 4] [--epochs N]
+        [--jobs 2] [--out benchmarks/results/ceiling]
+
+``--embed-dim``, ``--hidden`` and ``--heads`` size the network (the pre-stage's by default) and
+``--epochs`` the behaviour-cloning passes of each fit (the learner's pre-stage epochs by default),
+so the same measurement asks whether a larger network, or longer training, lifts the ceiling.
+Each stage also records the clone's last-epoch accuracy on its own training states: a clone
+that cannot fit the oracle's actions reads low there.
 
 Writes ``ceiling.json`` and ``ceiling.md``. Deterministic for its arguments (seeded fits, seeded
 episodes).
@@ -78,13 +85,20 @@ def run(args) -> dict:
     data.append(td)
     oracle_success = sum(s["success"] for s in summ) / len(summ)
     states = {"idm (nominal)": int(data[0].batch_size[0]), "oracle (collected)": int(td.batch_size[0])}
-    net = build_policy(plan.spec, seed=lc.seed)
+    spec = plan.spec.model_copy(update={k: getattr(args, k) for k in ("embed_dim", "hidden", "heads")
+                                        if getattr(args, k) is not None})
+    spec = type(spec).model_validate(spec.model_dump())  # the validators see the sizes given
+    epochs = args.epochs or lc.pretrain_epochs
+    net = build_policy(spec, seed=lc.seed)
+    params = sum(p.numel() for p in net.parameters())
     train = torch.cat(data)
-    say(f"behaviour cloning on {int(train.batch_size[0])} states")
-    fit_bc(net, train, epochs=lc.pretrain_epochs, lr=lc.pretrain_lr, batch_size=lc.batch_size, seed=lc.seed)
+    say(f"behaviour cloning on {int(train.batch_size[0])} states: embed {spec.embed_dim}, hidden {spec.hidden}, "
+        f"heads {spec.heads} ({params:,} parameters), {epochs} epochs a fit")
+    hist = fit_bc(net, train, epochs=epochs, lr=lc.pretrain_lr, batch_size=lc.batch_size, seed=lc.seed)
     net = net.cpu().eval()
     ev = evaluate_stage(cfg, net, "ceiling-bc", args.report_seeds)
-    stages.append({"stage": "behaviour cloning", "states": int(train.batch_size[0]), "eval": ev})
+    stages.append({"stage": "behaviour cloning", "states": int(train.batch_size[0]), "eval": ev,
+                   "train_accuracy": hist[-1]["accuracy"]})
     say(f"behaviour cloning: collected {pct(group_stats([ev])['collected']['success'])}")
     lt_offset = math.ceil(args.episodes / len(longtail))
     nom_offset = math.ceil(plan.episodes / len(plan.nominal))
@@ -102,27 +116,42 @@ def run(args) -> dict:
         for t in (td_lt, td_nom):
             t["episode"] = t["episode"] + 10_000 * r
         train = torch.cat([train, td_lt, td_nom])
-        fit_bc(net, train, epochs=lc.pretrain_epochs, lr=lc.pretrain_lr, batch_size=lc.batch_size, seed=lc.seed + r)
+        hist = fit_bc(net, train, epochs=epochs, lr=lc.pretrain_lr, batch_size=lc.batch_size, seed=lc.seed + r)
         net = net.cpu().eval()
         ev = evaluate_stage(cfg, net, f"ceiling-dagger-{r}", args.report_seeds)
         stages.append({"stage": f"DAgger round {r}", "states": int(train.batch_size[0]), "eval": ev,
+                       "train_accuracy": hist[-1]["accuracy"],
                        "clone_success_collecting": sum(s["success"] for s in s_lt) / len(s_lt)})
         say(f"DAgger round {r}: collected {pct(group_stats([ev])['collected']['success'])}")
+    baseline_fit = None
+    if (spec, epochs) != (plan.spec, lc.pretrain_epochs):
+        # the pre-stage's network and epochs fitted on the last stage's states: does it fit them as well?
+        say(f"the pre-stage's network ({plan.spec.embed_dim}/{plan.spec.hidden}/{plan.spec.heads}, "
+            f"{lc.pretrain_epochs} epochs) on the same {int(train.batch_size[0])} states")
+        small = build_policy(plan.spec, seed=lc.seed)
+        hist = fit_bc(small, train, epochs=lc.pretrain_epochs, lr=lc.pretrain_lr, batch_size=lc.batch_size,
+                      seed=lc.seed + args.dagger_rounds)
+        baseline_fit = {"embed_dim": plan.spec.embed_dim, "hidden": plan.spec.hidden, "heads": plan.spec.heads,
+                        "epochs": lc.pretrain_epochs, "parameters": sum(p.numel() for p in small.parameters()),
+                        "states": int(train.batch_size[0]), "train_accuracy": hist[-1]["accuracy"]}
     for s in stages:
         s["stats"] = group_stats([s["eval"]])
         s["families"] = {f: sum(bool(r["success"]) for r in s["eval"]["rows"] if r["family"] == f)
                          for f in suite.names()}
     return {"command": command(args), "machine": _machine(), "groups": GROUPS,
             "args": {"episodes": args.episodes, "dagger_rounds": args.dagger_rounds,
-                     "dagger_episodes": args.dagger_episodes, "report_seeds": args.report_seeds},
+                     "dagger_episodes": args.dagger_episodes, "report_seeds": args.report_seeds,
+                     "embed_dim": spec.embed_dim, "hidden": spec.hidden, "heads": spec.heads,
+                     "epochs": epochs, "parameters": params},
             "demonstration_states": states, "oracle_success_demonstrating": oracle_success,
-            "stages": stages, "wall_s": time.perf_counter() - t_start}
+            "stages": stages, "baseline_fit": baseline_fit, "wall_s": time.perf_counter() - t_start}
 
 
 def command(args) -> str:
-    defaults = {"episodes": 150, "dagger_rounds": 2, "dagger_episodes": 150, "report_seeds": 10}
+    defaults = {"episodes": 150, "dagger_rounds": 2, "dagger_episodes": 150, "report_seeds": 10,
+                "embed_dim": None, "hidden": None, "heads": None, "epochs": None}
     return "python benchmarks/ceiling.py" + "".join(f" --{k.replace('_', '-')} {getattr(args, k)}"
-                                                    for k, v in defaults.items() if getattr(args, k) != v)
+                                                    for k, v in defaults.items() if getattr(args, k, v) != v)
 
 
 def write_report(doc: dict, out: Path) -> None:
@@ -137,14 +166,25 @@ def write_report(doc: dict, out: Path) -> None:
              f"demonstrations on the nominal ones, then {a['dagger_rounds']} DAgger rounds of "
              f"{a['dagger_episodes']} collected-family episodes each (the clone drives, the oracle labels; with the pre-stage's nominal DAgger episodes, idm labelling). "
              f"Held out, never demonstrated: {', '.join(HELD_OUT)}. Each stage on {a['report_seeds']} report seeds "
-             "a family, [95% Wilson interval].", "",
-             "| stage | states | collected SR | held-out SR | nominal SR | collected DS |",
-             "|---|---|---|---|---|---|"]
+             "a family, [95% Wilson interval].", ""]
+    fitted = "train_accuracy" in doc["stages"][0]  # reports from before the network options lack it
+    if "parameters" in a:
+        lines += [f"Network: embed {a['embed_dim']}, hidden {a['hidden']}, heads {a['heads']} "
+                  f"({a['parameters']:,} parameters); {a['epochs']} epochs a fit. Train accuracy: the clone's "
+                  "last-epoch agreement with the labels it was fitted on.", ""]
+    lines += ["| stage | states | collected SR | held-out SR | nominal SR | collected DS |" + (" train accuracy |" if fitted else ""),
+              "|---|---|---|---|---|---|" + ("---|" if fitted else "")]
     for s in doc["stages"]:
         st = s["stats"]
         cell = lambda g: f"{st[g]['successes']}/{st[g]['episodes']} {pct(st[g]['success'])}{ci(st[g]['success_episodes_ci'])}"  # noqa: E731
         lines.append(f"| {s['stage']} | {s['states']:,} | {cell('collected')} | {cell('held-out')} | "
-                     f"{cell('nominal')} | {st['collected']['driving_score']:.3f} |")
+                     f"{cell('nominal')} | {st['collected']['driving_score']:.3f} |"
+                     + (f" {100 * s['train_accuracy']:.1f}% |" if fitted else ""))
+    b = doc.get("baseline_fit")
+    if b:
+        lines += ["", f"The pre-stage's network (embed {b['embed_dim']}, hidden {b['hidden']}, heads {b['heads']}; "
+                  f"{b['parameters']:,} parameters; {b['epochs']} epochs) fitted on the last stage's {b['states']:,} "
+                  f"states reaches a train accuracy of {100 * b['train_accuracy']:.1f}%."]
     fams = list(doc["stages"][0]["families"])
     lines += ["", "Per family (successes of " + str(a["report_seeds"]) + "):", "",
               "| stage | " + " | ".join(fams) + " |", "|---|" + "---|" * len(fams)]
@@ -159,12 +199,25 @@ def main() -> None:
     ap.add_argument("--dagger-rounds", type=int, default=2)
     ap.add_argument("--dagger-episodes", type=int, default=150, help="collected-family episodes per DAgger round")
     ap.add_argument("--report-seeds", type=int, default=10, help="report seeds per family")
+    ap.add_argument("--embed-dim", type=int, default=None, help="network embedding size (the pre-stage's by default)")
+    ap.add_argument("--hidden", type=int, default=None, help="network MLP width (the pre-stage's by default)")
+    ap.add_argument("--heads", type=int, default=None, help="attention heads (the pre-stage's by default)")
+    ap.add_argument("--epochs", type=int, default=None, help="epochs a fit (the pre-stage's by default)")
     ap.add_argument("--jobs", type=int, default=2, help="worker processes")
     ap.add_argument("--out", default=str(RESULTS / "ceiling"))
     args = ap.parse_args()
-    for k in ("episodes", "dagger_episodes", "report_seeds", "jobs"):
-        if getattr(args, k) < 1:
+    for k in ("episodes", "dagger_episodes", "report_seeds", "jobs", "embed_dim", "hidden", "heads", "epochs"):
+        if getattr(args, k) is not None and getattr(args, k) < 1:
             ap.error(f"--{k.replace('_', '-')} {getattr(args, k)}: expected at least 1")
+    import pydantic
+
+    from corevla.policy.network import PolicySpec
+
+    sizes = {k: getattr(args, k) for k in ("embed_dim", "hidden", "heads") if getattr(args, k) is not None}
+    try:
+        PolicySpec(**sizes)
+    except pydantic.ValidationError as exc:
+        ap.error(f"network sizes {sizes}: {'; '.join(e['msg'] for e in exc.errors())}")
     doc = run(args)
     write_report(doc, Path(args.out))
     print(f"wrote {args.out}.md and {args.out}.json")
