@@ -85,18 +85,20 @@ def throughput(cfg, reference, demos: TensorDict) -> dict:
                        "rejected_action": torch.randint(0, 5, (q, t), generator=g),
                        "chosen_weight": torch.ones(q, t), "rejected_weight": torch.ones(q, t),
                        "takeover": torch.zeros(q, t, dtype=torch.long)}, batch_size=[q, t])
-    pairs = PairSet(state=state, trajectory=traj, anchor=anchor, manifest={})
+    # the pairs stand for 50 takeovers (their "takeover" index), as a round's manifest lists them
+    manifest = {"takeovers": [{"id": f"synthetic-{i}"} for i in range(50)]}
+    pairs = PairSet(state=state, trajectory=traj, anchor=anchor, manifest=manifest)
     hp = round_params(cfg, "dpo")
     policy = clone(reference)
     t0 = time.perf_counter()
     hist = dpo_round(policy, reference, pairs, demos[:4096], hp)
     wall = time.perf_counter() - t0
-    steps = len(hist) * max(-(-n // hp.batch_size), hp.min_steps_per_epoch)
-    # pure per-state DPO (no trajectory, anchor or KL batches) at batch 256
+    steps = sum(row["steps"] for row in hist)
+    # pure per-state DPO (no trajectory, anchor or KL batches) at batch 256, one pass an epoch
     pure = clone(reference)
     t1 = time.perf_counter()
-    dpo_round(pure, reference, PairSet(state=state, trajectory=None, anchor=anchor), None,
-              RoundParams(epochs=5, anchor=0.0, kl=0.0, batch_size=256))
+    dpo_round(pure, reference, PairSet(state=state, trajectory=None, anchor=anchor, manifest=manifest), None,
+              RoundParams(epochs=5, anchor=0.0, kl=0.0, batch_size=256, steps_per_takeover=0))
     pure_wall = time.perf_counter() - t1
     return {"pairs": n, "trajectory_pairs": q, "trajectory_len": t, "batch_size": hp.batch_size, "epochs": hp.epochs,
             "round_wall_s": wall, "steps": steps, "pairs_per_s": n * hp.epochs / wall,

@@ -326,18 +326,20 @@ def test_the_committed_efficacy_studies_are_what_their_json_makes_and_the_readme
     assert " ".join(doc["command"].split()) in readme, doc["command"]
 
 
-def test_the_committed_ceiling_report_is_what_its_json_makes_and_the_readme_quotes_it(tmp_path):
-    """The oracle-cloning ceiling: behaviour cloning then two DAgger rounds, each driven on the
-    efficacy benchmark's report episodes; the README quotes its command and its last stage."""
+@pytest.mark.parametrize("name", ["ceiling", "ceiling-large"])
+def test_the_committed_ceiling_report_is_what_its_json_makes_and_the_readme_quotes_it(tmp_path, name):
+    """The oracle-cloning ceiling (at the pre-stage's network size, and a larger one): behaviour
+    cloning then two DAgger rounds, each driven on the efficacy benchmark's report episodes; the
+    README quotes its command and its last stage."""
     from importlib.machinery import PathFinder
 
     import ceiling
 
     # the path it leaves (which worker processes inherit) finds the learner package, not benchmarks/learner.py
     assert PathFinder.find_spec("learner", sys.path).submodule_search_locations
-    doc = json.loads((RESULTS / "ceiling.json").read_text())
-    ceiling.write_report(doc, tmp_path / "ceiling")
-    assert (tmp_path / "ceiling.md").read_text() == (RESULTS / "ceiling.md").read_text()
+    doc = json.loads((RESULTS / f"{name}.json").read_text())
+    ceiling.write_report(doc, tmp_path / name)
+    assert (tmp_path / f"{name}.md").read_text() == (RESULTS / f"{name}.md").read_text()
     assert [s["stage"] for s in doc["stages"]] == ["behaviour cloning", "DAgger round 1", "DAgger round 2"]
     seeds = doc["args"]["report_seeds"]
     for s in doc["stages"]:
@@ -369,3 +371,29 @@ def test_the_ceiling_benchmark_quick_run(tmp_path):
     md = out.with_suffix(".md").read_text()
     assert "cloning the oracle" in md and "Network: embed 16, hidden 32, heads 2" in md
     assert doc["baseline_fit"]["parameters"] > doc["args"]["parameters"] and "The pre-stage's network" in md
+
+
+def test_the_learner_throughput_part_runs_a_round_at_the_default_schedule():
+    """performance.py's learner row: a DPO round on 2,000 synthetic pairs of real-shaped states,
+    at the config's round parameters (the steps grow with the takeovers the pairs stand for)."""
+    import importlib.util
+
+    import torch
+    from tensordict import TensorDict
+
+    from corevla.config import load_config
+    from corevla.policy.network import PolicySpec, build_policy
+    from learner.rounds import round_params
+    from learner.train import steps_per_epoch
+
+    spec = importlib.util.spec_from_file_location("bench_learner", RESULTS.parent / "learner.py")
+    bench = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(bench)
+    cfg = load_config(None, ["learner.epochs=2"])
+    reference = build_policy(PolicySpec(), seed=0).eval()
+    g = torch.Generator().manual_seed(0)
+    demos = TensorDict({"observation": torch.rand((600, *PolicySpec().obs_shape), generator=g)}, batch_size=[600])
+    got = bench.throughput(cfg, reference, demos)
+    hp = round_params(cfg, "dpo")
+    assert got["epochs"] == 2 and got["steps"] == 2 * steps_per_epoch(hp, 2000, 50)
+    assert got["round_wall_s"] > 0 and got["pairs_per_s"] > 0 and got["pure_dpo_pairs_per_s"] > 0
