@@ -20,18 +20,6 @@ REPO = Path(__file__).resolve().parents[1]
 COREVLA = str(Path(sys.executable).with_name("corevla"))
 
 
-#: The test files that take longest (minutes each, measured with ``--durations``), longest first.
-#: They are collected first so that the parallel run (one file a worker, in collection order)
-#: starts them at once rather than leaving one of them to run alone at the end.
-LONGEST_FIRST = ("test_loop.py", "test_learner.py", "test_gate.py", "test_cli.py", "test_registry.py",
-                 "test_takeover.py", "test_view.py", "test_backends.py")
-
-
-def pytest_collection_modifyitems(config, items):
-    rank = {name: i for i, name in enumerate(LONGEST_FIRST)}
-    items.sort(key=lambda item: rank.get(item.path.name, len(rank)))  # stable: each file keeps its order
-
-
 def squash(text: str) -> str:
     """Collapse all whitespace (rich may wrap long lines on stderr) into single spaces."""
     return " ".join(text.split())
