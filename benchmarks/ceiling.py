@@ -85,9 +85,7 @@ def run(args) -> dict:
     data.append(td)
     oracle_success = sum(s["success"] for s in summ) / len(summ)
     states = {"idm (nominal)": int(data[0].batch_size[0]), "oracle (collected)": int(td.batch_size[0])}
-    spec = plan.spec.model_copy(update={k: getattr(args, k) for k in ("embed_dim", "hidden", "heads")
-                                        if getattr(args, k) is not None})
-    spec = type(spec).model_validate(spec.model_dump())  # the validators see the sizes given
+    spec = type(plan.spec)(**{**plan.spec.model_dump(), **network_sizes(args)})
     epochs = args.epochs or lc.pretrain_epochs
     net = build_policy(spec, seed=lc.seed)
     params = sum(p.numel() for p in net.parameters())
@@ -145,6 +143,11 @@ def run(args) -> dict:
                      "epochs": epochs, "parameters": params},
             "demonstration_states": states, "oracle_success_demonstrating": oracle_success,
             "stages": stages, "baseline_fit": baseline_fit, "wall_s": time.perf_counter() - t_start}
+
+
+def network_sizes(args) -> dict:
+    """The network sizes given on the command line (the rest stay the pre-stage's)."""
+    return {k: getattr(args, k) for k in ("embed_dim", "hidden", "heads") if getattr(args, k) is not None}
 
 
 def command(args) -> str:
@@ -213,7 +216,7 @@ def main() -> None:
 
     from corevla.policy.network import PolicySpec
 
-    sizes = {k: getattr(args, k) for k in ("embed_dim", "hidden", "heads") if getattr(args, k) is not None}
+    sizes = network_sizes(args)
     try:
         PolicySpec(**sizes)
     except pydantic.ValidationError as exc:

@@ -255,6 +255,11 @@ def dpo_round(policy, reference, pairs, retention: TensorDict | None, hp: RoundP
     on a batch of retention states. The batches are drawn in that order (state, trajectory,
     anchor, retention); each epoch's row holds the means of :meth:`RefinementLoss.metrics`.
     """
+    takeovers = pairs.manifest.get("takeovers")
+    if not isinstance(takeovers, list):
+        raise BadInputError(f"the pair set's manifest has no 'takeovers' list (keys: {sorted(pairs.manifest)}): a "
+                            "round's optimiser steps grow with the takeovers its pairs come from; expected the "
+                            "manifest learner.pairs builds, or one that lists the takeovers")
     dev = check_device(device)
     seeded(hp.seed)
     state, traj, ret = _with_reference(reference, pairs, retention, dev)
@@ -266,7 +271,7 @@ def dpo_round(policy, reference, pairs, retention: TensorDict | None, hp: RoundP
     rb_traj = replay_buffer(traj, hp.trajectory_batch) if traj is not None else None
     history = []
     n_state = int(state.batch_size[0])
-    steps = steps_per_epoch(hp, n_state, len(pairs.manifest["takeovers"]))
+    steps = steps_per_epoch(hp, n_state, len(takeovers))
     for epoch in range(1, hp.epochs + 1):
         t0 = time.perf_counter()
         sums: dict[str, torch.Tensor] = {}

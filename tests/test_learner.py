@@ -161,6 +161,9 @@ def test_steps_per_takeover_gives_a_round_on_more_takeovers_more_steps():
     on = dpo_round(clone(reference), reference, many, keep, RoundParams(epochs=2, steps_per_takeover=0.5))
     assert [r["steps"] for r in off] == [10, 10]  # 96 pairs: one batch a pass, the floor of 10
     assert [r["steps"] for r in on] == [30, 30]  # 0.5 x 60 takeovers
+    unnamed = PairSet(state=pairs.state, trajectory=None, anchor=pairs.anchor)  # no takeovers to count
+    with pytest.raises(BadInputError, match=r"manifest has no 'takeovers' list \(keys: \[\]\)"):
+        dpo_round(clone(reference), reference, unnamed, keep, RoundParams(epochs=1))
     assert steps_per_epoch(RoundParams(steps_per_takeover=0.5), 96, 20) == 10  # 20 takeovers: the floor still binds
     assert steps_per_epoch(RoundParams(steps_per_takeover=0.5), 5000, 20) == 20  # a pass over 5,000 pairs is longer
     assert steps_per_epoch(RoundParams(steps_per_takeover=0.3), 96, 45) == 14  # rounded up
