@@ -13,11 +13,14 @@ beside ``benchmarks/results/efficacy.md``.
 Usage:
     python benchmarks/ceiling.py [--episodes 150] [--dagger-rounds 2] [--dagger-episodes 150]
         [--report-seeds 10] [--embed-dim 64] [--hidden 128] [--heads 4] [--epochs N]
-        [--jobs 2] [--out benchmarks/results/ceiling]
+        [--set scenarios.observation.frames=10 ...] [--jobs 2] [--out benchmarks/results/ceiling]
 
 ``--embed-dim``, ``--hidden`` and ``--heads`` size the network (the pre-stage's by default) and
 ``--epochs`` the behaviour-cloning passes of each fit (the learner's pre-stage epochs by default),
 so the same measurement asks whether a larger network, or longer training, lifts the ceiling.
+``--set KEY.PATH=VALUE`` overrides the config as ``corevla --set`` does: with
+``scenarios.observation.*`` it asks whether a longer history (``frames``) or seeing through
+occlusion (``occlusion=false``) does.
 Each stage also records the clone's last-epoch accuracy on its own training states: a clone
 that cannot fit the oracle's actions reads low there.
 
@@ -71,7 +74,7 @@ def run(args) -> dict:
     def say(msg: str) -> None:
         print(f"[{(time.perf_counter() - t_start) / 60:5.1f} min] {msg}", flush=True)
 
-    cfg = load_config(None, [f"learner.processes={args.jobs}"])
+    cfg = load_config(None, [*args.set, f"learner.processes={args.jobs}"])
     lc = cfg.learner
     plan = plan_pretrain(cfg)
     suite = plan.suite
@@ -136,7 +139,8 @@ def run(args) -> dict:
         s["stats"] = group_stats([s["eval"]])
         s["families"] = {f: sum(bool(r["success"]) for r in s["eval"]["rows"] if r["family"] == f)
                          for f in suite.names()}
-    return {"command": command(args), "machine": _machine(), "groups": GROUPS,
+    return {"command": command(args), "machine": _machine(), "groups": GROUPS, "sets": list(args.set),
+            "observation": dict(plan.spec.observation),
             "args": {"episodes": args.episodes, "dagger_rounds": args.dagger_rounds,
                      "dagger_episodes": args.dagger_episodes, "report_seeds": args.report_seeds,
                      "embed_dim": spec.embed_dim, "hidden": spec.hidden, "heads": spec.heads,
@@ -153,8 +157,9 @@ def network_sizes(args) -> dict:
 def command(args) -> str:
     defaults = {"episodes": 150, "dagger_rounds": 2, "dagger_episodes": 150, "report_seeds": 10,
                 "embed_dim": None, "hidden": None, "heads": None, "epochs": None}
-    return "python benchmarks/ceiling.py" + "".join(f" --{k.replace('_', '-')} {getattr(args, k)}"
-                                                    for k, v in defaults.items() if getattr(args, k, v) != v)
+    return ("python benchmarks/ceiling.py" + "".join(f" --{k.replace('_', '-')} {getattr(args, k)}"
+                                                     for k, v in defaults.items() if getattr(args, k, v) != v)
+            + "".join(f" --set {item}" for item in getattr(args, "set", ())))
 
 
 def write_report(doc: dict, out: Path) -> None:
@@ -170,6 +175,11 @@ def write_report(doc: dict, out: Path) -> None:
              f"{a['dagger_episodes']} collected-family episodes each (the clone drives, the oracle labels; with the pre-stage's nominal DAgger episodes, idm labelling). "
              f"Held out, never demonstrated: {', '.join(HELD_OUT)}. Each stage on {a['report_seeds']} report seeds "
              "a family, [95% Wilson interval].", ""]
+    if doc.get("sets"):
+        obs = doc["observation"]
+        lines += [f"Observation: {obs['frames']} frames of {obs['vehicles']} slots within {obs['range']:g} m, "
+                  + ("in line of sight only" if obs["occlusion"] else "occlusion off (every object within range)")
+                  + f" (`{'`, `'.join(doc['sets'])}`).", ""]
     fitted = "train_accuracy" in doc["stages"][0]  # reports from before the network options lack it
     if "parameters" in a:
         lines += [f"Network: embed {a['embed_dim']}, hidden {a['hidden']}, heads {a['heads']} "
@@ -206,6 +216,8 @@ def main() -> None:
     ap.add_argument("--hidden", type=int, default=None, help="network MLP width (the pre-stage's by default)")
     ap.add_argument("--heads", type=int, default=None, help="attention heads (the pre-stage's by default)")
     ap.add_argument("--epochs", type=int, default=None, help="epochs a fit (the pre-stage's by default)")
+    ap.add_argument("--set", action="append", default=[], metavar="KEY.PATH=VALUE",
+                    help="a config override, as corevla --set (repeatable), e.g. scenarios.observation.frames=10")
     ap.add_argument("--jobs", type=int, default=2, help="worker processes")
     ap.add_argument("--out", default=str(RESULTS / "ceiling"))
     args = ap.parse_args()
@@ -216,6 +228,12 @@ def main() -> None:
 
     from corevla.policy.network import PolicySpec
 
+    from corevla.config import ConfigError, load_config
+
+    try:
+        load_config(None, args.set)
+    except ConfigError as exc:
+        ap.error(str(exc))
     sizes = network_sizes(args)
     try:
         PolicySpec(**sizes)

@@ -24,6 +24,11 @@ scenarios:
   extra: []
   mix: {}
   fast_road: true
+  observation:
+    vehicles: 8
+    frames: 5
+    range_m: 150.0
+    occlusion: true
 detectors:
   collision:
     enabled: true

@@ -78,12 +78,28 @@ class ZenohSection(_Frozen):
     acl: bool = Field(True, description="router with users_file: allow each user only its role's key expressions")
 
 
+class ObservationSection(_Frozen):
+    """What the policy sees; every family and every process observes alike (see
+    :mod:`corevla.scenarios.observation`). A checkpoint drives only the observation it was trained on."""
+
+    vehicles: int = Field(8, ge=2, le=64, description="slots per frame, the ego included")
+    frames: int = Field(5, ge=1, le=64, description="history length [policy steps]")
+    range_m: float = Field(150.0, gt=0, description="[m] perception radius")
+    occlusion: bool = Field(True, description="observe only what is in line of sight; false: every object within range")
+
+    def env_config(self) -> dict:
+        """The env config's ``observation`` entry."""
+        return {"vehicles": self.vehicles, "frames": self.frames, "range": self.range_m, "occlusion": self.occlusion}
+
+
 class ScenariosSection(_Frozen):
     extra: list[str] = Field(default_factory=list, description="user families, as 'package.module:attribute'")
     mix: dict[str, float] = Field(default_factory=dict, description="family -> sampling weight for actors (empty: all families, equal weight)")
     fast_road: bool = Field(True, description="simulate on the fast road (the same trajectories to the bit, about 2x the steps/s); "
                                               "false: highway-env's stock road. Process-wide: a loaded config sets it for "
                                               "the process and the processes it starts")
+    observation: ObservationSection = Field(default_factory=ObservationSection,
+                                            description="what the policy sees. Process-wide, like fast_road")
 
 
 class CollisionDetector(_Frozen):
@@ -481,8 +497,9 @@ def load_config(path: str | Path | None = None, sets: list[str] | tuple[str, ...
                 workdir: str | Path | None = None) -> CorevlaConfig:
     """Load and validate a config: defaults ← YAML file ← ``--set`` overrides ← ``--workdir``.
 
-    It also sets the one process-wide simulation switch, ``scenarios.fast_road`` (see
-    :mod:`corevla.scenarios.road`), for this process and the ones it starts."""
+    It also sets the process-wide simulation settings, ``scenarios.fast_road`` (see
+    :mod:`corevla.scenarios.road`) and ``scenarios.observation`` (see
+    :mod:`corevla.scenarios.observation`), for this process and the ones it starts."""
     data, problems = read_yaml(path, sets, "--config")
     try:
         cfg = CorevlaConfig.model_validate(data)
@@ -496,9 +513,11 @@ def load_config(path: str | Path | None = None, sets: list[str] | tuple[str, ...
     problems += _backend_problems(cfg)
     if problems:
         raise ConfigError(problems)
+    from corevla.scenarios.observation import use_observation
     from corevla.scenarios.road import use_fast_road
 
     use_fast_road(cfg.scenarios.fast_road)
+    use_observation(cfg.scenarios.observation.env_config())
     return cfg
 
 

@@ -359,15 +359,16 @@ def test_the_ceiling_benchmark_quick_run(tmp_path):
     out = tmp_path / "ceiling"
     subprocess.run([sys.executable, str(RESULTS.parent / "ceiling.py"), "--episodes", "3", "--dagger-rounds", "1",
                     "--dagger-episodes", "3", "--report-seeds", "1", "--embed-dim", "16", "--hidden", "32",
-                    "--heads", "2", "--epochs", "2", "--jobs", "2", "--out", str(out)],
-                   check=True, timeout=900)
+                    "--heads", "2", "--epochs", "2", "--jobs", "2", "--set", "scenarios.observation.frames=3",
+                    "--out", str(out)], check=True, timeout=900)
     doc = json.loads(out.with_suffix(".json").read_text())
     assert [s["stage"] for s in doc["stages"]] == ["behaviour cloning", "DAgger round 1"]
     assert doc["stages"][1]["states"] > doc["stages"][0]["states"] > doc["demonstration_states"]["oracle (collected)"]
     assert {k: doc["args"][k] for k in ("embed_dim", "hidden", "heads", "epochs")} == {
         "embed_dim": 16, "hidden": 32, "heads": 2, "epochs": 2}
     assert all(0.0 < s["train_accuracy"] <= 1.0 for s in doc["stages"])
-    assert "--embed-dim 16 --hidden 32 --heads 2 --epochs 2" in doc["command"]
+    assert "--embed-dim 16 --hidden 32 --heads 2 --epochs 2 --set scenarios.observation.frames=3" in doc["command"]
+    assert doc["observation"]["frames"] == 3 and "Observation: 3 frames of 8 slots" in out.with_suffix(".md").read_text()
     md = out.with_suffix(".md").read_text()
     assert "cloning the oracle" in md and "Network: embed 16, hidden 32, heads 2" in md
     assert doc["baseline_fit"]["parameters"] > doc["args"]["parameters"] and "The pre-stage's network" in md

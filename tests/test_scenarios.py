@@ -350,3 +350,44 @@ def test_ego_never_drives_backwards(clear_env):
     speeds = np.asarray(env.frame_log)[:, 3]
     assert speeds.min() >= 0.0
     assert speeds[-1] < 0.5
+
+
+def test_the_configured_observation_reaches_every_env_this_process_and_its_children_make(monkeypatch):
+    """scenarios.observation is process-wide: the envs, the policy spec and a child process all see it."""
+    import json
+    import subprocess
+    import sys
+
+    from corevla.errors import BadInputError
+    from corevla.policy.network import check_spec, observation_spec
+    from corevla.scenarios.observation import DEFAULT_OBSERVATION, ENV_VAR, observation_config
+
+    monkeypatch.setenv(ENV_VAR, "")  # restored after the test, whatever load_config sets
+    suite = ScenarioSuite.default()
+    default_spec = observation_spec(suite)
+    assert default_spec.obs_shape == (5, 8, 7) and observation_config() == DEFAULT_OBSERVATION
+
+    load_config(None, ["scenarios.observation.frames=3", "scenarios.observation.occlusion=false"])
+    _, obs = suite.get("stalled-reveal").make_env(0)
+    assert obs.shape == (3, 8, 7)
+    spec = observation_spec(suite)
+    assert spec.obs_shape == (3, 8, 7) and spec.observation["occlusion"] is False
+    check_spec(spec, suite)
+    with pytest.raises(BadInputError, match=r"\(5, 8, 7\).*\(3, 8, 7\)"):  # a checkpoint of the default refused
+        check_spec(default_spec, suite)
+    child = subprocess.run([sys.executable, "-c", "from corevla.scenarios.suite import ScenarioSuite; "
+                            "import json; _, o = ScenarioSuite.default().get('cut-in').make_env(1); "
+                            "print(json.dumps(list(o.shape)))"], capture_output=True, text=True, check=True)
+    assert json.loads(child.stdout) == [3, 8, 7]
+
+    # Occlusion off sees the stalled car behind the lead that line of sight hides.
+    env_on, _ = suite.get("stalled-reveal").make_env(0, config=suite.get("stalled-reveal").env_config(0, {
+        "observation": {"occlusion": True}}))
+    env_off, _ = suite.get("stalled-reveal").make_env(0)
+    assert set(env_on.observation_type.visible_uids) < set(env_off.observation_type.visible_uids)
+
+    load_config(None)  # the default config puts the default back
+    assert observation_config() == DEFAULT_OBSERVATION
+    monkeypatch.setenv(ENV_VAR, '{"frame": 3}')
+    with pytest.raises(ConfigError, match="COREVLA_OBSERVATION.*frames"):
+        observation_config()

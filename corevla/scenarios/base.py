@@ -15,7 +15,7 @@ from highway_env.envs.common.action import action_factory
 from highway_env.road.road import RoadNetwork
 from highway_env.vehicle.objects import Obstacle
 
-from corevla.scenarios.observation import OcclusionKinematicsObservation
+from corevla.scenarios.observation import OcclusionKinematicsObservation, observation_config
 from corevla.scenarios.road import make_road
 from corevla.scenarios.vehicles import BoundedEgoVehicle, TrafficVehicle
 
@@ -34,7 +34,7 @@ class CorevlaEnv(AbstractEnv):
         config = super().default_config()
         config.update(
             {
-                "observation": {"vehicles": 8, "frames": 5, "range": 150.0, "occlusion": True},
+                "observation": observation_config(),  # scenarios.observation in the config
                 "action": {"type": "DiscreteMetaAction", "target_speeds": TARGET_SPEEDS},
                 "simulation_frequency": 10,  # [Hz]
                 "policy_frequency": 2,  # [Hz]
