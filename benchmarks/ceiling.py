@@ -81,11 +81,13 @@ def run(args) -> dict:
     longtail = [suite.get(n) for n in COLLECTED]
     stages, data = [], []
     say(f"idm demonstrations: {plan.episodes} episodes on {', '.join(f.name for f in plan.nominal)}")
-    td, _ = collect(plan.tasks, processes=args.jobs)
+    td, _ = collect(plan.tasks, processes=args.jobs, record_idm=True)
     data.append(td)
     say(f"oracle demonstrations: {args.episodes} episodes on {', '.join(COLLECTED)}")
-    td, summ = collect(nominal_tasks(longtail, args.episodes), processes=args.jobs, expert="oracle")
+    td, summ = collect(nominal_tasks(longtail, args.episodes), processes=args.jobs, expert="oracle", record_idm=True)
     data.append(td)
+    for t, oracle in zip(data, (False, True)):
+        t["oracle"] = torch.full((int(t.batch_size[0]),), oracle)
     oracle_success = sum(s["success"] for s in summ) / len(summ)
     states = {"idm (nominal)": int(data[0].batch_size[0]), "oracle (collected)": int(td.batch_size[0])}
     spec = type(plan.spec)(**{**plan.spec.model_dump(), **network_sizes(args)})
@@ -99,7 +101,7 @@ def run(args) -> dict:
     net = net.cpu().eval()
     ev = evaluate_stage(cfg, net, "ceiling-bc", args.report_seeds)
     stages.append({"stage": "behaviour cloning", "states": int(train.batch_size[0]), "eval": ev,
-                   "train_accuracy": hist[-1]["accuracy"]})
+                   "train_accuracy": hist[-1]["accuracy"], "label_fit": label_fit(net, train)})
     say(f"behaviour cloning: collected {pct(group_stats([ev])['collected']['success'])}")
     lt_offset = math.ceil(args.episodes / len(longtail))
     nom_offset = math.ceil(plan.episodes / len(plan.nominal))
@@ -109,9 +111,12 @@ def run(args) -> dict:
         say(f"DAgger round {r}: the clone drives {args.dagger_episodes} episodes on the collected families "
             f"(the oracle labels) and {lc.dagger_episodes} nominal (idm labels); expert executed at rate {beta:.2f}")
         td_lt, s_lt = collect(nominal_tasks(longtail, args.dagger_episodes, offset=lt_offset), driver=driver,
-                              beta=beta, coin_seed=lc.seed + r, processes=args.jobs, expert="oracle")
+                              beta=beta, coin_seed=lc.seed + r, processes=args.jobs, expert="oracle",
+                              record_idm=True)
         td_nom, _ = collect(nominal_tasks(plan.nominal, lc.dagger_episodes, offset=nom_offset), driver=driver,
-                            beta=beta, coin_seed=lc.seed + r, processes=args.jobs)
+                            beta=beta, coin_seed=lc.seed + r, processes=args.jobs, record_idm=True)
+        td_lt["oracle"] = torch.ones(int(td_lt.batch_size[0]), dtype=torch.bool)
+        td_nom["oracle"] = torch.zeros(int(td_nom.batch_size[0]), dtype=torch.bool)
         lt_offset += math.ceil(args.dagger_episodes / len(longtail))
         nom_offset += math.ceil(lc.dagger_episodes / len(plan.nominal))
         for t in (td_lt, td_nom):
@@ -121,7 +126,7 @@ def run(args) -> dict:
         net = net.cpu().eval()
         ev = evaluate_stage(cfg, net, f"ceiling-dagger-{r}", args.report_seeds)
         stages.append({"stage": f"DAgger round {r}", "states": int(train.batch_size[0]), "eval": ev,
-                       "train_accuracy": hist[-1]["accuracy"],
+                       "train_accuracy": hist[-1]["accuracy"], "label_fit": label_fit(net, train),
                        "clone_success_collecting": sum(s["success"] for s in s_lt) / len(s_lt)})
         say(f"DAgger round {r}: collected {pct(group_stats([ev])['collected']['success'])}")
     baseline_fit = None
@@ -147,6 +152,29 @@ def run(args) -> dict:
                      "epochs": epochs, "parameters": params},
             "demonstration_states": states, "oracle_success_demonstrating": oracle_success,
             "stages": stages, "baseline_fit": baseline_fit, "wall_s": time.perf_counter() - t_start}
+
+
+def label_fit(net, train) -> dict:
+    """Where the clone misses the labels it was fitted on. The oracle drives as ``idm`` does and
+    intervenes only when its lookahead foresees a failure, so its states split into those where it
+    acts as ``idm`` would and those where it intervenes; a clone that cannot tell the second kind
+    from what it observes misses them, and mostly by doing what ``idm`` would."""
+    import torch
+
+    with torch.no_grad():
+        pred = torch.cat([net(train["observation"][i:i + 4096]).argmax(-1)
+                          for i in range(0, int(train.batch_size[0]), 4096)])
+    act, idm, oracle = train["action"], train["idm_action"], train["oracle"]
+    follow, intervene = oracle & (act == idm), oracle & (act != idm)
+
+    def acc(mask) -> float | None:
+        return float((pred[mask] == act[mask]).float().mean()) if int(mask.sum()) else None
+
+    return {"oracle_states": int(oracle.sum()), "intervening_states": int(intervene.sum()),
+            "accuracy_idm_labelled": acc(~oracle), "accuracy_oracle_follows_idm": acc(follow),
+            "accuracy_oracle_intervenes": acc(intervene),
+            "intervening_predicted_as_idm": (float((pred[intervene] == idm[intervene]).float().mean())
+                                             if int(intervene.sum()) else None)}
 
 
 def network_sizes(args) -> dict:
@@ -193,6 +221,19 @@ def write_report(doc: dict, out: Path) -> None:
         lines.append(f"| {s['stage']} | {s['states']:,} | {cell('collected')} | {cell('held-out')} | "
                      f"{cell('nominal')} | {st['collected']['driving_score']:.3f} |"
                      + (f" {100 * s['train_accuracy']:.1f}% |" if fitted else ""))
+    if "label_fit" in doc["stages"][0]:
+        lines += ["", "Where the clone misses its own training labels. The oracle drives as idm does and intervenes "
+                  "only when its lookahead foresees a failure; its states split into those where it acts as idm "
+                  "would (follows) and those where it does not (intervenes):", "",
+                  "| stage | oracle states | intervening | accuracy, idm-labelled (nominal) | accuracy, oracle follows idm "
+                  "| accuracy, oracle intervenes | interventions predicted as idm's action |", "|---|---|---|---|---|---|---|"]
+        p = lambda v: "-" if v is None else f"{100 * v:.1f}%"  # noqa: E731
+        for s in doc["stages"]:
+            f = s["label_fit"]
+            lines.append(f"| {s['stage']} | {f['oracle_states']:,} | {f['intervening_states']:,} "
+                         f"({p(f['intervening_states'] / max(f['oracle_states'], 1))}) | {p(f['accuracy_idm_labelled'])} | "
+                         f"{p(f['accuracy_oracle_follows_idm'])} | {p(f['accuracy_oracle_intervenes'])} | "
+                         f"{p(f['intervening_predicted_as_idm'])} |")
     b = doc.get("baseline_fit")
     if b:
         lines += ["", f"The pre-stage's network (embed {b['embed_dim']}, hidden {b['hidden']}, heads {b['heads']}; "

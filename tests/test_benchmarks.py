@@ -367,10 +367,16 @@ def test_the_ceiling_benchmark_quick_run(tmp_path):
     assert {k: doc["args"][k] for k in ("embed_dim", "hidden", "heads", "epochs")} == {
         "embed_dim": 16, "hidden": 32, "heads": 2, "epochs": 2}
     assert all(0.0 < s["train_accuracy"] <= 1.0 for s in doc["stages"])
+    for s in doc["stages"]:  # the misses split by whether the oracle acted as idm would
+        fit = s["label_fit"]
+        assert 0 < fit["intervening_states"] < fit["oracle_states"] < s["states"]
+        assert all(0.0 <= fit[k] <= 1.0 for k in ("accuracy_idm_labelled", "accuracy_oracle_follows_idm",
+                                                   "accuracy_oracle_intervenes", "intervening_predicted_as_idm"))
     assert "--embed-dim 16 --hidden 32 --heads 2 --epochs 2 --set scenarios.observation.frames=3" in doc["command"]
     assert doc["observation"]["frames"] == 3 and "Observation: 3 frames of 8 slots" in out.with_suffix(".md").read_text()
     md = out.with_suffix(".md").read_text()
     assert "cloning the oracle" in md and "Network: embed 16, hidden 32, heads 2" in md
+    assert "| accuracy, oracle intervenes |" in md
     assert doc["baseline_fit"]["parameters"] > doc["args"]["parameters"] and "The pre-stage's network" in md
 
 

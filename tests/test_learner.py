@@ -332,6 +332,13 @@ def test_the_oracle_demonstrates_where_idm_fails_and_an_unknown_demonstrator_is_
     assert all(s["success"] for s in s_oracle) and not all(s["success"] for s in s_idm), (s_idm, s_oracle)
     assert by_oracle["observation"].shape[1:] == (F, N, D)
     assert set(by_oracle["action"].unique().tolist()) <= set(range(A))
+    # record_idm: what idm would do in each state, beside the label; the labels themselves unchanged
+    marked, _ = collect(tasks, processes=1, expert="oracle", record_idm=True)
+    assert torch.equal(marked["action"], by_oracle["action"]) and "idm_action" not in by_oracle.keys()
+    intervening = marked["action"] != marked["idm_action"]
+    assert 0 < int(intervening.sum()) < len(intervening)  # it intervenes where idm would crash, not everywhere
+    idm_marked, _ = collect(tasks[:1], processes=1, record_idm=True)
+    assert torch.equal(idm_marked["idm_action"], idm_marked["action"])
     with pytest.raises(ValueError, match="demonstrator 'human': expected one of idm, oracle"):
         collect(tasks, expert="human")
 
