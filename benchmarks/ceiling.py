@@ -81,13 +81,20 @@ def run(args) -> dict:
     longtail = [suite.get(n) for n in COLLECTED]
     stages, data = [], []
     say(f"idm demonstrations: {plan.episodes} episodes on {', '.join(f.name for f in plan.nominal)}")
-    td, _ = collect(plan.tasks, processes=args.jobs, record_idm=True)
-    data.append(td)
+    names = suite.names()
+
+    def marked(td, summaries, oracle: bool):
+        """``td`` with who labelled each state and the state's family (for :func:`label_fit`)."""
+        fam = torch.tensor([names.index(s["family"]) for s in summaries], dtype=torch.long)
+        td["oracle"] = torch.full((int(td.batch_size[0]),), oracle)
+        td["family"] = fam[td["episode"]] if len(fam) else torch.zeros(0, dtype=torch.long)
+        return td
+
+    td, summ = collect(plan.tasks, processes=args.jobs, record_idm=True)
+    data.append(marked(td, summ, False))
     say(f"oracle demonstrations: {args.episodes} episodes on {', '.join(COLLECTED)}")
     td, summ = collect(nominal_tasks(longtail, args.episodes), processes=args.jobs, expert="oracle", record_idm=True)
-    data.append(td)
-    for t, oracle in zip(data, (False, True)):
-        t["oracle"] = torch.full((int(t.batch_size[0]),), oracle)
+    data.append(marked(td, summ, True))
     oracle_success = sum(s["success"] for s in summ) / len(summ)
     states = {"idm (nominal)": int(data[0].batch_size[0]), "oracle (collected)": int(td.batch_size[0])}
     spec = type(plan.spec)(**{**plan.spec.model_dump(), **network_sizes(args)})
@@ -101,7 +108,7 @@ def run(args) -> dict:
     net = net.cpu().eval()
     ev = evaluate_stage(cfg, net, "ceiling-bc", args.report_seeds)
     stages.append({"stage": "behaviour cloning", "states": int(train.batch_size[0]), "eval": ev,
-                   "train_accuracy": hist[-1]["accuracy"], "label_fit": label_fit(net, train)})
+                   "train_accuracy": hist[-1]["accuracy"], "label_fit": label_fit(net, train, names)})
     say(f"behaviour cloning: collected {pct(group_stats([ev])['collected']['success'])}")
     lt_offset = math.ceil(args.episodes / len(longtail))
     nom_offset = math.ceil(plan.episodes / len(plan.nominal))
@@ -113,10 +120,10 @@ def run(args) -> dict:
         td_lt, s_lt = collect(nominal_tasks(longtail, args.dagger_episodes, offset=lt_offset), driver=driver,
                               beta=beta, coin_seed=lc.seed + r, processes=args.jobs, expert="oracle",
                               record_idm=True)
-        td_nom, _ = collect(nominal_tasks(plan.nominal, lc.dagger_episodes, offset=nom_offset), driver=driver,
-                            beta=beta, coin_seed=lc.seed + r, processes=args.jobs, record_idm=True)
-        td_lt["oracle"] = torch.ones(int(td_lt.batch_size[0]), dtype=torch.bool)
-        td_nom["oracle"] = torch.zeros(int(td_nom.batch_size[0]), dtype=torch.bool)
+        td_nom, s_nom = collect(nominal_tasks(plan.nominal, lc.dagger_episodes, offset=nom_offset), driver=driver,
+                                beta=beta, coin_seed=lc.seed + r, processes=args.jobs, record_idm=True)
+        marked(td_lt, s_lt, True)
+        marked(td_nom, s_nom, False)
         lt_offset += math.ceil(args.dagger_episodes / len(longtail))
         nom_offset += math.ceil(lc.dagger_episodes / len(plan.nominal))
         for t in (td_lt, td_nom):
@@ -126,7 +133,7 @@ def run(args) -> dict:
         net = net.cpu().eval()
         ev = evaluate_stage(cfg, net, f"ceiling-dagger-{r}", args.report_seeds)
         stages.append({"stage": f"DAgger round {r}", "states": int(train.batch_size[0]), "eval": ev,
-                       "train_accuracy": hist[-1]["accuracy"], "label_fit": label_fit(net, train),
+                       "train_accuracy": hist[-1]["accuracy"], "label_fit": label_fit(net, train, names),
                        "clone_success_collecting": sum(s["success"] for s in s_lt) / len(s_lt)})
         say(f"DAgger round {r}: collected {pct(group_stats([ev])['collected']['success'])}")
     baseline_fit = None
@@ -154,7 +161,7 @@ def run(args) -> dict:
             "stages": stages, "baseline_fit": baseline_fit, "wall_s": time.perf_counter() - t_start}
 
 
-def label_fit(net, train) -> dict:
+def label_fit(net, train, names: list[str]) -> dict:
     """Where the clone misses the labels it was fitted on. The oracle drives as ``idm`` does and
     intervenes only when its lookahead foresees a failure, so its states split into those where it
     acts as ``idm`` would and those where it intervenes; a clone that cannot tell the second kind
@@ -170,7 +177,15 @@ def label_fit(net, train) -> dict:
     def acc(mask) -> float | None:
         return float((pred[mask] == act[mask]).float().mean()) if int(mask.sum()) else None
 
-    return {"oracle_states": int(oracle.sum()), "intervening_states": int(intervene.sum()),
+    per_family = {}
+    for i, name in enumerate(names):
+        here = train["family"] == i
+        if int(here.sum()):
+            per_family[name] = {"states": int(here.sum()), "accuracy": acc(here),
+                                "intervening_states": int((here & intervene).sum()),
+                                "accuracy_follows_idm": acc(here & follow) if oracle[here].any() else None}
+    return {"per_family": per_family,
+            "oracle_states": int(oracle.sum()), "intervening_states": int(intervene.sum()),
             "accuracy_idm_labelled": acc(~oracle), "accuracy_oracle_follows_idm": acc(follow),
             "accuracy_oracle_intervenes": acc(intervene),
             "intervening_predicted_as_idm": (float((pred[intervene] == idm[intervene]).float().mean())
@@ -234,6 +249,14 @@ def write_report(doc: dict, out: Path) -> None:
                          f"({p(f['intervening_states'] / max(f['oracle_states'], 1))}) | {p(f['accuracy_idm_labelled'])} | "
                          f"{p(f['accuracy_oracle_follows_idm'])} | {p(f['accuracy_oracle_intervenes'])} | "
                          f"{p(f['intervening_predicted_as_idm'])} |")
+        last = doc["stages"][-1]["label_fit"].get("per_family")
+        if last:
+            lines += ["", f"Per family, {doc['stages'][-1]['stage']}: the clone's accuracy on its training states "
+                      "(all of them; where the oracle follows idm), and the oracle's interventions:", "",
+                      "| family | states | accuracy | accuracy, oracle follows idm | intervening |", "|---|---|---|---|---|"]
+            for name, f in last.items():
+                lines.append(f"| {name} | {f['states']:,} | {p(f['accuracy'])} | {p(f['accuracy_follows_idm'])} | "
+                             f"{f['intervening_states']:,} |")
     b = doc.get("baseline_fit")
     if b:
         lines += ["", f"The pre-stage's network (embed {b['embed_dim']}, hidden {b['hidden']}, heads {b['heads']}; "

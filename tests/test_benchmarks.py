@@ -372,11 +372,13 @@ def test_the_ceiling_benchmark_quick_run(tmp_path):
         assert 0 < fit["intervening_states"] < fit["oracle_states"] < s["states"]
         assert all(0.0 <= fit[k] <= 1.0 for k in ("accuracy_idm_labelled", "accuracy_oracle_follows_idm",
                                                    "accuracy_oracle_intervenes", "intervening_predicted_as_idm"))
+        assert sum(f["states"] for f in fit["per_family"].values()) == s["states"]
+        assert set(fit["per_family"]) <= set(doc["groups"]["collected"]) | set(doc["groups"]["nominal"])
     assert "--embed-dim 16 --hidden 32 --heads 2 --epochs 2 --set scenarios.observation.frames=3" in doc["command"]
     assert doc["observation"]["frames"] == 3 and "Observation: 3 frames of 8 slots" in out.with_suffix(".md").read_text()
     md = out.with_suffix(".md").read_text()
     assert "cloning the oracle" in md and "Network: embed 16, hidden 32, heads 2" in md
-    assert "| accuracy, oracle intervenes |" in md
+    assert "| accuracy, oracle intervenes |" in md and "| family | states | accuracy |" in md
     assert doc["baseline_fit"]["parameters"] > doc["args"]["parameters"] and "The pre-stage's network" in md
 
 
