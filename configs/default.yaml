@@ -29,6 +29,7 @@ scenarios:
     frames: 5
     range_m: 150.0
     occlusion: true
+    ego_target_speed: false
 detectors:
   collision:
     enabled: true

@@ -86,10 +86,13 @@ class ObservationSection(_Frozen):
     frames: int = Field(5, ge=1, le=64, description="history length [policy steps]")
     range_m: float = Field(150.0, gt=0, description="[m] perception radius")
     occlusion: bool = Field(True, description="observe only what is in line of sight; false: every object within range")
+    ego_target_speed: bool = Field(False, description="the ego row's x feature holds the ego's target speed (the set "
+                                                      "point the meta-actions move); false: 0")
 
     def env_config(self) -> dict:
-        """The env config's ``observation`` entry."""
-        return {"vehicles": self.vehicles, "frames": self.frames, "range": self.range_m, "occlusion": self.occlusion}
+        """The env config's ``observation`` entry (``ego_target_speed`` only when on)."""
+        out = {"vehicles": self.vehicles, "frames": self.frames, "range": self.range_m, "occlusion": self.occlusion}
+        return {**out, "ego_target_speed": True} if self.ego_target_speed else out
 
 
 class ScenariosSection(_Frozen):

@@ -386,8 +386,17 @@ def test_the_configured_observation_reaches_every_env_this_process_and_its_child
     env_off, _ = suite.get("stalled-reveal").make_env(0)
     assert set(env_on.observation_type.visible_uids) < set(env_off.observation_type.visible_uids)
 
+    # ego_target_speed: the ego row's x carries its target speed (the set point the meta-actions move)
+    load_config(None, ["scenarios.observation.ego_target_speed=true"])
+    env, obs = suite.get("hard-brake").make_env(0)
+    assert obs[-1, 0, 1] == np.float32(env.vehicle.target_speed / 30.0) and obs[-1, 0, 1] > 0
+    for _ in range(6):
+        obs, *_ = env.step(ACTIONS.index("SLOWER"))
+    assert obs[-1, 0, 1] == np.float32(env.vehicle.target_speed / 30.0) and env.vehicle.target_speed < env.vehicle.speed
+    assert observation_spec(suite).observation["ego_target_speed"] is True
+
     load_config(None)  # the default config puts the default back
-    assert observation_config() == DEFAULT_OBSERVATION
+    assert observation_config() == DEFAULT_OBSERVATION and suite.get("hard-brake").make_env(0)[1][-1, 0, 1] == 0.0
     monkeypatch.setenv(ENV_VAR, '{"frame": 3}')
     with pytest.raises(ConfigError, match="COREVLA_OBSERVATION.*frames"):
         observation_config()

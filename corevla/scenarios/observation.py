@@ -10,6 +10,8 @@ Array layout, float32, shape ``(frames, vehicles, 7)``, oldest frame first; per 
 features ``presence, x, y, vx, vy, cos_h, sin_h``:
 
 - ego row: x = 0, y = lateral position / 10 m (which lane it is in), vx, vy = own velocity / 30 m/s;
+  with ``ego_target_speed``, x holds the ego's target speed / 30 m/s instead (the set point the
+  meta-actions move, which its velocity alone does not tell while it speeds up or slows down);
 - other rows: position relative to the ego / (100 m, 10 m), velocity relative to the ego / 30 m/s;
 - a slot of a vehicle not observed in an older frame is all zeros (presence 0).
 
@@ -38,6 +40,9 @@ ENV_VAR = "COREVLA_OBSERVATION"
 #: The observation every family uses by default: 8 slots (the ego included) over the last 5
 #: policy steps (2.5 s at 2 Hz), within 150 m, in line of sight only.
 DEFAULT_OBSERVATION = {"vehicles": 8, "frames": 5, "range": 150.0, "occlusion": True}
+#: Settings an env config holds only when they are on (so the default config, its replay keys and
+#: the checkpoints trained on it stay as they were before the setting existed).
+OPTIONAL_OBSERVATION = {"ego_target_speed": False}
 
 
 def observation_config() -> dict:
@@ -49,12 +54,13 @@ def observation_config() -> dict:
         over = json.loads(raw)
     except ValueError:
         over = None
-    if not isinstance(over, dict) or set(over) - set(DEFAULT_OBSERVATION):
+    if not isinstance(over, dict) or set(over) - set(DEFAULT_OBSERVATION) - set(OPTIONAL_OBSERVATION):
         from corevla.errors import ConfigError
 
         raise ConfigError([f"{ENV_VAR}={raw!r}: expected a JSON object with keys among "
-                           f"{sorted(DEFAULT_OBSERVATION)}"])
-    return {**DEFAULT_OBSERVATION, **over}
+                           f"{sorted({**DEFAULT_OBSERVATION, **OPTIONAL_OBSERVATION})}"])
+    out = {**DEFAULT_OBSERVATION, **over}
+    return {k: v for k, v in out.items() if k not in OPTIONAL_OBSERVATION or v != OPTIONAL_OBSERVATION[k]}
 
 
 def use_observation(settings: dict) -> None:
@@ -106,13 +112,15 @@ class OcclusionKinematicsObservation(ObservationType):
         frames: history length in policy steps.
         range: perception radius [m].
         occlusion: when False, every object within range is observed (highway-env's behaviour).
+        ego_target_speed: the ego row's x feature holds the ego's target speed (else 0).
     """
 
     def __init__(self, env, vehicles: int = 8, frames: int = 5, range: float = 150.0,
-                 occlusion: bool = True, **_: object) -> None:
+                 occlusion: bool = True, ego_target_speed: bool = False, **_: object) -> None:
         super().__init__(env)
         self.vehicles, self.frames = int(vehicles), int(frames)
         self.range, self.occlusion = float(range), bool(occlusion)
+        self.ego_target_speed = bool(ego_target_speed)
         self.history: deque[dict[int, np.ndarray]] = deque(maxlen=self.frames)
         self.visible_uids: list[int] = []
 
@@ -148,7 +156,8 @@ class OcclusionKinematicsObservation(ObservationType):
 
     def _row(self, o, ego) -> np.ndarray:
         if o is ego:
-            return np.array([1.0, 0.0, ego.position[1] / SCALE_Y, ego.velocity[0] / SCALE_V,
+            x = float(getattr(ego, "target_speed", 0.0)) / SCALE_V if self.ego_target_speed else 0.0
+            return np.array([1.0, x, ego.position[1] / SCALE_Y, ego.velocity[0] / SCALE_V,
                              ego.velocity[1] / SCALE_V, np.cos(ego.heading), np.sin(ego.heading)])
         rel = o.position - ego.position
         vel = o.velocity - ego.velocity
