@@ -159,17 +159,18 @@ def _seed_workdir(base: Path, wd: Path) -> None:
         shutil.copytree(base / "learner" / "demos", wd / "learner" / "demos")
 
 
-def loop_sets(method: str, seed: int, takeovers: int, gate: tuple[int, int]) -> list[str]:
-    """The config overrides of one loop: the benchmark's, then the variant's (last, so that a
-    variant may also change the budget or the gate)."""
+def loop_sets(method: str, seed: int, takeovers: int, gate: tuple[int, int], given: tuple[str, ...] = ()) -> list[str]:
+    """The config overrides of one loop: the benchmark's, then ``--set``'s (``given``), then the
+    variant's (last, so that a variant may also change the budget or the gate)."""
     learner_method, extra = VARIANTS.get(method, (method, []))
     return [f"learner.method={learner_method}", f"learner.seed={seed}", f"loop.takeovers={takeovers}",
             "learner.processes=1", "actor.count=1", "actor.record=false", "run.serial=true", _mix(COLLECTED),
-            f"loop.gate_look_seeds={gate[0]}", f"loop.gate_max_seeds={gate[1]}", *extra]
+            f"loop.gate_look_seeds={gate[0]}", f"loop.gate_max_seeds={gate[1]}", *given, *extra]
 
 
 # -- jobs (each in a worker process) ------------------------------------------------------------
-def job_loop(base: str, wd: str, method: str, seed: int, rounds: int, takeovers: int, gate: tuple[int, int]) -> dict:
+def job_loop(base: str, wd: str, method: str, seed: int, rounds: int, takeovers: int, gate: tuple[int, int],
+             given: tuple[str, ...] = ()) -> dict:
     """R rounds of the loop for one method and training seed (resumes a workdir that has some)."""
     from corevla.config import load_config
     from orchestrator.controller import Controller, Phase
@@ -178,7 +179,7 @@ def job_loop(base: str, wd: str, method: str, seed: int, rounds: int, takeovers:
     _single_thread()
     wd_p = Path(wd)
     _seed_workdir(Path(base), wd_p)
-    sets = loop_sets(method, seed, takeovers, gate)
+    sets = loop_sets(method, seed, takeovers, gate, given)
     cfg = load_config(None, sets, wd_p)
     done = sum(r.phase == Phase.DONE for r in Controller.load_state(cfg).rounds)
     t0 = time.time()
@@ -190,7 +191,7 @@ def job_loop(base: str, wd: str, method: str, seed: int, rounds: int, takeovers:
             "rounds": [r.model_dump(mode="json") for r in state.rounds]}
 
 
-def job_eval(registry_root: str | None, label: str, seeds: int, out: str) -> dict:
+def job_eval(registry_root: str | None, label: str, seeds: int, out: str, given: tuple[str, ...] = ()) -> dict:
     """``label`` on the first ``seeds`` report seeds of every family (cached in ``out``)."""
     out_p = Path(out)
     if out_p.is_file():
@@ -200,7 +201,7 @@ def job_eval(registry_root: str | None, label: str, seeds: int, out: str) -> dic
     from registry.store import RegistryStore
 
     _single_thread()
-    cfg = load_config(None, ["learner.processes=1"])
+    cfg = load_config(None, [*given, "learner.processes=1"])
     registry = RegistryStore(registry_root, create=False) if registry_root else None
     try:
         policy = resolve_policy(label, registry)
@@ -243,7 +244,7 @@ def job_oracle(idm_eval: str, out: str) -> dict:
     return doc
 
 
-def job_pool(base: str, wd: str, families: list[str], episodes: int, seed: int) -> dict:
+def job_pool(base: str, wd: str, families: list[str], episodes: int, seed: int, given: tuple[str, ...] = ()) -> dict:
     """Takeovers of v1 on ``families`` (collection seeds of run seed ``seed``, which no loop uses)."""
     from corevla.config import load_config
     from orchestrator.launch import run_embedded
@@ -255,8 +256,9 @@ def job_pool(base: str, wd: str, families: list[str], episodes: int, seed: int) 
             _export_pool(wd_p)
         return json.loads((wd_p / "pool.done").read_text())
     _seed_workdir(Path(base), wd_p)
-    cfg = load_config(None, ["run.serial=true", f"run.seed={seed}", "actor.count=1", f"actor.episodes={episodes}",
-                             "actor.record=false", "actor.policy=registry:v1", _mix(families)], wd_p)
+    cfg = load_config(None, [*given, "run.serial=true", f"run.seed={seed}", "actor.count=1",
+                             f"actor.episodes={episodes}", "actor.record=false", "actor.policy=registry:v1",
+                             _mix(families)], wd_p)
     rep = run_embedded(cfg, say=_log(wd_p / "pool.log"))
     doc = {"families": families, "episodes": len(rep.episodes),
            "answered": rep.queue_stats.depth.get("answered", 0) if rep.queue_stats else 0}
@@ -307,9 +309,10 @@ EQUAL_STEPS = "dpo-equal-steps"  # the default method at bc's optimiser steps (b
 
 
 def job_sweep(base: str, pool_wd: str, wd: str, method: str, budget: int, seeds: int, epochs: int | None = None,
-              label: str | None = None, sets: tuple[str, ...] = ()) -> dict:
+              label: str | None = None, sets: tuple[str, ...] = (), given: tuple[str, ...] = ()) -> dict:
     """One round from v1 on the pool's first ``budget`` takeovers (``epochs``: ``learner.epochs``
-    for this round; ``sets``: more config overrides), then its report evaluation."""
+    for this round; ``sets``: the variant's config overrides, after ``--set``'s ``given``), then its
+    report evaluation."""
     from corevla.config import load_config
     from learner.rounds import run_round
     from orchestrator import wiring
@@ -320,7 +323,7 @@ def job_sweep(base: str, pool_wd: str, wd: str, method: str, budget: int, seeds:
     if done.is_file():
         return json.loads(done.read_text())
     _seed_workdir(Path(base), wd_p)
-    cfg = load_config(None, [f"learner.method={method}", "learner.processes=1", *sets]
+    cfg = load_config(None, [*given, f"learner.method={method}", "learner.processes=1", *sets]
                       + ([f"learner.epochs={epochs}"] if epochs else []), wd_p)
     takeovers = pool_takeovers(Path(pool_wd), COLLECTED)[:budget]
     registry = wiring.open_registry_store(cfg)
@@ -328,7 +331,7 @@ def job_sweep(base: str, pool_wd: str, wd: str, method: str, budget: int, seeds:
         res = run_round(cfg, registry, takeovers, base="v1", method=method, say=_log(wd_p / "round.log"))
     finally:
         registry.close()
-    ev = job_eval(str(cfg.registry.store_root(cfg.run.workdir)), res.version, seeds, str(wd_p / "eval.json"))
+    ev = job_eval(str(cfg.registry.store_root(cfg.run.workdir)), res.version, seeds, str(wd_p / "eval.json"), given)
     doc = {"method": label or method, "budget": len(takeovers), "version": res.version, "wall_s": res.wall_s,
            "epochs": cfg.learner.epochs, "sets": list(sets),
            "metrics": res.metrics, "steps": _steps(res.history), "eval": "eval.json",
@@ -691,6 +694,9 @@ def main() -> None:
     ap.add_argument("--pool-episodes", type=int, default=180, help="v1 episodes that fill the takeover pool")
     ap.add_argument("--gate-look-seeds", type=int, default=20, help="the loops' gate: seeds per family per look")
     ap.add_argument("--gate-max-seeds", type=int, default=40, help="the loops' gate: seeds per family at most")
+    ap.add_argument("--set", action="append", default=[], metavar="KEY.PATH=VALUE",
+                    help="a config override for the pre-stage and every loop, round and evaluation, as corevla --set "
+                         "(repeatable; a --work cache holds one set of them)")
     ap.add_argument("--jobs", type=int, default=2, help="worker processes")
     ap.add_argument("--work", default="corevla-efficacy", help="cache folder (reruns resume from it)")
     ap.add_argument("--out", default=str(RESULTS / "efficacy"))
@@ -704,17 +710,29 @@ def main() -> None:
     work = Path(args.work).resolve()
     base = work / "base"
     t0 = time.time()
+    given = tuple(args.set)
+    from corevla.config import ConfigError, load_config
+
+    try:
+        load_config(None, list(given))
+    except ConfigError as exc:
+        ap.error(str(exc))
+    sets_file = work / "sets.json"
+    if (base / "registry").is_dir() and json.loads(sets_file.read_text() if sets_file.is_file() else "[]") != list(given):
+        ap.error(f"--work {work} was made with --set {json.loads(sets_file.read_text()) if sets_file.is_file() else []}, "
+                 f"not {list(given)}: give another --work")
+    work.mkdir(parents=True, exist_ok=True)
+    sets_file.write_text(json.dumps(list(given)))
 
     def say(msg: str) -> None:
         print(f"[{(time.time() - t0) / 60:5.1f} min] {msg}", flush=True)
 
     if not (base / "registry").is_dir():
-        from corevla.config import load_config
         from learner.pretrain import run_pretrain
         from orchestrator import wiring
 
         say(f"the pre-stage (the default corevla pretrain) in {base}")
-        cfg = load_config(None, [], base)
+        cfg = load_config(None, list(given), base)
         reg = wiring.open_registry_store(cfg)
         try:
             run_pretrain(cfg, reg, say=say)
@@ -727,14 +745,15 @@ def main() -> None:
         jobs = Scheduler(pool, args.jobs)
         pool_wds = [work / "pool-collected", work / "pool-held-out"]
         if budgets:
-            jobs.add(("pool",), job_pool, str(base), str(pool_wds[0]), COLLECTED, args.pool_episodes, 1001)
-        jobs.add(("pool",), job_pool, str(base), str(pool_wds[1]), HELD_OUT, max(args.pool_episodes // 6, 10), 1002)
-        jobs.add(("eval", "v1"), job_eval, base_root, "v1", args.report_seeds, str(evals / "v1.json"))
-        jobs.add(("eval", "idm"), job_eval, None, "idm", args.report_seeds, str(evals / "idm.json"))
+            jobs.add(("pool",), job_pool, str(base), str(pool_wds[0]), COLLECTED, args.pool_episodes, 1001, given)
+        jobs.add(("pool",), job_pool, str(base), str(pool_wds[1]), HELD_OUT, max(args.pool_episodes // 6, 10), 1002,
+                 given)
+        jobs.add(("eval", "v1"), job_eval, base_root, "v1", args.report_seeds, str(evals / "v1.json"), given)
+        jobs.add(("eval", "idm"), job_eval, None, "idm", args.report_seeds, str(evals / "idm.json"), given)
         for m in methods:
             for s in seeds:
                 jobs.add(("loop", m, s), job_loop, str(base), str(work / "loops" / f"{m}-s{s}"), m, s, args.rounds,
-                         args.takeovers, (args.gate_look_seeds, args.gate_max_seeds))
+                         args.takeovers, (args.gate_look_seeds, args.gate_max_seeds), given)
         sweeps = []
         while jobs:
             what, res = jobs.next_done()
@@ -746,19 +765,20 @@ def main() -> None:
                     if r["candidate"]:
                         key = f"{what[1]}-s{what[2]}-{r['candidate'].split('@')[-1]}"
                         jobs.add(("eval", key), job_eval, str(Path(res["workdir"]) / "registry"), r["candidate"],
-                                 args.report_seeds, str(evals / f"{key}.json"))
+                                 args.report_seeds, str(evals / f"{key}.json"), given)
             elif what[0] == "pool":
                 say(f"pool {res['families']}: {res['answered']} answered takeovers in {res['episodes']} episodes")
                 if res["families"] == COLLECTED:
                     for b in budgets:
                         for m in ("dpo", "bc"):
                             jobs.add(("sweep", m, b), job_sweep, str(base), str(pool_wds[0]),
-                                     str(work / "sweep" / f"{m}-{b}"), m, b, args.report_seeds)
+                                     str(work / "sweep" / f"{m}-{b}"), m, b, args.report_seeds, None, None, (),
+                                     given)
                         for g in grid:
                             g_method, g_sets = GRID[g]
                             jobs.add(("sweep", g, b), job_sweep, str(base), str(pool_wds[0]),
                                      str(work / "sweep" / f"{g}-{b}"), g_method, b, args.report_seeds, None, g,
-                                     tuple(g_sets))
+                                     tuple(g_sets), given)
             elif what[0] == "eval" and what[1] == "idm":
                 say(f"eval idm: {sum(r['success'] for r in res['rows'])}/{len(res['rows'])}")
                 jobs.add(("oracle",), job_oracle, str(evals / "idm.json"), str(evals / "oracle.json"))
@@ -770,7 +790,7 @@ def main() -> None:
                     epochs = equal_steps_epochs(both["dpo"], both["bc"])
                     jobs.add(("sweep", EQUAL_STEPS, what[2]), job_sweep, str(base), str(pool_wds[0]),
                              str(work / "sweep" / f"{EQUAL_STEPS}-{what[2]}"), "dpo", what[2], args.report_seeds,
-                             epochs, EQUAL_STEPS)
+                             epochs, EQUAL_STEPS, (), given)
             else:
                 say(f"{what[0]} {what[1] if len(what) > 1 else ''}: {len(res['rows'])} episodes in "
                     f"{res['wall_s']:.0f} s")
@@ -781,11 +801,12 @@ def main() -> None:
     prestage = group_stats([load_eval("v1")])
     command = ("python benchmarks/efficacy.py"  # what decides the results (not the cache or the output folder)
                + "".join(f" --{k.replace('_', '-')} {v if v != '' else chr(34) * 2}" for k, v in vars(args).items()
-                         if k not in ("work", "out", "jobs") and v != ap.get_default(k)))
+                         if k not in ("work", "out", "jobs", "set") and v != ap.get_default(k))
+               + "".join(f" --set {item}" for item in given))
     doc: dict = {"command": command, "machine": _machine(),
                  "args": {"rounds": args.rounds, "takeovers": args.takeovers, "seeds": seeds,
                           "report_seeds": args.report_seeds, "budgets": budgets,
-                          "gate_seeds": [args.gate_look_seeds, args.gate_max_seeds]},
+                          "gate_seeds": [args.gate_look_seeds, args.gate_max_seeds], "sets": list(given)},
                  "groups": GROUPS, "prestage": prestage,
                  "references": {"idm": group_stats([load_eval("idm")]), "oracle": group_stats([load_eval("oracle")])},
                  "methods": {}}

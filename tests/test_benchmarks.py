@@ -406,3 +406,25 @@ def test_the_learner_throughput_part_runs_a_round_at_the_default_schedule():
     hp = round_params(cfg, "dpo")
     assert got["epochs"] == 2 and got["steps"] == 2 * steps_per_epoch(hp, 2000, 50)
     assert got["round_wall_s"] > 0 and got["pairs_per_s"] > 0 and got["pure_dpo_pairs_per_s"] > 0
+
+
+def test_efficacy_set_reaches_every_loop_before_the_variant_and_a_cache_holds_one_set(tmp_path):
+    """--set overrides the config of the pre-stage, every loop, round and evaluation: in a loop's
+    overrides it comes after the benchmark's own and before the variant's (which may change the
+    gate). A --work cache made with other overrides, or a bad override, is refused before any work."""
+    import subprocess
+
+    given = ("learner.pretrain_epochs=40", "loop.gate_max_seeds=30")
+    sets = efficacy.loop_sets("dpo-gate-20", 0, 20, (10, 20), given)
+    assert sets.index("loop.gate_look_seeds=10") < sets.index(given[0]) < sets.index(given[1])
+    assert sets[-2:] == efficacy.VARIANTS["dpo-gate-20"][1]  # the variant's own, last
+    script = str(Path(efficacy.__file__))
+    work = tmp_path / "work"
+    (work / "base" / "registry").mkdir(parents=True)
+    (work / "sets.json").write_text(json.dumps(["learner.pretrain_epochs=40"]))
+    r = subprocess.run([sys.executable, script, "--work", str(work), "--set", "learner.pretrain_epochs=12"],
+                       capture_output=True, text=True, timeout=120)
+    assert r.returncode == 2 and "was made with --set ['learner.pretrain_epochs=40']" in r.stderr, r.stderr
+    r = subprocess.run([sys.executable, script, "--work", str(work), "--set", "learner.pretrain_epoch=12"],
+                       capture_output=True, text=True, timeout=120)
+    assert r.returncode == 2 and "learner.pretrain_epoch: unknown key" in r.stderr, r.stderr
