@@ -1,7 +1,7 @@
 """Closed-loop efficacy of Collect-and-Refine, measured the way the paper does and further.
 
 Every method starts from the same pre-stage checkpoint (the default ``corevla pretrain``, v1,
-deterministic) and runs ``--rounds`` rounds of the real loop (:func:`orchestrator.launch.run_loop_serial`:
+deterministic; ``--set`` overrides its config and every loop's, e.g. ``learner.pretrain_epochs=40``) and runs ``--rounds`` rounds of the real loop (:func:`orchestrator.launch.run_loop_serial`:
 the controller, the actors on ``registry:@champion``, the oracle worker, the learner and the
 sequential gate, each loop in a process of its own) with ``--takeovers`` takeovers a round,
 collecting on the *collected* long-tail families only, for each training seed. The *held-out*
@@ -27,7 +27,8 @@ Everything is cached under ``--work`` (a rerun picks up where it stopped); resul
 
 Usage:
     python benchmarks/efficacy.py [--rounds 3] [--takeovers 20] [--seeds 0,1,2] [--jobs 2]
-        [--methods dpo,bc,dpo-no-anchor] [--report-seeds 20] [--budgets 20,60,150] [--work DIR]
+        [--methods dpo,bc,dpo-no-anchor] [--report-seeds 20] [--budgets 20,60,150] [--set KEY.PATH=VALUE ...]
+        [--work DIR]
 
 ``--methods`` also takes the loop variants of :data:`VARIANTS`: ``dpo-from-root`` (the default method with
 ``loop.refine_from=root``) and ``dpo-no-aggregate`` (``learner.aggregate=false``); the defaults before the
@@ -731,7 +732,7 @@ def main() -> None:
         from learner.pretrain import run_pretrain
         from orchestrator import wiring
 
-        say(f"the pre-stage (the default corevla pretrain) in {base}")
+        say(f"the pre-stage (corevla pretrain{''.join(f' --set {g}' for g in given) or ', the default'}) in {base}")
         cfg = load_config(None, list(given), base)
         reg = wiring.open_registry_store(cfg)
         try:

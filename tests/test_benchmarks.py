@@ -326,11 +326,12 @@ def test_the_committed_efficacy_studies_are_what_their_json_makes_and_the_readme
     assert " ".join(doc["command"].split()) in readme, doc["command"]
 
 
-@pytest.mark.parametrize("name", ["ceiling", "ceiling-large"])
+@pytest.mark.parametrize("name", ["ceiling", "ceiling-jobs-2", "ceiling-large", "ceiling-no-occlusion",
+                                  "ceiling-frames-10", "ceiling-target-speed", "ceiling-epochs-40"])
 def test_the_committed_ceiling_report_is_what_its_json_makes_and_the_readme_quotes_it(tmp_path, name):
-    """The oracle-cloning ceiling (at the pre-stage's network size, and a larger one): behaviour
-    cloning then two DAgger rounds, each driven on the efficacy benchmark's report episodes; the
-    README quotes its command and its last stage."""
+    """The oracle-cloning ceiling (at the pre-stage's network size and training, and with one of
+    them or the observation changed): behaviour cloning then two DAgger rounds, each driven on the
+    efficacy benchmark's report episodes; the README quotes its command and its last stage."""
     from importlib.machinery import PathFinder
 
     import ceiling
