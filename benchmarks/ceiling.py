@@ -165,7 +165,7 @@ def label_fit(net, train, names: list[str]) -> dict:
     """Where the clone misses the labels it was fitted on. The oracle drives as ``idm`` does and
     intervenes only when its lookahead foresees a failure, so its states split into those where it
     acts as ``idm`` would and those where it intervenes; a clone that cannot tell the second kind
-    from what it observes misses them, and mostly by doing what ``idm`` would."""
+    from what it observes misses them, often by doing what ``idm`` would (the last share)."""
     import torch
 
     with torch.no_grad():
@@ -290,9 +290,8 @@ def main() -> None:
             ap.error(f"--{k.replace('_', '-')} {getattr(args, k)}: expected at least 1")
     import pydantic
 
-    from corevla.policy.network import PolicySpec
-
     from corevla.config import ConfigError, load_config
+    from corevla.policy.network import PolicySpec
 
     try:
         load_config(None, args.set)
