@@ -867,10 +867,18 @@ def main() -> None:
 
 
 def _machine() -> str:
+    """The machine, as the reports name it: cores, the CPU model, Python. The CPU is named because
+    the same code and the same pre-stage weights gave other closed-loop tables on another machine."""
     import os
     import platform
 
-    return f"{os.cpu_count()} cores, {platform.machine()}, Python {platform.python_version()}"
+    cpu = ""
+    try:
+        with open("/proc/cpuinfo") as f:
+            cpu = next((line.split(":", 1)[1].strip() for line in f if line.startswith("model name")), "")
+    except OSError:
+        pass
+    return f"{os.cpu_count()} cores, {platform.machine()}{f' ({cpu})' if cpu else ''}, Python {platform.python_version()}"
 
 
 if __name__ == "__main__":
