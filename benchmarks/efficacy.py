@@ -719,9 +719,9 @@ def main() -> None:
     except ConfigError as exc:
         ap.error(str(exc))
     sets_file = work / "sets.json"
-    if (base / "registry").is_dir() and json.loads(sets_file.read_text() if sets_file.is_file() else "[]") != list(given):
-        ap.error(f"--work {work} was made with --set {json.loads(sets_file.read_text()) if sets_file.is_file() else []}, "
-                 f"not {list(given)}: give another --work")
+    made_with = json.loads(sets_file.read_text()) if sets_file.is_file() else []  # a cache from before --set: none
+    if (base / "registry").is_dir() and made_with != list(given):
+        ap.error(f"--work {work} was made with --set {made_with}, not {list(given)}: give another --work")
     work.mkdir(parents=True, exist_ok=True)
     sets_file.write_text(json.dumps(list(given)))
 
