@@ -86,6 +86,7 @@ class Cell:
     high: float = math.nan
     p_noninferior: float = 1.0
     p_inferior: float = 1.0
+    level: float = math.nan  # the share of alpha the last look that tested it spent: decided when p ≤ level
     via: str | None = None  # non-inferior through a pooled cell (its name), not on its own pairs
     members: list[str] = field(default_factory=list)  # a pooled cell: the families it pools
 
@@ -95,7 +96,8 @@ class Cell:
 
     def describe(self) -> str:
         return (f"{self.family} {self.metric}: Δ {self.delta:+.3f} [{self.low:+.3f}, {self.high:+.3f}] over {self.n} "
-                f"pairs (candidate {self.candidate:.3f}, baseline {self.baseline:.3f}; margin {self.margin:g})")
+                f"pairs (candidate {self.candidate:.3f}, baseline {self.baseline:.3f}; margin {self.margin:g}; "
+                f"p non-inferior {self.p_noninferior:.4f}, p inferior {self.p_inferior:.4f}, level {self.level:.4f})")
 
 
 @dataclass
@@ -108,6 +110,7 @@ class Superiority:
     low: float = math.nan
     high: float = math.nan
     p: float = 1.0
+    level: float = math.nan
 
 
 @dataclass
@@ -178,6 +181,11 @@ def decide_look(cells: list[Cell], pooled: list[Cell], sup: Superiority, increme
     superiority claim at the increment, unadjusted (an intersection-union test). A family's
     open cell is non-inferior on its own test, or ``via`` a pooled cell shown non-inferior at
     this look or before. A decision, once made, stands."""
+    for c in (*cells, *pooled):
+        if c.decision == "open":
+            c.level = increment
+    if not sup.decided:
+        sup.level = increment
     inf_p = [0.0 if c.decision == "inferior" else (1.0 if c.decision == "non-inferior" else c.p_inferior)
              for c in cells]
     inferior = holm(inf_p, increment)
@@ -333,17 +341,25 @@ def render_markdown(res: GateResult) -> str:
              f"{res.episodes} episodes in {len(res.looks)} look(s), {res.wall_s:.0f} s; suite `{res.suite.name}` "
              f"({res.suite.seed_set} seeds, at most {g.max_seeds} per family, {g.look_seeds} per look), "
              f"alpha {g.alpha:g} per side, margins success {g.margins.success:g}, driving score "
-             f"{g.margins.driving_score:g}. Intervals: paired bootstrap, {1 - 2 * g.alpha:.0%} two-sided.", "",
-             "| family | metric | pairs | candidate | baseline | Δ [interval] | decision | look |",
-             "|---|---|---|---|---|---|---|---|"]
+             f"{g.margins.driving_score:g}. Intervals: paired bootstrap, {1 - 2 * g.alpha:.0%} two-sided, at the full "
+             f"alpha: they describe the effect. The decisions are the tests': a cell is decided at a look when "
+             f"its p-value is at most that look's share of alpha (level; the rejection side's Holm procedure "
+             f"divides it further among the open cells), so a cell whose interval clears the margin may stay "
+             f"open. Looks: " + ", ".join(f"{x['look']} (seeds < {x['seeds']}, level {x['alpha_increment']:.4f})"
+                                         for x in res.looks) + ".", "",
+             "| family | metric | pairs | candidate | baseline | Δ [interval] | p non-inferior | p inferior | level "
+             "| decision | look |",
+             "|---|---|---|---|---|---|---|---|---|---|---|"]
     for c in res.cells + res.pooled:
         family = f"{c.family} ({' + '.join(c.members)}, pooled)" if c.members else c.family
         decision = f"{c.decision} via {c.via}" if c.via else c.decision
         lines.append(f"| {family} | {c.metric} | {c.n} | {c.candidate:.3f} | {c.baseline:.3f} | "
-                     f"{c.delta:+.3f} [{c.low:+.3f}, {c.high:+.3f}] | {decision} | {c.look or '-'} |")
+                     f"{c.delta:+.3f} [{c.low:+.3f}, {c.high:+.3f}] | {c.p_noninferior:.4f} | {c.p_inferior:.4f} | "
+                     f"{c.level:.4f} | {decision} | {c.look or '-'} |")
     s = res.superiority
     lines += ["", f"Better on {', '.join(s.families)} (success, pooled): Δ {s.delta:+.3f} [{s.low:+.3f}, "
-                  f"{s.high:+.3f}] over {s.n} pairs, p {s.p:.4f}: {'shown' if s.decided else 'not shown'}"
+                  f"{s.high:+.3f}] over {s.n} pairs, p {s.p:.4f} (level {s.level:.4f}): "
+                  f"{'shown' if s.decided else 'not shown'}"
                   + (f" at look {s.look}" if s.look else "") + "."]
     return "\n".join(lines) + "\n"
 

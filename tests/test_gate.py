@@ -141,6 +141,32 @@ def test_pooled_nominal_cells_let_a_near_ceiling_family_pass_but_never_hide_an_i
     assert pooled[0].decision == "open"
 
 
+def test_the_gate_report_prints_each_cells_p_values_against_the_level_it_was_decided_at():
+    """At the last of four Pocock looks the gate tests at 0.0086, not at the full alpha: 5 wins and
+    4 losses in 80 pairs (Δ +0.013, its 90% interval clear of the 0.10 margin) have a
+    non-inferiority p of 0.014, so the cell stays open. The report must show that p and that level."""
+    from orchestrator.gate import Cell, GateResult, Superiority, _update_cell, decide_look, render_markdown
+    from corevla.registry_api import GateVerdict
+    from orchestrator.stats import pocock_spending
+
+    def row(ok: bool) -> dict:
+        return {"success": ok, "metrics": {"driving_score": 0.9 if ok else 0.4}}
+
+    pairs = [(row(True), row(False))] * 5 + [(row(False), row(True))] * 4 + [(row(True), row(True))] * 71
+    cell, sup = Cell("cut-in", "success", 0.10), Superiority(families=["cut-in"])
+    _update_cell(cell, pairs, 0.05, 400)
+    increment = pocock_spending(1.0, 0.05) - pocock_spending(0.75, 0.05)
+    decide_look([cell], [], sup, increment, 4)
+    assert cell.low > -0.10 and 0.0086 < cell.p_noninferior < 0.05  # clear at the full alpha, not at the look's
+    assert cell.decision == "open" and cell.level == pytest.approx(increment) and sup.level == pytest.approx(increment)
+    res = GateResult(verdict=GateVerdict.INCONCLUSIVE, candidate="v2", baseline="v1", suite=Suite(), cells=[cell],
+                     superiority=sup, looks=[{"look": 4, "seeds": 80, "alpha_increment": increment}])
+    text = render_markdown(res)
+    assert f"| {cell.p_noninferior:.4f} | {cell.p_inferior:.4f} | {increment:.4f} | open | - |" in text
+    assert f"4 (seeds < 80, level {increment:.4f})" in text and f"(level {increment:.4f})" in text
+    assert f"p non-inferior {cell.p_noninferior:.4f}" in cell.describe()
+
+
 def test_the_default_suite_file_holds_the_defaults():
     doc = yaml.safe_load((REPO / "configs" / "suite.yaml").read_text())
     assert doc == yaml.safe_load(dump_suite(Suite()))

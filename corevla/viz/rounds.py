@@ -24,11 +24,14 @@ def round_markdown(r: dict) -> str:
     lines = [f"# Round {r['number']}: {st.get('verdict') or '-'}", "",
              f"champion {st.get('champion') or '-'}, candidate {st.get('candidate') or '-'}"
              + (f", promoted {st['promoted']}" if st.get("promoted") else ""), "",
-             "| family | metric | candidate | champion | Δ [interval] | decision |", "|---|---|---|---|---|---|"]
+             "| family | metric | candidate | champion | Δ [interval] | p non-inferior (level) | decision |",
+             "|---|---|---|---|---|---|---|"]
     for c in (r.get("gate") or {}).get("cells", []):
         if c.get("n"):
+            level = f" ({c['level']:.4f})" if isinstance(c.get("level"), float) else ""  # reports before it had one
             lines.append(f"| {c['family']} | {c['metric']} | {c['candidate']:.3f} | {c['baseline']:.3f} | "
-                         f"{c['delta']:+.3f} [{c['low']:+.3f}, {c['high']:+.3f}] | {c['decision']} |")
+                         f"{c['delta']:+.3f} [{c['low']:+.3f}, {c['high']:+.3f}] | {c['p_noninferior']:.4f}{level} | "
+                         f"{c['decision']} |")
     tks = st.get("takeovers") or []
     lines += ["", f"## Takeovers used ({len(tks)})", "",
               *(f"- `{t}`: `corevla view --takeover {t}`" for t in tks)]
