@@ -36,7 +36,8 @@ loop run that chose beta 0.1 and ``learner.steps_per_takeover=0.5``: ``dpo-beta-
 steps), ``dpo-beta-0.5-steps``, ``dpo-fixed-steps`` (beta 0.1, fixed steps), ``dpo-no-anchor-beta-0.5``; and
 ``dpo-beta-0.5-before-6`` (beta 0.5 with ``queue.takeover_before_s=6``: the takeover starts 6 s before the
 failure); ``dpo-gate-20`` (the default method with the gate at its configured size, 20 seeds a family a look
-up to 40, whatever ``--gate-look-seeds`` and ``--gate-max-seeds`` say).
+up to 40, whatever ``--gate-look-seeds`` and ``--gate-max-seeds`` say); ``dpo-pool-long-tail`` (the loop's
+gate pools the long-tail families on the promotion side: ``loop.gate_pool_long_tail=true``).
 """
 
 from __future__ import annotations
@@ -83,6 +84,8 @@ VARIANTS = {
     "dpo-beta-0.5-before-6": ("dpo", ["learner.beta=0.5", "learner.steps_per_takeover=0", "queue.takeover_before_s=6"]),
     # the gate at its configured default size (20 seeds a family a look, up to 40), whatever --gate-*-seeds say
     "dpo-gate-20": ("dpo", ["loop.gate_look_seeds=20", "loop.gate_max_seeds=40"]),
+    # the gate may show the long-tail families non-inferior together (each still rejects alone)
+    "dpo-pool-long-tail": ("dpo", ["loop.gate_pool_long_tail=true"]),
 }
 #: ``--grid``: one-round variants of the default (method, config overrides), run beside the
 #: budget sweep at each of ``--budgets`` on the same pool: which term or setting helps when a

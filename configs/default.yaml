@@ -135,6 +135,7 @@ loop:
   refine_from: champion
   gate_families: []
   gate_look_seeds: 20
+  gate_pool_long_tail: false
   gate_max_seeds: 40
   hang_s: 300.0
   restart_max_s: 30.0

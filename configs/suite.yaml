@@ -15,3 +15,4 @@ gate:
   targets: []
   bootstrap: 2000
   pool_nominal: true
+  pool_long_tail: false

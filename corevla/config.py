@@ -291,6 +291,7 @@ class LoopSection(_Frozen):
                                 "against the champion")
     gate_families: list[str] = Field(default_factory=list, description="families the round's gate drives (empty: those of the round's takeovers and the nominal ones)")
     gate_look_seeds: int = Field(20, ge=1, description="the round's gate: seeds per family per look")
+    gate_pool_long_tail: bool = Field(False, description="the round's gate: the long-tail families may be shown non-inferior together (gate.pool_long_tail)")
     gate_max_seeds: int = Field(40, ge=1, description="the round's gate: seeds per family at most (with looks of 20, 40 lets a candidate that succeeds on every nominal seed, as the champion does, be shown non-inferior at the 0.10 margin; 30 could not)")
     hang_s: float = Field(300.0, gt=0, description="[s] a role whose progress heartbeat is this late is restarted")
     restart_max_s: float = Field(30.0, gt=0, description="[s] the longest wait before restarting a crashed role (backoff from 1 s)")

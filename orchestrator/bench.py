@@ -55,6 +55,7 @@ class GateSettings(_Frozen):
     targets: list[str] = Field(default_factory=list, description="families the candidate must improve (empty: those its takeovers came from, else all)")
     bootstrap: int = Field(2000, ge=200, description="bootstrap resamples")
     pool_nominal: bool = Field(True, description="promotion side: the nominal families may also be shown non-inferior together, as one pooled cell per metric (each nominal family still rejects on its own)")
+    pool_long_tail: bool = Field(False, description="promotion side: the long-tail families may also be shown non-inferior together, as one pooled cell per metric (each still rejects on its own)")
 
 
 class Suite(_Frozen):

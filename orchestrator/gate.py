@@ -37,6 +37,16 @@ own cell is then marked non-inferior ``via`` the pooled cell. The promotion's cl
 "no worse on nominal driving as a whole, and on each long-tail family"; the rejection side is
 unchanged: every nominal family is still tested alone and rejects alone.
 
+Pooled long-tail cells (``gate.pool_long_tail``, off by default; ``loop.gate_pool_long_tail``
+for the loop's gate). The same for the long-tail families: the promotion side may claim "no
+worse on the long tail as a whole" (one cell per metric over their pooled pairs) in place of
+each long-tail family's own non-inferiority. A refined policy moves outcomes both ways on a
+family it already drives half the time: 70% against 70% with 13 discordant pairs in 40 cannot be
+shown within 0.10 (nor within 0.20) at a look's share of alpha, so a candidate 20 points better
+on the long tail as a whole was held back by such ties every round. The claim it buys is weaker:
+a long-tail family may lose up to what its own rejection test cannot see at the budget. The
+rejection side is unchanged: every family is tested alone and rejects alone.
+
 A decision, once made, stands.
 
 Verdict: **reject** as soon as any family × metric is inferior (the report names each, with
@@ -208,15 +218,19 @@ def decide_look(cells: list[Cell], pooled: list[Cell], sup: Superiority, increme
         sup.decided, sup.look = True, look
 
 
-def pooled_cells(families: list[str], scenarios: ScenarioSuite, margins: Any, enabled: bool) -> list[Cell]:
-    """The promotion side's pooled nominal cells (one per metric) when ``enabled`` and the suite
-    has two or more nominal families; else none."""
+def pooled_cells(families: list[str], scenarios: ScenarioSuite, margins: Any, enabled: bool,
+                 long_tail: bool = False) -> list[Cell]:
+    """The promotion side's pooled cells (one per metric): the nominal families' when ``enabled``,
+    the long-tail families' when ``long_tail``, each where the suite has two or more of them."""
     from corevla.scenarios.suite import FamilyKind
 
     nominal = [f for f in families if scenarios.get(f).kind is FamilyKind.NOMINAL]
-    if not enabled or len(nominal) < 2:
-        return []
-    return [Cell("nominal", m, getattr(margins, m), members=nominal) for m in METRICS]
+    tail = [f for f in families if scenarios.get(f).kind is not FamilyKind.NOMINAL]
+    out = []
+    for name, members, on in (("nominal", nominal, enabled), ("long-tail", tail, long_tail)):
+        if on and len(members) >= 2:
+            out += [Cell(name, m, getattr(margins, m), members=members) for m in METRICS]
+    return out
 
 
 def target_families(candidate: ResolvedPolicy, suite: Suite, scenarios: ScenarioSuite) -> list[str]:
@@ -264,7 +278,7 @@ def run_gate(cfg: CorevlaConfig, candidate: ResolvedPolicy, baseline: ResolvedPo
     families = suite.family_names(scenarios)
     targets = target_families(candidate, suite, scenarios)
     cells = [Cell(f, m, getattr(g.margins, m)) for f in families for m in METRICS]
-    pooled = pooled_cells(families, scenarios, g.margins, g.pool_nominal)
+    pooled = pooled_cells(families, scenarios, g.margins, g.pool_nominal, g.pool_long_tail)
     sup = Superiority(families=targets)
     pairs: dict[str, list[tuple[dict, dict]]] = {f: [] for f in families}
     looks: list[dict] = []

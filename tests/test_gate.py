@@ -167,6 +167,60 @@ def test_the_gate_report_prints_each_cells_p_values_against_the_level_it_was_dec
     assert f"p non-inferior {cell.p_noninferior:.4f}" in cell.describe()
 
 
+def test_pooled_long_tail_cells_let_ties_on_one_family_pass_when_the_long_tail_as_a_whole_is_not_worse():
+    """A family tied at 70% with 12 discordant pairs in 40 is not shown within 0.10, nor within
+    0.20, at a look's 0.019; with ``gate.pool_long_tail`` (the loop's ``loop.gate_pool_long_tail``)
+    the long tail pooled is, and the tied family is non-inferior via it. A long-tail family far
+    worse still rejects on its own cell."""
+    from orchestrator.gate import Cell, Superiority, _update_cell, _update_superiority, decide_look, pooled_cells
+
+    scenarios = ScenarioSuite.default()
+    families = ["highway-dense", "merge-ramp", "stalled-reveal", "cut-in"]
+    pooled_on = load_suite(None, scenarios, ["gate.pool_long_tail=true"]).gate
+    assert pooled_on.pool_long_tail and not Suite().gate.pool_long_tail
+    names = [c.name for c in pooled_cells(families, scenarios, pooled_on.margins, True, True)]
+    assert names == ["nominal/success", "nominal/driving_score", "long-tail/success", "long-tail/driving_score"]
+    assert [c.members for c in pooled_cells(families, scenarios, pooled_on.margins, False, True)][0] == [
+        "stalled-reveal", "cut-in"]
+
+    def row(ok: bool) -> dict:
+        return {"success": ok, "metrics": {"driving_score": 0.9 if ok else 0.4}}
+
+    tied = ([(row(True), row(False))] * 6 + [(row(False), row(True))] * 6 + [(row(True), row(True))] * 22
+            + [(row(False), row(False))] * 6)
+    for margin in (0.10, 0.20):
+        alone = Cell("stalled-reveal", "success", margin)
+        _update_cell(alone, tied, 0.05, 400)
+        decide_look([alone], [], Superiority(families=[]), 0.019, 2)
+        assert alone.decision == "open" and alone.p_noninferior > 0.019, margin
+
+    def run(stalled: list[tuple[dict, dict]]) -> tuple[list[Cell], Superiority]:
+        pairs = {"highway-dense": [(row(True), row(True))] * 40, "merge-ramp": [(row(True), row(True))] * 40,
+                 "stalled-reveal": stalled,
+                 "cut-in": [(row(True), row(False))] * 20 + [(row(True), row(True))] * 10 + [(row(False), row(False))] * 10}
+        cells = [Cell(f, m, 0.10) for f in families for m in ("success", "driving_score")]
+        pooled = pooled_cells(families, scenarios, pooled_on.margins, True, True)
+        sup = Superiority(families=["stalled-reveal", "cut-in"])
+        for c in cells:
+            _update_cell(c, pairs[c.family], 0.05, 400)
+        for c in pooled:
+            _update_cell(c, [p for f in c.members for p in pairs[f]], 0.05, 400)
+        _update_superiority(sup, pairs["stalled-reveal"] + pairs["cut-in"], 0.05, 400)
+        decide_look(cells, pooled, sup, 0.019, 2)
+        return cells, sup
+
+    cells, sup = run(tied)
+    by = {c.name: c for c in cells}
+    assert sup.decided and all(c.decision == "non-inferior" for c in cells)
+    assert by["stalled-reveal/success"].decision == "non-inferior" and by["stalled-reveal/success"].via == "long-tail/success"
+    assert by["cut-in/success"].via is None  # shown on its own pairs
+    worse = [(row(False), row(True))] * 20 + [(row(True), row(True))] * 20
+    by = {c.name: c for c in run(worse)[0]}
+    assert by["stalled-reveal/success"].decision == "inferior"
+    cfg = load_config(None, ["loop.gate_pool_long_tail=true"])
+    assert cfg.loop.gate_pool_long_tail and not load_config(None).loop.gate_pool_long_tail
+
+
 def test_the_default_suite_file_holds_the_defaults():
     doc = yaml.safe_load((REPO / "configs" / "suite.yaml").read_text())
     assert doc == yaml.safe_load(dump_suite(Suite()))
