@@ -41,7 +41,7 @@ Pooled long-tail cells (``gate.pool_long_tail``, off by default; ``loop.gate_poo
 for the loop's gate). The same for the long-tail families: the promotion side may claim "no
 worse on the long tail as a whole" (one cell per metric over their pooled pairs) in place of
 each long-tail family's own non-inferiority. A refined policy moves outcomes both ways on a
-family it already drives half the time: 70% against 70% with 13 discordant pairs in 40 cannot be
+family it already drives half the time: 70% against 70% with 12 discordant pairs in 40 cannot be
 shown within 0.10 (nor within 0.20) at a look's share of alpha, so a candidate 20 points better
 on the long tail as a whole was held back by such ties every round. The claim it buys is weaker:
 a long-tail family may lose up to what its own rejection test cannot see at the budget. The
