@@ -329,10 +329,11 @@ def test_the_committed_efficacy_studies_are_what_their_json_makes_and_the_readme
 
 
 @pytest.mark.parametrize("name", ["ceiling", "ceiling-jobs-2", "ceiling-large", "ceiling-no-occlusion",
-                                  "ceiling-frames-10", "ceiling-target-speed", "ceiling-epochs-40"])
+                                  "ceiling-frames-10", "ceiling-target-speed", "ceiling-epochs-40",
+                                  "ceiling-loop-budget"])
 def test_the_committed_ceiling_report_is_what_its_json_makes_and_the_readme_quotes_it(tmp_path, name):
     """The oracle-cloning ceiling (at the pre-stage's network size and training, and with one of
-    them or the observation changed): behaviour cloning then two DAgger rounds, each driven on the
+    them, the observation or the budget changed): behaviour cloning then DAgger rounds, each driven on the
     efficacy benchmark's report episodes; the README quotes its command and its last stage."""
     from importlib.machinery import PathFinder
 
@@ -343,7 +344,8 @@ def test_the_committed_ceiling_report_is_what_its_json_makes_and_the_readme_quot
     doc = json.loads((RESULTS / f"{name}.json").read_text())
     ceiling.write_report(doc, tmp_path / name)
     assert (tmp_path / f"{name}.md").read_text() == (RESULTS / f"{name}.md").read_text()
-    assert [s["stage"] for s in doc["stages"]] == ["behaviour cloning", "DAgger round 1", "DAgger round 2"]
+    assert [s["stage"] for s in doc["stages"]] == ["behaviour cloning"] + [
+        f"DAgger round {r}" for r in range(1, doc["args"]["dagger_rounds"] + 1)]
     seeds = doc["args"]["report_seeds"]
     for s in doc["stages"]:
         assert [s["stats"][g]["episodes"] for g in ("collected", "held-out", "nominal")] == [5 * seeds, 2 * seeds,
