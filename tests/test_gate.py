@@ -165,6 +165,16 @@ def test_the_gate_report_prints_each_cells_p_values_against_the_level_it_was_dec
     assert f"| {cell.p_noninferior:.4f} | {cell.p_inferior:.4f} | {increment:.4f} | open | - |" in text
     assert f"4 (seeds < 80, level {increment:.4f})" in text and f"(level {increment:.4f})" in text
     assert f"p non-inferior {cell.p_noninferior:.4f}" in cell.describe()
+    # the round's document in the viewer (corevla view --round) carries the p-value and its level,
+    # and still reads a round report written before cells had a level
+    from dataclasses import asdict
+
+    from corevla.viz.rounds import round_markdown
+
+    doc = {"number": 4, "state": {"verdict": "inconclusive"}, "gate": {"cells": [asdict(cell)]}}
+    assert f"| {cell.p_noninferior:.4f} ({increment:.4f}) | open |" in round_markdown(doc)
+    old = {k: v for k, v in asdict(cell).items() if k != "level"}
+    assert f"| {cell.p_noninferior:.4f} | open |" in round_markdown({**doc, "gate": {"cells": [old]}})
 
 
 def test_pooled_long_tail_cells_let_ties_on_one_family_pass_when_the_long_tail_as_a_whole_is_not_worse():
