@@ -43,9 +43,9 @@ worse on the long tail as a whole" (one cell per metric over their pooled pairs)
 each long-tail family's own non-inferiority. A refined policy moves outcomes both ways on a
 family it already drives half the time: 70% against 70% with 12 discordant pairs in 40 cannot be
 shown within 0.10 (nor within 0.20) at a look's share of alpha, so a candidate 20 points better
-on the long tail as a whole was held back by such ties in every round after the first. The claim it buys is weaker:
-a long-tail family may lose up to what its own rejection test cannot see at the budget. The
-rejection side is unchanged: every family is tested alone and rejects alone.
+on the long tail as a whole was held back by such ties in every round after the first. The claim
+it buys is weaker: a long-tail family may lose up to what its own rejection test cannot see at
+the budget. The rejection side is unchanged: every family is tested alone and rejects alone.
 
 A decision, once made, stands.
 
