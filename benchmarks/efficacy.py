@@ -871,7 +871,7 @@ def main() -> None:
 
 def _machine() -> str:
     """The machine, as the reports name it: cores, the CPU model, Python. The CPU is named because
-    the same code and the same pre-stage weights gave other closed-loop tables on another machine."""
+    the same pre-stage weights gave other closed-loop tables in reports that did not name theirs."""
     import os
     import platform
 
