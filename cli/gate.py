@@ -12,7 +12,6 @@ from rich.table import Table
 
 from cli.common import (ConfigOpt, ConnectOpt, JsonOpt, SetOpt, WorkdirOpt, emit_json, err, handle_errors, load_cfg,
                         out, progress_bars, say_to)
-from corevla.policy.builtin import BUILTIN_POLICIES
 
 SuiteOpt = Annotated[Optional[Path], typer.Option("--suite", help="Suite YAML: families, seed set, seeds, the gate's margins and budget (default: configs/suite.yaml).")]
 FamilyOpt = Annotated[Optional[list[str]], typer.Option("--family", help="Only this family (repeatable; overrides the suite's families).")]
@@ -32,6 +31,7 @@ def _registry_if_needed(cfg, connect, refs: list[str], needed: bool = False) -> 
     from orchestrator.wiring import open_registry
 
     from corevla.errors import BadInputError, NotFoundError
+    from corevla.policy.builtin import BUILTIN_POLICIES  # imports highway-env: not at the CLI's start
 
     others = [r for r in refs if r not in BUILTIN_POLICIES and not Path(r).exists()]
     if not (needed or others):

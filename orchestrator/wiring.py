@@ -31,14 +31,16 @@ import logging
 import os
 import threading
 from pathlib import Path
-from typing import Callable, Iterator
+from typing import TYPE_CHECKING, Callable, Iterator
 
 from corevla.config import CorevlaConfig
 from corevla.errors import BadInputError
 from corevla.registry_api import Registry
-from corevla.scenarios.suite import ScenarioSuite
 from corevla.takeover import TakeoverQueue, WorkerKind
 from corevla.transport import Heartbeat, Keys, concrete_endpoints, open_client, open_session
+
+if TYPE_CHECKING:  # the suite imports highway-env: a role or a CLI command that needs none starts faster
+    from corevla.scenarios.suite import ScenarioSuite
 
 log = logging.getLogger(__name__)
 
@@ -50,6 +52,8 @@ def keys_of(cfg: CorevlaConfig) -> Keys:
 
 
 def suite_of(cfg: CorevlaConfig) -> ScenarioSuite:
+    from corevla.scenarios.suite import ScenarioSuite
+
     return ScenarioSuite.default(cfg.scenarios.extra)
 
 
