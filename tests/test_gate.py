@@ -288,12 +288,13 @@ def champion(tmp_path_factory):
 
 
 SMALL_SUITE = {"families": ["highway-dense"], "gate": {"look_seeds": 10, "max_seeds": 30}}
+ONE_LOOK_SUITE = {"families": ["highway-dense"], "gate": {"look_seeds": 10, "max_seeds": 10}}
 
 
-def _gate(cli, wd, *args, timeout=600, env=None):
-    suite = Path(wd) / "small-suite.yaml"
+def _gate(cli, wd, *args, timeout=600, env=None, doc: dict = SMALL_SUITE):
+    suite = Path(wd) / ("small-suite.yaml" if doc is SMALL_SUITE else "one-look-suite.yaml")
     if not suite.exists():
-        suite.write_text(yaml.safe_dump(SMALL_SUITE))
+        suite.write_text(yaml.safe_dump(doc))
     return cli("gate", "--workdir", wd, "--suite", suite, *FAST, *args, timeout=timeout, env=env)
 
 
@@ -320,7 +321,7 @@ def test_a_clearly_worse_candidate_is_rejected_and_the_champion_against_itself_i
     with RegistryStore(Path(wd) / "registry") as store:  # the verdict is on the candidate, champion unmoved
         assert store.resolve(champion["v2"]).gate.verdict == "reject"
         assert store.resolve("@champion").label == champion["v1"]
-    same = _gate(cli, wd, "--candidate", "@champion", "--json")
+    same = _gate(cli, wd, "--candidate", "@champion", "--json", doc=ONE_LOOK_SUITE)  # a tie: it drives the budget
     assert same.returncode == ExitCode.GATE_INCONCLUSIVE, same.stderr  # never rejected, never promoted
     assert json.loads(same.stdout)["verdict"] == "inconclusive"
 

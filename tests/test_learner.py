@@ -686,7 +686,7 @@ def test_learner_worker_runs_a_round_when_takeovers_arrive(trained, tmp_path):
 
 def test_a_round_killed_mid_training_reruns_from_its_manifest(trained, tmp_path):
     _copy_workdir(trained["workdir"], tmp_path)
-    common = ["--workdir", tmp_path, "--set", "learner.epochs=40"]
+    common = ["--workdir", tmp_path, "--set", "learner.epochs=12"]  # long enough to be killed a second into it
     proc = _start(["learn", "--takeovers", trained["workdir"] / "takeovers.jsonl", *common], tmp_path)
     rounds = tmp_path / "learner" / "rounds"
     deadline = time.time() + 240

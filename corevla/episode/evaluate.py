@@ -160,16 +160,23 @@ class WorkerPool:
         return out
 
 
+#: the fewest tasks :func:`run_pool` spawns a worker for: a spawned worker takes seconds to start
+#: (it imports torch and highway-env and builds the policy), more than a few short episodes take
+TASKS_PER_WORKER = 4
+
+
 def run_pool(fn: Callable, tasks: Sequence, *, policy: PolicyRef | None, processes: int,
              extra_families: Iterable[str] = (), detectors: dict | None = None,
              progress: Progress | None = None) -> list:
-    """``[fn(task) for task in tasks]`` over ``processes`` spawned workers, in task order.
+    """``[fn(task) for task in tasks]`` over up to ``processes`` spawned workers, in task order.
 
     Each worker builds ``policy``, the scenario suite and the detectors once
-    (:func:`worker_state`); with ``processes`` 1 (or one task) everything runs in this process.
+    (:func:`worker_state`). A worker is spawned for every :data:`TASKS_PER_WORKER` tasks at most,
+    so with ``processes`` 1, or fewer tasks than that, everything runs in this process.
     """
     tasks = list(tasks)
-    with WorkerPool(policy, processes=min(processes, len(tasks)), extra_families=extra_families,
+    workers = min(processes, max(1, len(tasks) // TASKS_PER_WORKER))
+    with WorkerPool(policy, processes=workers, extra_families=extra_families,
                     detectors=detectors) as pool:
         return pool.map(fn, tasks, progress)
 
