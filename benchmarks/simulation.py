@@ -73,7 +73,7 @@ def job_episodes(family: str, seeds: list[int], policy: str, checkpoint: str | N
     """Each seed on both roads (the first road alternates): steps, wall seconds, digests equal."""
     from corevla.config import CorevlaConfig
     from corevla.episode.rollout import run_episode
-    from corevla.scenarios.road import use_fast_road
+    from corevla.scenarios.switches import use_fast_road
     from corevla.scenarios.suite import ScenarioSuite
 
     _single_thread()
@@ -101,7 +101,7 @@ def job_answers(reports: list[dict]) -> dict:
     """The oracle worker's answer to each report in each of :data:`ANSWER_SETTINGS` (the order
     rotates): seconds, and the same answer in all."""
     from corevla.config import CorevlaConfig
-    from corevla.scenarios.road import use_fast_road
+    from corevla.scenarios.switches import use_fast_road
     from corevla.scenarios.suite import ScenarioSuite
     from corevla.schemas import FailureReport
     from corevla.takeover import Claim
@@ -216,7 +216,7 @@ def job_share(_: int) -> dict:
     from corevla.config import CorevlaConfig
     from corevla.episode.rollout import run_episode
     from corevla.policy.builtin import make_policy
-    from corevla.scenarios.road import use_fast_road
+    from corevla.scenarios.switches import use_fast_road
     from corevla.scenarios.suite import ScenarioSuite
 
     _single_thread()

@@ -31,7 +31,7 @@ def _registry_if_needed(cfg, connect, refs: list[str], needed: bool = False) -> 
     from orchestrator.wiring import open_registry
 
     from corevla.errors import BadInputError, NotFoundError
-    from corevla.policy.builtin import BUILTIN_POLICIES  # imports highway-env: not at the CLI's start
+    from corevla.policy import BUILTIN_POLICIES
 
     others = [r for r in refs if r not in BUILTIN_POLICIES and not Path(r).exists()]
     if not (needed or others):

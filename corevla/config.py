@@ -390,7 +390,7 @@ def semantic_problems(scenarios: ScenariosSection | None, policy: str | None) ->
 
     Either part may be None (when it did not even pass type validation).
     """
-    from corevla.policy.builtin import BUILTIN_POLICIES, REGISTRY_PREFIX
+    from corevla.policy import BUILTIN_POLICIES, REGISTRY_PREFIX
     from corevla.scenarios.suite import ScenarioSuite
 
     problems: list[str] = []
@@ -517,8 +517,7 @@ def load_config(path: str | Path | None = None, sets: list[str] | tuple[str, ...
     problems += _backend_problems(cfg)
     if problems:
         raise ConfigError(problems)
-    from corevla.scenarios.observation import use_observation
-    from corevla.scenarios.road import use_fast_road
+    from corevla.scenarios.switches import use_fast_road, use_observation
 
     use_fast_road(cfg.scenarios.fast_road)
     use_observation(cfg.scenarios.observation.env_config())

@@ -21,7 +21,9 @@ from corevla.errors import ConfigError
 from corevla.policy.builtin import NetworkPolicy, make_policy
 from corevla.policy.network import build_policy, observation_spec
 from corevla.replay import verify
-from corevla.scenarios.road import ENV_VAR, FastRoad, FastRoadNetwork, fast_road_enabled, make_road, use_fast_road
+from corevla.scenarios.road import FastRoad, FastRoadNetwork, make_road
+from corevla.scenarios.switches import FAST_ROAD_VAR as ENV_VAR
+from corevla.scenarios.switches import fast_road_enabled, use_fast_road
 from corevla.scenarios.suite import ScenarioSuite
 from corevla.scenarios.vehicles import TrafficVehicle
 from corevla.search import LookaheadPlanner

@@ -88,7 +88,7 @@ def test_different_seeds_give_different_instances(suite):
 def test_env_config_holds_the_drawn_scenario(suite):
     fam = suite.get("cut-in")
     cfg = fam.env_config(7)
-    drawn = fam.env_class.sample_scenario(fam._rng(7))
+    drawn = fam.env_type().sample_scenario(fam._rng(7))
     for key, value in drawn["scenario"].items():
         assert cfg["scenario"][key] == value
     assert cfg["ego"]["speed"] == drawn["ego"]["speed"]
@@ -360,7 +360,8 @@ def test_the_configured_observation_reaches_every_env_this_process_and_its_child
 
     from corevla.errors import BadInputError
     from corevla.policy.network import check_spec, observation_spec
-    from corevla.scenarios.observation import DEFAULT_OBSERVATION, ENV_VAR, observation_config
+    from corevla.scenarios.switches import DEFAULT_OBSERVATION, observation_config
+    from corevla.scenarios.switches import OBSERVATION_VAR as ENV_VAR
 
     monkeypatch.setenv(ENV_VAR, "")  # restored after the test, whatever load_config sets
     suite = ScenarioSuite.default()

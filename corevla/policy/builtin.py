@@ -22,10 +22,10 @@ import numpy as np
 from highway_env.vehicle.behavior import IDMVehicle
 
 from corevla.errors import BadInputError, CorevlaError
+from corevla.policy import BUILTIN_POLICIES, REGISTRY_PREFIX
 from corevla.scenarios import ACTIONS
 
 LANE_LEFT, IDLE, LANE_RIGHT, FASTER, SLOWER = range(5)
-BUILTIN_POLICIES = ("idm", "constant", "random")
 
 
 @dataclass(frozen=True)
@@ -220,7 +220,6 @@ def _weights_digest(path: Path) -> str:
     return "sha256:" + json.loads(sidecar.read_text())["sha256"]["weights.safetensors"][:12]
 
 
-REGISTRY_PREFIX = "registry:"
 
 
 def make_policy(ref: str, device: str = "cpu", registry=None) -> Policy:

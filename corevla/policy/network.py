@@ -274,7 +274,7 @@ def observation_spec(suite) -> PolicySpec:
     """The policy spec that fits the observation of a scenario suite's families (which must all share it)."""
     configs = {}
     for fam in suite:
-        obs = fam.env_class.default_config()["observation"]
+        obs = fam.env_type().default_config()["observation"]
         configs[fam.name] = {k: obs[k] for k in sorted(obs)}
     distinct = {tuple(sorted(c.items())) for c in configs.values()}
     if len(distinct) != 1:

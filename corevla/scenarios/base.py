@@ -15,8 +15,9 @@ from highway_env.envs.common.action import action_factory
 from highway_env.road.road import RoadNetwork
 from highway_env.vehicle.objects import Obstacle
 
-from corevla.scenarios.observation import OcclusionKinematicsObservation, observation_config
+from corevla.scenarios.observation import OcclusionKinematicsObservation
 from corevla.scenarios.road import make_road
+from corevla.scenarios.switches import observation_config
 from corevla.scenarios.vehicles import BoundedEgoVehicle, TrafficVehicle
 
 LANE_WIDTH = 4.0  # [m]

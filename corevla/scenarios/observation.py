@@ -15,9 +15,10 @@ features ``presence, x, y, vx, vy, cos_h, sin_h``:
 - other rows: position relative to the ego / (100 m, 10 m), velocity relative to the ego / 30 m/s;
 - a slot of a vehicle not observed in an older frame is all zeros (presence 0).
 
-Every family observes with the same settings, :data:`DEFAULT_OBSERVATION` unless the config's
-``scenarios.observation`` says otherwise. Like the road switch, that setting is process-wide
-(``COREVLA_OBSERVATION`` in the environment, as JSON, which child processes inherit), because
+Every family observes with the same settings, :data:`corevla.scenarios.switches.DEFAULT_OBSERVATION`
+unless the config's ``scenarios.observation`` says otherwise. Like the road switch, that setting
+is process-wide (``COREVLA_OBSERVATION`` in the environment, as JSON, which child processes
+inherit; :mod:`corevla.scenarios.switches` sets and reads it), because
 every process that makes an env (actors, workers, the learner's pools) must observe alike. It
 ends up in each env's config, so a replay key holds the observation it was recorded with and a
 checkpoint's spec the one it was trained on (a mismatch is refused by ``check_spec``).
@@ -25,8 +26,6 @@ checkpoint's spec the one it was trained on (a mismatch is refused by ``check_sp
 
 from __future__ import annotations
 
-import json
-import os
 from collections import deque
 
 import numpy as np
@@ -35,38 +34,6 @@ from highway_env.envs.common.observation import ObservationType
 
 FEATURES = ("presence", "x", "y", "vx", "vy", "cos_h", "sin_h")
 SCALE_X, SCALE_Y, SCALE_V = 100.0, 10.0, 30.0
-
-ENV_VAR = "COREVLA_OBSERVATION"
-#: The observation every family uses by default: 8 slots (the ego included) over the last 5
-#: policy steps (2.5 s at 2 Hz), within 150 m, in line of sight only.
-DEFAULT_OBSERVATION = {"vehicles": 8, "frames": 5, "range": 150.0, "occlusion": True}
-#: Settings an env config holds only when they are on (so the default config, its replay keys and
-#: the checkpoints trained on it stay as they were before the setting existed).
-OPTIONAL_OBSERVATION = {"ego_target_speed": False}
-
-
-def observation_config() -> dict:
-    """The observation settings envs made in this process use (the env config's ``observation``)."""
-    raw = os.environ.get(ENV_VAR, "").strip()
-    if not raw:
-        return dict(DEFAULT_OBSERVATION)
-    try:
-        over = json.loads(raw)
-    except ValueError:
-        over = None
-    if not isinstance(over, dict) or set(over) - set(DEFAULT_OBSERVATION) - set(OPTIONAL_OBSERVATION):
-        from corevla.errors import ConfigError
-
-        raise ConfigError([f"{ENV_VAR}={raw!r}: expected a JSON object with keys among "
-                           f"{sorted({**DEFAULT_OBSERVATION, **OPTIONAL_OBSERVATION})}"])
-    out = {**DEFAULT_OBSERVATION, **over}
-    return {k: v for k, v in out.items() if k not in OPTIONAL_OBSERVATION or v != OPTIONAL_OBSERVATION[k]}
-
-
-def use_observation(settings: dict) -> None:
-    """Set the process-wide observation (child processes started afterwards inherit it)."""
-    os.environ[ENV_VAR] = json.dumps({k: settings[k] for k in sorted(settings)})
-
 
 def _segments_hit_boxes(origin: np.ndarray, targets: np.ndarray, boxes: np.ndarray) -> np.ndarray:
     """Which segments origin→target pass through which boxes.

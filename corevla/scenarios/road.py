@@ -30,7 +30,6 @@ replay key is the same whichever road recorded it, and replays on either.
 from __future__ import annotations
 
 import math
-import os
 from bisect import bisect_left
 
 import numpy as np
@@ -39,26 +38,10 @@ from highway_env.road.road import Road, RoadNetwork
 from highway_env.utils import wrap_to_pi
 from highway_env.vehicle.objects import Landmark, RoadObject
 
-ENV_VAR = "COREVLA_FAST_ROAD"
+from corevla.scenarios.switches import fast_road_enabled
+
 #: [m] added to the broad phase's reach: far above any rounding in the stock pre-check.
 BROAD_PHASE_MARGIN_M = 1e-3
-
-
-def fast_road_enabled() -> bool:
-    """Whether envs made in this process use :class:`FastRoad` (the default) or the stock road."""
-    value = os.environ.get(ENV_VAR, "1").strip().lower()
-    if value in ("1", "true", "yes", "on", ""):
-        return True
-    if value in ("0", "false", "no", "off"):
-        return False
-    from corevla.errors import ConfigError
-
-    raise ConfigError([f"{ENV_VAR}={value!r}: expected 1 or 0 (true/false, on/off)"])
-
-
-def use_fast_road(enabled: bool) -> None:
-    """Set the process-wide switch (child processes started afterwards inherit it)."""
-    os.environ[ENV_VAR] = "1" if enabled else "0"
 
 
 def make_road(network: RoadNetwork, np_random, fast: bool | None = None) -> Road:

@@ -15,16 +15,18 @@ from __future__ import annotations
 
 import copy
 import enum
+import functools
 import hashlib
 import importlib
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
 
-import gymnasium as gym
 import numpy as np
 
 from corevla.errors import ConfigError, NotFoundError
-from corevla.scenarios import families as F
-from corevla.scenarios.base import CorevlaEnv
+
+if TYPE_CHECKING:  # the env classes import highway-env: resolved on first use (a config check needs names only)
+    from corevla.scenarios.base import CorevlaEnv
 
 
 class FamilyKind(enum.StrEnum):
@@ -82,15 +84,24 @@ def jsonable(x):
 
 @dataclass(frozen=True)
 class ScenarioFamily:
-    """One scenario family: what it tests, how it is judged, and its seed sets."""
+    """One scenario family: what it tests, how it is judged, and its seed sets.
+
+    ``env_class`` is the env class, or the import path (``"package.module:Class"``) of one, imported
+    on first use (:meth:`env_type`): the built-ins name theirs, so that listing or checking the
+    families imports no simulator.
+    """
 
     name: str
     kind: FamilyKind
     description: str
     success: str
-    env_class: type[CorevlaEnv]
+    env_class: type[CorevlaEnv] | str
     seeds: SeedSets = field(default_factory=SeedSets)
     source: str | None = None  # import path of a user family, None for built-ins
+
+    def env_type(self) -> type[CorevlaEnv]:
+        """The env class (imported here when ``env_class`` is an import path)."""
+        return _import_env(self.env_class) if isinstance(self.env_class, str) else self.env_class
 
     @property
     def env_id(self) -> str:
@@ -102,7 +113,8 @@ class ScenarioFamily:
 
     def env_config(self, seed: int, overrides: dict | None = None) -> dict:
         """The full, JSON-able env config of the instance drawn for ``seed``."""
-        config = deep_merge(self.env_class.default_config(), self.env_class.sample_scenario(self._rng(seed)))
+        env_class = self.env_type()
+        config = deep_merge(env_class.default_config(), env_class.sample_scenario(self._rng(seed)))
         if overrides:
             config = deep_merge(config, overrides)
         return jsonable(config)
@@ -112,6 +124,8 @@ class ScenarioFamily:
 
         ``config`` replaces the config drawn for ``seed`` when given (a replay key's config).
         """
+        import gymnasium as gym
+
         self.register()
         cfg = config if config is not None else self.env_config(seed)
         env = gym.make(self.env_id, config=cfg, disable_env_checker=True).unwrapped
@@ -119,8 +133,10 @@ class ScenarioFamily:
         return env, obs
 
     def register(self) -> None:
+        import gymnasium as gym
+
         if self.env_id not in gym.registry:
-            gym.register(id=self.env_id, entry_point=self.env_class)
+            gym.register(id=self.env_id, entry_point=self.env_type())
 
     def describe(self) -> dict:
         return {"name": self.name, "kind": self.kind.value, "description": self.description,
@@ -128,42 +144,60 @@ class ScenarioFamily:
                 "source": self.source}
 
 
+_FAMILIES = "corevla.scenarios.families:"  # where the built-ins' env classes live
 _SUCCESS = "no collision, stays on the road, no deadlock, and completes the route within the time limit"
 
 BUILTIN_FAMILIES: tuple[ScenarioFamily, ...] = (
     ScenarioFamily("highway-dense", FamilyKind.NOMINAL,
                    "Dense four-lane highway traffic (16-24 IDM vehicles) around the ego.", _SUCCESS,
-                   F.HighwayDenseEnv),
+                   _FAMILIES + "HighwayDenseEnv"),
     ScenarioFamily("merge-ramp", FamilyKind.NOMINAL,
                    "Three-lane highway with on-ramp traffic merging into the right lane.", _SUCCESS,
-                   F.MergeRampEnv),
+                   _FAMILIES + "MergeRampEnv"),
     ScenarioFamily("stalled-reveal", FamilyKind.LONG_TAIL,
                    "On a wet road (the ego brakes at 4-5 m/s2 at most) the lead changes lanes late (6-20 m before it) and "
                    "reveals a broken-down car standing in the ego's lane; cars beside the ego keep the escape lanes busy; "
                    "under line-of-sight observation the car is hidden until the lead moves away.",
-                   _SUCCESS, F.StalledRevealEnv),
+                   _SUCCESS, _FAMILIES + "StalledRevealEnv"),
     ScenarioFamily("cut-in", FamilyKind.LONG_TAIL,
                    "A car in the next lane cuts in abruptly a few metres ahead and then brakes.",
-                   _SUCCESS, F.CutInEnv),
+                   _SUCCESS, _FAMILIES + "CutInEnv"),
     ScenarioFamily("hard-brake", FamilyKind.LONG_TAIL,
                    "A stop wave on a wet road: the traffic ahead in every lane brakes hard (8-9.5 m/s2) to a "
                    "stop while the ego can brake at only 3.5-4.5 m/s2; then it drives on.",
-                   _SUCCESS, F.HardBrakeEnv),
+                   _SUCCESS, _FAMILIES + "HardBrakeEnv"),
     ScenarioFamily("construction-zone", FamilyKind.LONG_TAIL,
                    "The ego's lane is closed by cones ahead while dense traffic fills the open lanes.",
-                   _SUCCESS, F.ConstructionZoneEnv),
+                   _SUCCESS, _FAMILIES + "ConstructionZoneEnv"),
     ScenarioFamily("merge-aggressive", FamilyKind.LONG_TAIL,
                    "A car on the on-ramp merges into the ego's lane without yielding.", _SUCCESS,
-                   F.MergeAggressiveEnv),
+                   _FAMILIES + "MergeAggressiveEnv"),
     ScenarioFamily("sudden-obstacle", FamilyKind.LONG_TAIL,
                    "An object steps into the ego's lane at short notice from behind a van parked on the "
                    "shoulder; under line-of-sight observation it is hidden by the van until it emerges.",
-                   _SUCCESS, F.SuddenObstacleEnv),
+                   _SUCCESS, _FAMILIES + "SuddenObstacleEnv"),
     ScenarioFamily("jam-tail", FamilyKind.LONG_TAIL,
                    "The tail of a stopped queue, hidden by a lead that changes lanes late; the queue "
                    "moves off after some seconds, and the neighbouring lanes are queued too.",
-                   _SUCCESS, F.JamTailEnv),
+                   _SUCCESS, _FAMILIES + "JamTailEnv"),
 )
+
+
+@functools.cache
+def _import_env(path: str) -> type[CorevlaEnv]:
+    """The env class at ``"package.module:Class"``, which must subclass :class:`CorevlaEnv`."""
+    from corevla.scenarios.base import CorevlaEnv
+
+    module_name, sep, attr = path.partition(":")
+    if not sep or not module_name or not attr:
+        raise ConfigError([f"env_class {path!r} is not an import path; expected 'package.module:Class'"])
+    try:
+        cls = getattr(importlib.import_module(module_name), attr)
+    except Exception as exc:  # a user module may fail in any way while importing
+        raise ConfigError([f"env_class: cannot import {path!r}: {type(exc).__name__}: {exc}"]) from exc
+    if not (isinstance(cls, type) and issubclass(cls, CorevlaEnv)):
+        raise ConfigError([f"env_class {path!r} gave {cls!r}; expected a subclass of corevla.scenarios.CorevlaEnv"])
+    return cls
 
 
 def load_user_family(path: str) -> ScenarioFamily:
@@ -184,7 +218,13 @@ def load_user_family(path: str) -> ScenarioFamily:
         raise ConfigError([f"scenarios.extra: {path!r} failed when called: {type(exc).__name__}: {exc}"]) from exc
     if not isinstance(family, ScenarioFamily):
         raise ConfigError([f"scenarios.extra: {path!r} gave {type(family).__name__}; expected a ScenarioFamily"])
-    if not (isinstance(family.env_class, type) and issubclass(family.env_class, CorevlaEnv)):
+    from corevla.scenarios.base import CorevlaEnv
+
+    try:
+        env_class = family.env_type()
+    except ConfigError as exc:
+        raise ConfigError([f"scenarios.extra: {path!r}: {p}" for p in exc.problems]) from None
+    if not (isinstance(env_class, type) and issubclass(env_class, CorevlaEnv)):
         raise ConfigError([f"scenarios.extra: {path!r}: env_class must subclass corevla.scenarios.CorevlaEnv"])
     return ScenarioFamily(**{**family.__dict__, "source": path})
 
