@@ -110,6 +110,21 @@ def test_errors_cross_the_wire_as_themselves():
     assert type(error_from_wire({"type": "from-the-future", "message": "m"})) is CorevlaError
 
 
+def test_checking_a_config_and_listing_the_families_import_no_simulator():
+    """Every command loads the config; one that drives nothing (registry, queue, db, --help)
+    must not pay for importing highway-env and its plotting and data-frame libraries."""
+    import subprocess
+    import sys
+
+    code = ("import sys; from corevla.config import load_config; from corevla.scenarios import ScenarioSuite; "
+            "load_config(None, ['actor.policy=idm', 'scenarios.mix={cut-in: 1}']); ScenarioSuite.default().names(); "
+            "import cli; print(sorted(m for m in ('highway_env', 'gymnasium', 'torch', 'matplotlib', 'pandas') "
+            "if m in sys.modules))")
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120, cwd=REPO)
+    assert r.returncode == 0, r.stderr
+    assert r.stdout.strip() == "[]", r.stdout
+
+
 # -- the retry helper -------------------------------------------------------------------------
 def test_retry_backs_off_with_jitter_and_gives_up_at_the_deadline():
     from corevla.retry import Stopped, backoff_delays, retry

@@ -14,7 +14,7 @@ from corevla.errors import ConfigError, CorevlaError, NotFoundError
 from corevla.policy.builtin import SLOWER, make_policy
 from corevla.replay import state_bytes, verify
 from corevla.scenarios import ACTIONS
-from corevla.scenarios.suite import FamilyKind, ScenarioSuite, SeedSets
+from corevla.scenarios.suite import BUILTIN_FAMILIES, FamilyKind, ScenarioSuite, SeedSets
 from corevla.scenarios.vehicles import StalledVehicle
 
 
@@ -206,6 +206,27 @@ def test_user_family_module_that_fails_to_import_is_a_config_error(tmp_path, mon
     with pytest.raises(ConfigError) as info:
         load_config(None, [f"scenarios.extra=[{module}:FAMILY]"])
     assert any(f"{module}:FAMILY" in p for p in info.value.problems)
+
+
+def test_a_family_may_name_its_env_class_by_import_path_and_a_bad_one_is_a_config_error(tmp_path, monkeypatch):
+    """As the built-ins do: the class is imported on first use, and checked then."""
+    _write_user_family(tmp_path, monkeypatch, "corevla_user_fam_d", "quiet-road-d")
+    (tmp_path / "corevla_user_fam_d_by_path.py").write_text(textwrap.dedent('''
+        from corevla.scenarios.suite import FamilyKind, ScenarioFamily
+
+        FAMILY = ScenarioFamily("quiet-road-e", FamilyKind.LONG_TAIL, "by path", "drive on",
+                                "corevla_user_fam_d:QuietRoadEnv")
+        BAD = ScenarioFamily("quiet-road-f", FamilyKind.LONG_TAIL, "by path", "drive on",
+                             "corevla.scenarios.suite:SeedSets")
+    '''))
+    fam = ScenarioSuite.default(["corevla_user_fam_d_by_path:FAMILY"]).get("quiet-road-e")
+    assert fam.env_type().__name__ == "QuietRoadEnv" and fam.env_config(3)["lanes_count"] == 2
+    with pytest.raises(ConfigError) as info:
+        ScenarioSuite.default(["corevla_user_fam_d_by_path:BAD"])
+    [problem] = info.value.problems
+    assert "corevla_user_fam_d_by_path:BAD" in problem and "corevla.scenarios.suite:SeedSets" in problem
+    assert "expected a subclass of corevla.scenarios.CorevlaEnv" in problem
+    assert all(isinstance(f.env_class, str) for f in BUILTIN_FAMILIES)  # the built-ins name theirs
 
 
 def test_user_family_name_clash_is_refused(tmp_path, monkeypatch):
