@@ -15,6 +15,13 @@ import pytest
 
 from corevla.scenarios.suite import ScenarioSuite, deep_merge
 
+if "PYTEST_XDIST_WORKER" in os.environ:
+    # One torch thread a process: the workers (one a core) and the processes they start share the
+    # cores already, and torch's own threads on top of them made its steps 2-3x slower here.
+    os.environ.setdefault("OMP_NUM_THREADS", "1")
+    if "torch" in sys.modules:
+        sys.modules["torch"].set_num_threads(int(os.environ["OMP_NUM_THREADS"]))
+
 REPO = Path(__file__).resolve().parents[1]
 #: The console script of the editable install, next to the interpreter running the tests.
 COREVLA = str(Path(sys.executable).with_name("corevla"))
