@@ -183,18 +183,23 @@ BUILTIN_FAMILIES: tuple[ScenarioFamily, ...] = (
 )
 
 
+def _import_attr(path: str, what: str, expected: str):
+    """The attribute at ``"package.module:attribute"``; a config error names ``what`` and the path."""
+    module_name, sep, attr = path.partition(":")
+    if not sep or not module_name or not attr:
+        raise ConfigError([f"{what}: {path!r} is not an import path; expected '{expected}'"])
+    try:
+        return getattr(importlib.import_module(module_name), attr)
+    except Exception as exc:  # a user module may fail in any way while importing
+        raise ConfigError([f"{what}: cannot import {path!r}: {type(exc).__name__}: {exc}"]) from exc
+
+
 @functools.cache
 def _import_env(path: str) -> type[CorevlaEnv]:
     """The env class at ``"package.module:Class"``, which must subclass :class:`CorevlaEnv`."""
     from corevla.scenarios.base import CorevlaEnv
 
-    module_name, sep, attr = path.partition(":")
-    if not sep or not module_name or not attr:
-        raise ConfigError([f"env_class {path!r} is not an import path; expected 'package.module:Class'"])
-    try:
-        cls = getattr(importlib.import_module(module_name), attr)
-    except Exception as exc:  # a user module may fail in any way while importing
-        raise ConfigError([f"env_class: cannot import {path!r}: {type(exc).__name__}: {exc}"]) from exc
+    cls = _import_attr(path, "env_class", "package.module:Class")
     if not (isinstance(cls, type) and issubclass(cls, CorevlaEnv)):
         raise ConfigError([f"env_class {path!r} gave {cls!r}; expected a subclass of corevla.scenarios.CorevlaEnv"])
     return cls
@@ -205,13 +210,7 @@ def load_user_family(path: str) -> ScenarioFamily:
 
     The attribute is a :class:`ScenarioFamily`, or a callable returning one.
     """
-    module_name, sep, attr = path.partition(":")
-    if not sep or not module_name or not attr:
-        raise ConfigError([f"scenarios.extra: {path!r} is not an import path; expected 'package.module:attribute'"])
-    try:
-        obj = getattr(importlib.import_module(module_name), attr)
-    except Exception as exc:  # a user module may fail in any way while importing
-        raise ConfigError([f"scenarios.extra: cannot import {path!r}: {type(exc).__name__}: {exc}"]) from exc
+    obj = _import_attr(path, "scenarios.extra", "package.module:attribute")
     try:
         family = obj() if callable(obj) and not isinstance(obj, ScenarioFamily) else obj
     except Exception as exc:  # the user's factory may fail in any way too
