@@ -136,6 +136,8 @@ loop:
   gate_families: []
   gate_look_seeds: 20
   gate_pool_long_tail: false
+  gate_nominal_floor: 0.0
+  gate_floor_seeds: 300
   gate_max_seeds: 40
   hang_s: 300.0
   restart_max_s: 30.0

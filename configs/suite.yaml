@@ -16,3 +16,5 @@ gate:
   bootstrap: 2000
   pool_nominal: true
   pool_long_tail: false
+  nominal_floor: 0.0
+  floor_seeds: 300

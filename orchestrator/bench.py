@@ -56,6 +56,8 @@ class GateSettings(_Frozen):
     bootstrap: int = Field(2000, ge=200, description="bootstrap resamples")
     pool_nominal: bool = Field(True, description="promotion side: the nominal families may also be shown non-inferior together, as one pooled cell per metric (each nominal family still rejects on its own)")
     pool_long_tail: bool = Field(False, description="promotion side: the long-tail families may also be shown non-inferior together, as one pooled cell per metric (each still rejects on its own)")
+    nominal_floor: float = Field(0.0, ge=0, lt=1, description="promotion side: the candidate's success on the nominal families, pooled, must also be shown at least this (an exact binomial test at alpha, once, on floor_seeds seeds of each nominal family, driven when every other claim of the promotion holds); 0: no floor")
+    floor_seeds: int = Field(300, ge=1, description="the nominal floor's seeds per nominal family (the candidate only; the gate's own nominal episodes count among them)")
 
 
 class Suite(_Frozen):
@@ -105,9 +107,39 @@ def load_suite(path: str | Path | None, scenarios: ScenarioSuite, sets: Sequence
         for what, n in (("seeds", suite.seeds), ("gate.max_seeds", suite.gate.max_seeds)):
             if n > have:
                 problems.append(f"suite {what}: {n} seeds of family {name!r}, its {suite.seed_set} set has {have}")
+    problems += floor_problems(suite, scenarios)
     if problems:
         raise ConfigError(problems)
     return suite
+
+
+def floor_problems(suite: Suite, scenarios: ScenarioSuite) -> list[str]:
+    """What keeps the suite's nominal floor from ever being shown: no nominal family to drive,
+    too few seeds in a nominal family's seed set, or too few episodes even if none fails."""
+    from orchestrator.stats import floor_min_episodes
+
+    g = suite.gate
+    if g.nominal_floor <= 0:
+        return []
+    known = set(scenarios.names())
+    nominal = [n for n in suite.family_names(scenarios) if n in known and scenarios.get(n).kind is FamilyKind.NOMINAL]
+    if not nominal:
+        return [f"suite gate.nominal_floor: {g.nominal_floor:g} needs a nominal family among the suite's families "
+                f"({', '.join(suite.family_names(scenarios))}); the nominal ones: "
+                f"{', '.join(f.name for f in scenarios.by_kind(FamilyKind.NOMINAL))}"]
+    out = []
+    for name in nominal:
+        have = len(scenarios.get(name).seeds.of(suite.seed_set))
+        if g.floor_seeds > have:
+            out.append(f"suite gate.floor_seeds: {g.floor_seeds} seeds of family {name!r}, its {suite.seed_set} set "
+                       f"has {have}")
+    need = floor_min_episodes(g.nominal_floor, g.alpha)
+    if g.floor_seeds * len(nominal) < need:
+        out.append(f"suite gate.floor_seeds: {g.floor_seeds} seeds × {len(nominal)} nominal family(ies) = "
+                   f"{g.floor_seeds * len(nominal)} episodes cannot show a success floor of {g.nominal_floor:g} at "
+                   f"alpha {g.alpha:g} even with none failed: {need} are needed (gate.floor_seeds ≥ "
+                   f"{-(-need // len(nominal))})")
+    return out
 
 
 def dump_suite(suite: Suite) -> str:

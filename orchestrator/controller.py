@@ -316,7 +316,9 @@ class Controller:
         return load_suite(None, self.scenarios, [f"name=loop-round-{r.number}", f"families={families}",
                                                  f"gate.look_seeds={lc.gate_look_seeds}",
                                                  f"gate.max_seeds={lc.gate_max_seeds}",
-                                                 f"gate.pool_long_tail={str(lc.gate_pool_long_tail).lower()}"])
+                                                 f"gate.pool_long_tail={str(lc.gate_pool_long_tail).lower()}",
+                                                 f"gate.nominal_floor={lc.gate_nominal_floor}",
+                                                 f"gate.floor_seeds={lc.gate_floor_seeds}"])
 
     def gate(self, r: RoundState) -> None:
         from orchestrator.bench import resolve_policy

@@ -47,11 +47,24 @@ on the long tail as a whole was held back by such ties in every round after the 
 it buys is weaker: a long-tail family may lose up to what its own rejection test cannot see at
 the budget. The rejection side is unchanged: every family is tested alone and rejects alone.
 
+The nominal floor (``gate.nominal_floor``, off at 0). Non-inferiority to the champion holds
+nominal driving where the champion leaves it, within the margin; the floor holds it at an
+absolute level. When every other claim of the promotion holds, the gate drives the candidate
+alone on the first ``floor_seeds`` seeds of each nominal family (its nominal episodes of the
+pairs count among them: the same seeds drive the same episodes) and tests H0: nominal success <
+floor with the exact binomial test (:func:`orchestrator.stats.floor_p`), once, at ``alpha``. It
+is one more claim of the intersection-union test, tested once, so it needs no share of the
+spending: a candidate below the floor is promoted with probability at most ``alpha``. It stops
+driving as soon as more episodes have failed than the test allows. A candidate that is not shown
+at the floor is not promoted (inconclusive: the floor is not a comparison with the champion, so
+the rejection side is unchanged). Showing 0.99 at alpha 0.05 takes 299 episodes with none failed
+(:func:`orchestrator.stats.floor_min_episodes`); 473 allow one failure.
+
 A decision, once made, stands.
 
 Verdict: **reject** as soon as any family × metric is inferior (the report names each, with
-the effect and its interval); **promote** when every one is non-inferior and the candidate is
-superior on the target families; **inconclusive** otherwise, at the budget: never promoted.
+the effect and its interval); **promote** when every one is non-inferior, the candidate is
+superior on the target families and, with a floor, shown at it; **inconclusive** otherwise, at the budget: never promoted.
 """
 
 from __future__ import annotations
@@ -71,7 +84,8 @@ from corevla.errors import BadInputError, ExitCode
 from corevla.registry_api import CHAMPION, GateAnnotation, GateVerdict, Registry
 from corevla.scenarios.suite import ScenarioSuite
 from orchestrator.bench import ResolvedPolicy, Suite
-from orchestrator.stats import SPENDING, bootstrap_mean, holm, paired_mean_p, paired_success_p
+from orchestrator.stats import (SPENDING, bootstrap_mean, floor_failures_allowed, floor_p, holm, paired_mean_p,
+                                paired_success_p, wilson)
 
 METRICS = ("success", "driving_score")
 EXIT_CODES = {GateVerdict.PROMOTE: ExitCode.OK, GateVerdict.REJECT: ExitCode.FAILED,
@@ -124,6 +138,40 @@ class Superiority:
 
 
 @dataclass
+class Floor:
+    """The nominal floor: the candidate's success on the nominal families, pooled, against an
+    absolute level."""
+
+    floor: float
+    families: list[str]
+    seeds: int  # per family, planned
+    allowed: int = -1  # failures in the planned episodes with which the floor is still shown
+    n: int = 0  # episodes counted (driven for the floor, or by the pairs on the same seeds)
+    successes: int = 0
+    p: float = 1.0
+    low: float = math.nan  # Wilson interval of the success rate (two-sided 1 − 2·alpha)
+    high: float = math.nan
+    shown: bool = False
+    tested: bool = False  # False: the promotion failed before the floor was driven
+    stopped_early: bool = False  # more failures than allowed before every planned episode
+    episodes: int = 0  # the candidate's episodes driven for the floor alone
+    failed: list[str] = field(default_factory=list)  # family/seed: reason, of each failed episode
+
+    @property
+    def failures(self) -> int:
+        return self.n - self.successes
+
+    def describe(self) -> str:
+        if not self.tested:
+            return f"nominal floor {self.floor:g}: not driven (the promotion failed before it)"
+        rate = self.successes / self.n if self.n else math.nan
+        tail = ("; stopped early" if self.stopped_early else "")
+        return (f"nominal floor {self.floor:g}: {self.successes}/{self.n} ({rate:.1%}, interval [{self.low:.1%}, "
+                f"{self.high:.1%}]) on {', '.join(self.families)}, p {self.p:.4f} (H0: success < {self.floor:g}); "
+                f"at most {self.allowed} failure(s) in {self.seeds * len(self.families)} episodes show it{tail}")
+
+
+@dataclass
 class GateResult:
     verdict: GateVerdict
     candidate: str
@@ -138,6 +186,7 @@ class GateResult:
     reasons: list[str] = field(default_factory=list)
     report: str | None = None  # where the Markdown report was written
     promoted: str | None = None  # the alias move, when --promote moved champion
+    floor: Floor | None = None  # the nominal floor, when the suite sets one
 
     @property
     def exit_code(self) -> int:
@@ -149,6 +198,7 @@ class GateResult:
                 "reasons": self.reasons, "cells": [asdict(c) for c in self.cells],
                 "pooled": [asdict(c) for c in self.pooled],
                 "superiority": asdict(self.superiority), "looks": self.looks,
+                "floor": asdict(self.floor) if self.floor else None,
                 "suite": self.suite.model_dump(mode="json"), "report": self.report, "promoted": self.promoted}
 
 
@@ -259,6 +309,39 @@ def check_comparable(candidate: ResolvedPolicy, baseline: ResolvedPolicy, scenar
             check_spec(PolicySpec.model_validate(p.ref.spec), scenarios)
 
 
+def drive_floor(floor: Floor, pool: EpisodePool, scenarios: ScenarioSuite, suite: Suite, driven: dict[tuple, dict],
+                *, seed_offset: int = 0, say: Say | None = None,
+                progress: Callable[[str, int, int], None] | None = None) -> None:
+    """Drive ``floor`` to its decision, in place: the candidate on the first ``floor.seeds`` seeds
+    of each nominal family (``driven``: its rows already at hand, by (family, seed)), in batches,
+    stopping once more episodes have failed than the test allows."""
+    say = say or (lambda m: None)
+    g = suite.gate
+    planned = [(f, int(seeds[(seed_offset + i) % len(seeds)])) for f in floor.families
+               for seeds in [list(scenarios.get(f).seeds.of(suite.seed_set))] for i in range(floor.seeds)]
+    floor.allowed = floor_failures_allowed(len(planned), floor.floor, g.alpha)
+    rows = [driven[t] for t in planned if t in driven]
+    todo = [t for t in planned if t not in driven]
+    say(f"nominal floor {floor.floor:g}: {len(planned)} episodes of {', '.join(floor.families)} "
+        f"({len(rows)} driven by the pairs), at most {floor.allowed} failure(s)")
+    batch = max(1, g.look_seeds * len(floor.families))
+    for k in range(0, len(todo), batch):
+        if sum(not r["success"] for r in rows) > floor.allowed:
+            break  # the floor cannot be shown any more
+        part = todo[k:k + batch]
+        rows += pool.run([("candidate", f, s) for f, s in part],
+                         progress=(lambda d, t, k=k: progress("nominal floor", k + d, len(todo))) if progress else None)
+        floor.episodes += len(part)
+    floor.tested, floor.stopped_early = True, len(rows) < len(planned)
+    floor.n = len(rows)
+    floor.successes = sum(bool(r["success"]) for r in rows)
+    floor.failed = [f"{r['family']}/{r['seed']}: {r['failure_reason']}" for r in rows if not r["success"]]
+    # the test is of the planned episodes; stopped early, its p-value is the best the rest could give
+    floor.p = floor_p(floor.successes + len(planned) - len(rows), len(planned), floor.floor)
+    floor.low, floor.high = wilson(floor.successes, floor.n, 1 - 2 * g.alpha)
+    floor.shown = not floor.stopped_early and floor.p <= g.alpha
+
+
 def run_gate(cfg: CorevlaConfig, candidate: ResolvedPolicy, baseline: ResolvedPolicy, suite: Suite, *,
              say: Say | None = None, progress: Callable[[str, int, int], None] | None = None,
              seed_offset: int = 0, baseline_seed_offset: int = 0) -> GateResult:
@@ -280,6 +363,12 @@ def run_gate(cfg: CorevlaConfig, candidate: ResolvedPolicy, baseline: ResolvedPo
     cells = [Cell(f, m, getattr(g.margins, m)) for f in families for m in METRICS]
     pooled = pooled_cells(families, scenarios, g.margins, g.pool_nominal, g.pool_long_tail)
     sup = Superiority(families=targets)
+    floor = None
+    if g.nominal_floor > 0:
+        from corevla.scenarios.suite import FamilyKind
+
+        floor = Floor(g.nominal_floor, [f for f in families if scenarios.get(f).kind is FamilyKind.NOMINAL],
+                      g.floor_seeds)
     pairs: dict[str, list[tuple[dict, dict]]] = {f: [] for f in families}
     looks: list[dict] = []
     t0 = time.perf_counter()
@@ -322,13 +411,22 @@ def run_gate(cfg: CorevlaConfig, candidate: ResolvedPolicy, baseline: ResolvedPo
             if any(c.decision == "inferior" for c in cells):
                 verdict = GateVerdict.REJECT
                 break
-    episodes = sum(look["episodes"] for look in looks)
+        if (verdict is None and floor is not None and all(c.decision == "non-inferior" for c in cells)
+                and sup.decided):
+            driven = {(c["family"], c["seed"]): c for f in floor.families for c, _ in pairs[f]}
+            drive_floor(floor, pool, scenarios, suite, driven, seed_offset=seed_offset, say=say, progress=progress)
+    episodes = sum(look["episodes"] for look in looks) + (floor.episodes if floor else 0)
     reasons: list[str] = []
     if verdict is None:
-        if all(c.decision == "non-inferior" for c in cells) and sup.decided:
+        if all(c.decision == "non-inferior" for c in cells) and sup.decided and (floor is None or floor.shown):
             verdict = GateVerdict.PROMOTE
             reasons.append(f"non-inferior on every family and metric, and better on {', '.join(targets)} "
-                           f"(success Δ {sup.delta:+.3f} [{sup.low:+.3f}, {sup.high:+.3f}])")
+                           f"(success Δ {sup.delta:+.3f} [{sup.low:+.3f}, {sup.high:+.3f}])"
+                           + (f"; at the {floor.describe()}" if floor else ""))
+        elif floor is not None and floor.tested:
+            verdict = GateVerdict.INCONCLUSIVE
+            reasons.append(f"non-inferior on every family and metric and better on {', '.join(targets)}, but not "
+                           f"shown at the {floor.describe()}")
         else:
             verdict = GateVerdict.INCONCLUSIVE
             open_cells = [c.name for c in cells if c.decision != "non-inferior"]
@@ -342,7 +440,7 @@ def run_gate(cfg: CorevlaConfig, candidate: ResolvedPolicy, baseline: ResolvedPo
         reasons += [f"worse than the margin: {c.describe()}" for c in cells if c.decision == "inferior"]
     return GateResult(verdict=verdict, candidate=candidate.label, baseline=baseline.label, suite=suite, cells=cells,
                       superiority=sup, pooled=pooled, looks=looks, episodes=episodes, wall_s=time.perf_counter() - t0,
-                      reasons=reasons)
+                      reasons=reasons, floor=floor)
 
 
 # -- reports ------------------------------------------------------------------------------------
@@ -375,6 +473,11 @@ def render_markdown(res: GateResult) -> str:
                   f"{s.high:+.3f}] over {s.n} pairs, p {s.p:.4f} (level {s.level:.4f}): "
                   f"{'shown' if s.decided else 'not shown'}"
                   + (f" at look {s.look}" if s.look else "") + "."]
+    if res.floor is not None:
+        f = res.floor
+        lines += ["", f"Nominal floor: {'shown' if f.shown else 'not shown'}: {f.describe()} (the exact binomial "
+                      f"test, once, at alpha {g.alpha:g}; {f.episodes} episodes driven for it alone)."
+                      + (f" Failed: {', '.join(f.failed)}." if f.failed else "")]
     return "\n".join(lines) + "\n"
 
 
@@ -392,14 +495,22 @@ def render_junit(res: GateResult) -> bytes:
         elif c.decision == "open":
             ET.SubElement(case, "skipped", message=f"not decided when the gate stopped (look {len(res.looks)}): "
                                                    f"{c.describe()}")
-    promo = ET.SubElement(root, "testsuite", name="corevla-gate-promotion", tests="1",
-                          failures="0" if res.superiority.decided else "1")
+    floor_failed = res.floor is not None and res.floor.tested and not res.floor.shown
+    promo = ET.SubElement(root, "testsuite", name="corevla-gate-promotion", tests="2" if res.floor else "1",
+                          failures=str(int(not res.superiority.decided) + int(floor_failed)),
+                          skipped=str(int(res.floor is not None and not res.floor.tested)))
     case = ET.SubElement(promo, "testcase", classname="gate.promotion", name="better-on-targets")
     if not res.superiority.decided:
         s = res.superiority
         ET.SubElement(case, "failure", type="no-improvement",
                       message=f"not shown better on {', '.join(s.families)}: success Δ {s.delta:+.3f} "
                               f"[{s.low:+.3f}, {s.high:+.3f}] over {s.n} pairs")
+    if res.floor is not None:
+        case = ET.SubElement(promo, "testcase", classname="gate.promotion", name="nominal-floor")
+        if floor_failed:
+            ET.SubElement(case, "failure", type="below-floor", message=f"not shown: {res.floor.describe()}")
+        elif not res.floor.tested:
+            ET.SubElement(case, "skipped", message=res.floor.describe())
     return ET.tostring(root, encoding="utf-8", xml_declaration=True)
 
 
@@ -445,7 +556,9 @@ def record_verdict(res: GateResult, registry: Registry, candidate: ResolvedPolic
     if candidate.record is None:
         return
     detail = {"baseline": res.baseline, "episodes": res.episodes, "reasons": res.reasons,
-              "cells": {c.name: c.decision for c in res.cells}, "superior": res.superiority.decided}
+              "cells": {c.name: c.decision for c in res.cells}, "superior": res.superiority.decided,
+              **({"floor": {"floor": res.floor.floor, "shown": res.floor.shown, "n": res.floor.n,
+                            "successes": res.floor.successes, "p": res.floor.p}} if res.floor else {})}
     registry.annotate_gate(candidate.record.label, GateAnnotation(verdict=res.verdict, report=res.report or "",
                                                                   at=time.time(), detail=detail))
     if promote and res.verdict == GateVerdict.PROMOTE:

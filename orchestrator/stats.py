@@ -9,6 +9,8 @@
   holds whatever the discordance rate is.
 - :func:`paired_mean_p`: the p-value of a one-sided hypothesis on a mean paired difference,
   from the paired bootstrap's standard error.
+- :func:`floor_p`, :func:`floor_failures_allowed`, :func:`floor_min_episodes`: the exact
+  binomial test that a success rate is at least an absolute floor, and what it takes to pass.
 - :func:`holm`: Holm's step-down rejections at a family-wise error rate.
 - :func:`pocock_spending`, :func:`obf_spending`: the Lan–DeMets Pocock-type and
   O'Brien–Fleming-type alpha-spending functions (:data:`SPENDING` by name).
@@ -124,6 +126,45 @@ def paired_mean_p(diffs: Sequence[float], threshold: float, *, alternative: str,
     if se == 0.0:
         return 0.0 if gap > 0 else 1.0
     return float(stats.norm.sf(gap / se))
+
+
+def floor_p(successes: int, n: int, floor: float) -> float:
+    """The exact binomial p-value of H0: p < ``floor`` against p ≥ ``floor``, from ``successes``
+    in ``n`` independent episodes: P(X ≥ successes) for X ~ Bin(n, floor), the largest it gets
+    over H0.
+
+    Example:
+        >>> round(floor_p(299, 299, 0.99), 4)  # 299 episodes, none failed
+        0.0495
+    """
+    if n <= 0:
+        return 1.0
+    return float(stats.binom.sf(successes - 1, n, floor))
+
+
+def floor_failures_allowed(n: int, floor: float, alpha: float) -> int:
+    """The most failures in ``n`` episodes with which the floor is still shown at ``alpha``
+    (−1: not even none; see :func:`floor_min_episodes`)."""
+    if n <= 0:
+        return -1
+    # floor_p(n − f, n) grows with f: the largest f with p ≤ alpha
+    f = int(stats.binom.ppf(alpha, n, 1.0 - floor))  # a first guess near the quantile, then step
+    while f >= 0 and floor_p(n - f, n, floor) > alpha:
+        f -= 1
+    while f + 1 <= n and floor_p(n - f - 1, n, floor) <= alpha:
+        f += 1
+    return f
+
+
+def floor_min_episodes(floor: float, alpha: float) -> int:
+    """The fewest episodes that can show a success floor at ``alpha``: all of them succeeding,
+    ``floor ** n ≤ alpha``."""
+    if floor <= 0:
+        return 1
+    n = max(1, math.ceil(math.log(alpha) / math.log(floor)))
+    while floor ** n > alpha:  # guard the rounding of the logarithms
+        n += 1
+    return n
 
 
 def holm(pvalues: Sequence[float], alpha: float) -> list[bool]:

@@ -23,7 +23,8 @@ from corevla.registry_api import VersionDraft, load_policy
 from corevla.scenarios import ScenarioSuite
 from corevla.schemas import Detection, FailureReason
 from orchestrator.bench import Suite, dump_suite, load_suite
-from orchestrator.stats import bootstrap_mean, holm, obf_spending, paired_mean_p, paired_success_p, wilson
+from orchestrator.stats import (bootstrap_mean, floor_failures_allowed, floor_min_episodes, floor_p, holm,
+                                obf_spending, paired_mean_p, paired_success_p, wilson)
 from registry.store import RegistryStore
 from tests.conftest import REPO, squash
 
@@ -67,6 +68,82 @@ def test_the_paired_bootstrap_p_value():
     assert paired_mean_p([0.0] * 10, -0.1, alternative="greater") == 0.0  # no spread: decided by the mean
     noisy = np.random.default_rng(1).normal(0.0, 0.3, 40)
     assert 0.01 < paired_mean_p(noisy, 0.0, alternative="greater") < 0.99
+
+
+def test_the_floor_test_is_the_exact_binomial_tail_and_knows_what_it_takes():
+    assert floor_p(299, 299, 0.99) == pytest.approx(0.99 ** 299)  # none failed: floor ** n
+    assert floor_p(298, 299, 0.99) == pytest.approx(0.99 ** 299 + 299 * 0.01 * 0.99 ** 298)
+    assert floor_p(0, 0, 0.99) == 1.0
+    assert floor_min_episodes(0.99, 0.05) == 299 and 0.99 ** 298 > 0.05  # the textbook "rule of three"'s exact form
+    assert floor_min_episodes(0.9, 0.05) == 29
+    for n in (10, 299, 472, 473, 600, 1000):
+        f = floor_failures_allowed(n, 0.99, 0.05)
+        if f >= 0:
+            assert floor_p(n - f, n, 0.99) <= 0.05 < floor_p(n - f - 1, n, 0.99)  # f shows it, one more does not
+        else:
+            assert floor_p(n, n, 0.99) > 0.05
+    assert [floor_failures_allowed(n, 0.99, 0.05) for n in (298, 299, 473, 1000)] == [-1, 0, 1, 4]
+
+
+class _Pool:
+    """Stands in for the gate's EpisodePool in the floor's pure logic: seeds in ``fails`` fail."""
+
+    def __init__(self, fails):
+        self.fails, self.calls = set(fails), []
+
+    def run(self, tasks, progress=None):
+        self.calls.append(len(tasks))
+        return [{"policy": n, "family": f, "seed": s, "success": s not in self.fails, "failure_reason":
+                 None if s not in self.fails else "collision"} for n, f, s in tasks]
+
+
+def _floor_suite(floor, seeds, look=10):
+    return Suite(families=["highway-dense", "merge-ramp"],
+                 gate={"nominal_floor": floor, "floor_seeds": seeds, "look_seeds": look})
+
+
+def test_the_floor_reuses_the_pairs_episodes_and_stops_once_it_cannot_be_shown():
+    from orchestrator.gate import Floor, drive_floor
+
+    scen = ScenarioSuite.default()
+    hd, mr = (list(scen.get(f).seeds.gate) for f in ("highway-dense", "merge-ramp"))
+    driven = {("highway-dense", s): {"family": "highway-dense", "seed": s, "success": True} for s in hd[:40]}
+    clean = Floor(0.99, ["highway-dense", "merge-ramp"], 150)
+    pool = _Pool([])
+    drive_floor(clean, pool, scen, _floor_suite(0.99, 150), driven)
+    assert clean.tested and clean.shown and clean.n == 300 and clean.successes == 300 and clean.allowed == 0
+    assert clean.episodes == 260 and sum(pool.calls) == 260  # the pairs' 40 are not driven again
+    assert clean.p == pytest.approx(0.99 ** 300) and clean.low <= 1.0 == clean.high
+
+    one = Floor(0.99, ["highway-dense", "merge-ramp"], 150)
+    pool = _Pool([mr[3]])  # one failure: 299/300 cannot show 0.99
+    drive_floor(one, pool, scen, _floor_suite(0.99, 150), driven)
+    assert one.tested and not one.shown and one.stopped_early and one.failures == 1
+    assert one.failed == [f"merge-ramp/{mr[3]}: collision"]
+    assert one.n < 300 and one.episodes < 260  # it stopped driving at the batch after the failure
+    assert one.p > 0.05  # even had every remaining episode passed
+
+    tolerant = Floor(0.95, ["highway-dense", "merge-ramp"], 150)
+    drive_floor(tolerant, _Pool([mr[3], mr[7]]), scen, _floor_suite(0.95, 150), driven)
+    assert tolerant.shown and tolerant.n == 300 and tolerant.failures == 2 and not tolerant.stopped_early
+
+
+def test_a_floor_that_cannot_be_shown_is_refused_with_what_it_takes():
+    scen = ScenarioSuite.default()
+    with pytest.raises(ConfigError) as info:
+        load_suite(None, scen, ["gate.nominal_floor=0.99", "gate.floor_seeds=100"])
+    text = squash(str(info.value))
+    assert "200 episodes cannot show a success floor of 0.99 at alpha 0.05" in text and "299 are needed" in text
+    assert "gate.floor_seeds ≥ 150" in text
+    with pytest.raises(ConfigError) as info:
+        load_suite(None, scen, ["families=[cut-in]", "gate.nominal_floor=0.9"])
+    assert "needs a nominal family" in squash(str(info.value)) and "highway-dense" in str(info.value)
+    with pytest.raises(ConfigError) as info:
+        load_suite(None, scen, ["gate.nominal_floor=0.99", "gate.floor_seeds=5000"])
+    assert "gate.floor_seeds: 5000 seeds of family 'highway-dense', its gate set has 1000" in squash(str(info.value))
+    assert load_suite(None, scen, ["gate.nominal_floor=0.99", "gate.floor_seeds=150"]).gate.floor_seeds == 150
+    cfg = load_config(None, ["loop.gate_nominal_floor=0.99"])
+    assert cfg.loop.gate_nominal_floor == 0.99 and cfg.loop.gate_floor_seeds == 300
 
 
 # -- the scores -------------------------------------------------------------------------------
@@ -250,7 +327,7 @@ def test_a_bad_suite_is_refused_with_every_problem(tmp_path):
     with pytest.raises(ConfigError) as info:
         load_suite(ok_set, ScenarioSuite.default())
     assert "unknown scenario family 'cutin'" in str(info.value)
-    assert "gate.max_seeds: 5000 seeds of family 'cut-in', its gate set has 100" in str(info.value)
+    assert "gate.max_seeds: 5000 seeds of family 'cut-in', its gate set has 1000" in str(info.value)
 
 
 # -- real gates -------------------------------------------------------------------------------
@@ -291,8 +368,14 @@ SMALL_SUITE = {"families": ["highway-dense"], "gate": {"look_seeds": 10, "max_se
 ONE_LOOK_SUITE = {"families": ["highway-dense"], "gate": {"look_seeds": 10, "max_seeds": 10}}
 
 
+FLOOR_SUITE = {"families": ["highway-dense"], "gate": {"look_seeds": 10, "max_seeds": 30, "nominal_floor": 0.99,
+                                                      "floor_seeds": 300}}
+SUITE_FILES = {id(SMALL_SUITE): "small-suite.yaml", id(ONE_LOOK_SUITE): "one-look-suite.yaml",
+               id(FLOOR_SUITE): "floor-suite.yaml"}
+
+
 def _gate(cli, wd, *args, timeout=600, env=None, doc: dict = SMALL_SUITE):
-    suite = Path(wd) / ("small-suite.yaml" if doc is SMALL_SUITE else "one-look-suite.yaml")
+    suite = Path(wd) / SUITE_FILES[id(doc)]
     if not suite.exists():
         suite.write_text(yaml.safe_dump(doc))
     return cli("gate", "--workdir", wd, "--suite", suite, *FAST, *args, timeout=timeout, env=env)
@@ -348,6 +431,24 @@ def test_promote_moves_champion_only_through_the_gate(cli, champion, tmp_path):
     shutil.copytree(Path(champion["workdir"]) / "registry", wd / "registry")
     with RegistryStore(wd / "registry") as store:  # the perturbed copy is the champion now
         store.set_alias("champion", champion["v2"], expect=champion["v1"], force=True, why="test")
+    # better than the champion and no worse, but not shown at a 0.99 nominal floor: held back
+    rep, junit = tmp_path / "floor", tmp_path / "floor.xml"
+    held = _gate(cli, wd, "--candidate", champion["v1"], "--promote", "--json", "--report", rep, "--junit", junit,
+                 doc=FLOOR_SUITE)
+    assert held.returncode == ExitCode.GATE_INCONCLUSIVE, held.stderr + held.stdout
+    doc = json.loads(held.stdout)
+    floor = doc["floor"]
+    assert doc["verdict"] == "inconclusive" and doc["promoted"] is None
+    assert all(c["decision"] == "non-inferior" for c in doc["cells"]) and doc["superiority"]["decided"]
+    assert floor["tested"] and not floor["shown"] and floor["allowed"] == 0 and floor["n"] - floor["successes"] >= 1
+    assert floor["stopped_early"] and floor["n"] < 300  # it stopped once the floor could not be shown
+    assert floor["p"] > 0.05 and floor["families"] == ["highway-dense"] and floor["failed"]
+    assert any("not shown at the nominal floor 0.99" in r for r in doc["reasons"])
+    assert "Nominal floor: not shown" in (rep / "gate.md").read_text()
+    case = ET.parse(junit).getroot().find("testsuite[@name='corevla-gate-promotion']/testcase[@name='nominal-floor']")
+    assert case.find("failure") is not None and "0.99" in case.find("failure").get("message")
+    with RegistryStore(wd / "registry") as store:
+        assert store.resolve("@champion").label == champion["v2"]  # unmoved
     r = _gate(cli, wd, "--candidate", champion["v1"], "--promote", "--json")
     assert r.returncode == 0, r.stderr + r.stdout
     doc = json.loads(r.stdout)
@@ -357,6 +458,26 @@ def test_promote_moves_champion_only_through_the_gate(cli, champion, tmp_path):
         last = store.alias_history("champion")[-1]
         assert last.via_promotion and not last.forced and last.by == "corevla gate"
         assert store.resolve(champion["v1"]).gate.verdict == "promote"
+
+
+def test_the_nominal_floor_is_driven_once_the_rest_of_the_promotion_holds(cli, tmp_path):
+    """`idm` against `random` on highway-dense: better and no worse after one look of 10 pairs; the
+    floor of 0.9 then needs 29 episodes with none failed, and idm passes its first 30 seeds there."""
+    suite = tmp_path / "suite.yaml"
+    suite.write_text(yaml.safe_dump({"families": ["highway-dense"], "gate": {
+        "look_seeds": 10, "max_seeds": 10, "nominal_floor": 0.9, "floor_seeds": 30}}))
+    r = cli("gate", "--candidate", "idm", "--baseline", "random", "--suite", suite, "--json", "--workdir", tmp_path,
+            "--junit", tmp_path / "gate.xml", *FAST, timeout=600)
+    assert r.returncode == ExitCode.OK, r.stderr + r.stdout
+    doc = json.loads(r.stdout)
+    floor = doc["floor"]
+    assert doc["verdict"] == "promote" and floor["shown"] and floor["tested"] and not floor["stopped_early"]
+    assert floor["n"] == floor["successes"] == 30 and floor["episodes"] == 20  # the pairs' 10 count, not driven again
+    assert floor["p"] == pytest.approx(0.9 ** 30) and floor["allowed"] == 0
+    assert doc["episodes"] == 2 * 10 + 20 and any("nominal floor 0.9: 30/30" in x for x in doc["reasons"])
+    case = ET.parse(tmp_path / "gate.xml").getroot().find(
+        "testsuite[@name='corevla-gate-promotion']/testcase[@name='nominal-floor']")
+    assert case is not None and case.find("failure") is None and case.find("skipped") is None
 
 
 def test_bad_input_is_refused_before_any_episode(cli, champion, tmp_path):
