@@ -102,6 +102,7 @@ learner:
   seed: 0
   processes: 2
   batch_size: 256
+  pretrain_expert: idm
   demo_episodes: 120
   dagger_rounds: 2
   dagger_episodes: 60

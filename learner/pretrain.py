@@ -1,5 +1,6 @@
-"""The pre-stage: behaviour cloning of the ``idm`` demonstrator on nominal traffic, with DAgger
-rounds, published as the first version (the paper's SFT stage).
+"""The pre-stage: behaviour cloning of a demonstrator (``learner.pretrain_expert``: ``idm`` by
+default, or the lookahead oracle) on nominal traffic, with DAgger rounds, published as the first
+version (the paper's SFT stage).
 
 1. The demonstrator drives ``demo_episodes`` episodes on the nominal families' collection
    seeds (in ``processes`` processes); every state is labelled with its meta-action.
@@ -54,9 +55,10 @@ def demos_dir(cfg: CorevlaConfig) -> Path:
     return Path(cfg.run.workdir) / "learner" / "demos"
 
 
-def save_demos(cfg: CorevlaConfig, demos: TensorDict, summaries: list[dict], families) -> None:
-    """Keep idm demonstrations on the nominal ``families``' collection seeds in :func:`demos_dir`."""
-    save_dataset(demos_dir(cfg), demos, {"kind": "demonstrations", "demonstrator": "idm", "episodes": summaries,
+def save_demos(cfg: CorevlaConfig, demos: TensorDict, summaries: list[dict], families,
+               demonstrator: str = "idm") -> None:
+    """Keep demonstrations on the nominal ``families``' collection seeds in :func:`demos_dir`."""
+    save_dataset(demos_dir(cfg), demos, {"kind": "demonstrations", "demonstrator": demonstrator, "episodes": summaries,
                                          "families": [f.name for f in families], "seed_set": "collection"})
 
 
@@ -170,13 +172,14 @@ def plan_pretrain(cfg: CorevlaConfig, *, episodes: int | None = None, device: st
 
 def collect_demonstrations(cfg: CorevlaConfig, plan: PretrainPlan, *, say: Say,
                            progress: ProgressFn | None = None) -> Demonstrations:
-    """The idm demonstrator drives the plan's episodes (in ``learner.processes`` processes)."""
+    """The demonstrator (``learner.pretrain_expert``) drives the plan's episodes (in
+    ``learner.processes`` processes)."""
     lc = cfg.learner
-    say(f"collecting {plan.episodes} idm demonstrations on {', '.join(f.name for f in plan.nominal)} "
+    say(f"collecting {plan.episodes} {lc.pretrain_expert} demonstrations on {', '.join(f.name for f in plan.nominal)} "
         f"({lc.processes} processes; {plan.held_out} held out)")
     t0 = time.perf_counter()
     demos, summaries = collect(plan.tasks, processes=lc.processes, extra_families=cfg.scenarios.extra,
-                               progress=_phase(progress, "demonstrations"))
+                               progress=_phase(progress, "demonstrations"), expert=lc.pretrain_expert)
     collect_s = time.perf_counter() - t0
     hold_mask = demos["episode"] >= plan.episodes - plan.held_out
     return Demonstrations(demos=demos, summaries=summaries, train=demos[~hold_mask], holdout=demos[hold_mask],
@@ -186,8 +189,8 @@ def collect_demonstrations(cfg: CorevlaConfig, plan: PretrainPlan, *, say: Say,
 def fit_pretrain(cfg: CorevlaConfig, plan: PretrainPlan, demos: Demonstrations, *, say: Say,
                  progress: ProgressFn | None = None) -> PretrainFit:
     """Behaviour cloning on the demonstrations, then ``learner.dagger_rounds`` DAgger rounds: the
-    clone drives fresh collection seeds, idm labels the states (its own action executed at rate
-    0.5^round), and the fit continues on the aggregate."""
+    clone drives fresh collection seeds, the demonstrator labels the states (its own action
+    executed at rate 0.5^round), and the fit continues on the aggregate."""
     lc = cfg.learner
     device, n_hold, nominal = plan.device, plan.held_out, plan.nominal
     holdout = demos.holdout
@@ -202,13 +205,14 @@ def fit_pretrain(cfg: CorevlaConfig, plan: PretrainPlan, demos: Demonstrations, 
     offset = math.ceil(plan.episodes / len(nominal))
     for r in range(1, lc.dagger_rounds + 1):
         beta = 0.5 ** r
-        say(f"DAgger round {r}/{lc.dagger_rounds}: the clone drives {lc.dagger_episodes} episodes, idm labels "
+        say(f"DAgger round {r}/{lc.dagger_rounds}: the clone drives {lc.dagger_episodes} episodes, {lc.pretrain_expert} labels "
             f"(its own action executed at rate {beta:.2f})")
         driver = PolicyRef.of_network(net.cpu(), f"pretrain-dagger-{r}")
         d_tasks = nominal_tasks(nominal, lc.dagger_episodes, offset=offset)
         offset += math.ceil(lc.dagger_episodes / len(nominal))
         td, d_sum = collect(d_tasks, driver=driver, beta=beta, coin_seed=lc.seed + r, processes=lc.processes,
-                            extra_families=cfg.scenarios.extra, progress=_phase(progress, f"dagger {r}"))
+                            extra_families=cfg.scenarios.extra, progress=_phase(progress, f"dagger {r}"),
+                            expert=lc.pretrain_expert)
         td["episode"] = td["episode"] + 10_000 * r
         train = torch.cat([train, td])
         history += fit_bc(net, train, epochs=lc.pretrain_epochs, lr=lc.pretrain_lr, batch_size=lc.batch_size,
@@ -254,11 +258,11 @@ def publish_pretrain(cfg: CorevlaConfig, registry: Registry, plan: PretrainPlan,
     ``pretrain``, the data manifest) and, with ``set_champion``, make it ``champion`` when the
     registry has none (the learner role leaves that to the controller: only it moves ``champion``)."""
     lc = cfg.learner
-    save_demos(cfg, demos.demos, demos.summaries, plan.nominal)
+    save_demos(cfg, demos.demos, demos.summaries, plan.nominal, lc.pretrain_expert)
     hyper = {"epochs": lc.pretrain_epochs, "lr": lc.pretrain_lr, "batch_size": lc.batch_size, "seed": lc.seed,
              "dagger_rounds": lc.dagger_rounds, "dagger_episodes": lc.dagger_episodes, "device": plan.device,
              "fine_tuning": "full"}
-    manifest = {"demonstrations": {"demonstrator": "idm", "episodes": plan.episodes, "held_out": plan.held_out,
+    manifest = {"demonstrations": {"demonstrator": lc.pretrain_expert, "episodes": plan.episodes, "held_out": plan.held_out,
                                    "states": demos.states, "families": [f.name for f in plan.nominal],
                                    "seed_set": "collection", "tasks": [list(t) for t in plan.tasks]},
                 "dagger": fit.dagger}

@@ -408,6 +408,24 @@ def test_pretrain_publishes_v1_as_champion_with_lineage(trained):
     assert manifest["kind"] == "demonstrations" and data.batch_size[0] > 0
 
 
+def test_the_pre_stage_may_clone_the_oracle_instead_of_idm(tmp_path):
+    """``learner.pretrain_expert=oracle``: the oracle drives the demonstrations and labels the DAgger
+    states, and the lineage and the kept demonstrations say so."""
+    from learner.pretrain import plan_pretrain, run_pretrain
+
+    cfg = load_config(None, [f"run.workdir={tmp_path}", *SMALL, "learner.pretrain_expert=oracle",
+                             "learner.dagger_episodes=2", "learner.processes=1"])
+    with RegistryStore(cfg.registry.store_root(tmp_path)) as store:
+        run_pretrain(cfg, store, episodes=4)
+        rec = store.resolve("@champion")
+    assert rec.data_manifest["demonstrations"]["demonstrator"] == "oracle"
+    assert rec.config["learner"]["pretrain_expert"] == "oracle"
+    data, manifest = load_dataset(tmp_path / "learner" / "demos")
+    assert manifest["demonstrator"] == "oracle"
+    oracle, _ = collect(plan_pretrain(cfg, episodes=4).tasks, expert="oracle")
+    assert torch.equal(data["action"], oracle["action"])  # the oracle's own labels, state by state
+
+
 def test_pairs_from_real_takeovers_replay_the_episode(trained):
     from learner.pairs import build_pairs
 
