@@ -195,27 +195,41 @@ def job_loop(base: str, wd: str, method: str, seed: int, rounds: int, takeovers:
             "rounds": [r.model_dump(mode="json") for r in state.rounds]}
 
 
-def job_eval(registry_root: str | None, label: str, seeds: int, out: str, given: tuple[str, ...] = ()) -> dict:
-    """``label`` on the first ``seeds`` report seeds of every family (cached in ``out``)."""
+def job_eval(registry_root: str | None, label: str, seeds: int, out: str, given: tuple[str, ...] = (),
+             nominal_seeds: int | None = None) -> dict:
+    """``label`` on the first ``seeds`` report seeds of every family, the nominal ones on their first
+    ``nominal_seeds`` (None: ``seeds``) (cached in ``out``, for these counts)."""
     out_p = Path(out)
+    nominal_seeds = nominal_seeds or seeds
     if out_p.is_file():
-        return json.loads(out_p.read_text())
+        doc = json.loads(out_p.read_text())
+        if doc.get("seeds", seeds) == seeds and doc.get("nominal_seeds", seeds) == nominal_seeds:
+            return doc
     from corevla.config import load_config
+    from corevla.scenarios.suite import FamilyKind, ScenarioSuite
     from orchestrator.bench import Suite, resolve_policy, run_bench
     from registry.store import RegistryStore
 
     _single_thread()
     cfg = load_config(None, [*given, "learner.processes=1"])
+    scenarios = ScenarioSuite.default(cfg.scenarios.extra)
+    nominal = [f.name for f in scenarios.by_kind(FamilyKind.NOMINAL)]
+    tail = [n for n in scenarios.names() if n not in nominal]
     registry = RegistryStore(registry_root, create=False) if registry_root else None
+    rows, wall = [], 0.0
     try:
         policy = resolve_policy(label, registry)
-        res = run_bench(cfg, policy, Suite(name=f"report-{label}", seed_set="report", seeds=seeds))
+        for families, n in ((tail, seeds), (nominal, nominal_seeds)) if nominal_seeds != seeds else ((None, seeds),):
+            res = run_bench(cfg, policy, Suite(name=f"report-{label}", seed_set="report", seeds=n,
+                                               families=families or []))
+            rows += res.rows
+            wall += res.wall_s
     finally:
         if registry is not None:
             registry.close()
-    doc = {"label": label, "registry": registry_root, "wall_s": res.wall_s,
+    doc = {"label": label, "registry": registry_root, "wall_s": wall, "seeds": seeds, "nominal_seeds": nominal_seeds,
            "rows": [{k: r[k] for k in ("family", "seed", "success", "failure_reason", "metrics") if k in r}
-                    for r in res.rows]}
+                    for r in rows]}
     out_p.parent.mkdir(parents=True, exist_ok=True)
     out_p.write_text(json.dumps(doc))
     return doc
@@ -487,7 +501,9 @@ def write_report(doc: dict, out: Path) -> None:
               "No loops in this report: the budget sweep alone (one round from v1 per budget and method, training "
               f"seed 0, on the first N takeovers of a pool collected by v1 on {', '.join(COLLECTED)})")
              + f"; held out entirely: {', '.join(HELD_OUT)}. Each cell: success over "
-             f"the {a['report_seeds']} report seeds per family of every training seed pooled, [95% Wilson interval "
+             f"the {a['report_seeds']} report seeds per family"
+             + (f" ({a['nominal_report_seeds']} per nominal family)" if a.get("nominal_report_seeds") else "")
+             + " of every training seed pooled, [95% Wilson interval "
              "across episodes]; then the mean of the per-seed rates and its [95% t-interval across seeds]. "
              "DS: the mean driving score.", "",
              "## After the last round: the champion the loop ships" if doc["methods"] else "## References", "",
@@ -693,6 +709,8 @@ def main() -> None:
     ap.add_argument("--seeds", default="0,1,2", help="training seeds (learner.seed)")
     ap.add_argument("--methods", default="dpo,bc,dpo-no-anchor")
     ap.add_argument("--report-seeds", type=int, default=20, help="report seeds per family")
+    ap.add_argument("--nominal-report-seeds", type=int, default=None,
+                    help="report seeds per nominal family (default: --report-seeds); 300 tell 99%% from 97%%")
     ap.add_argument("--budgets", default="20,60,150", help="budget sweep (empty: none)")
     ap.add_argument("--grid", default="", help=f"one-round variants at each budget: all, or some of {', '.join(GRID)}")
     ap.add_argument("--pool-episodes", type=int, default=180, help="v1 episodes that fill the takeover pool")
@@ -708,6 +726,11 @@ def main() -> None:
     seeds = [int(s) for s in args.seeds.split(",") if s != ""]
     methods = [m for m in args.methods.split(",") if m]
     budgets = [int(b) for b in args.budgets.split(",") if b]
+    from corevla.scenarios.suite import SeedSets
+
+    for flag, n in (("--report-seeds", args.report_seeds), ("--nominal-report-seeds", args.nominal_report_seeds)):
+        if n is not None and not 1 <= n <= len(SeedSets().report):
+            ap.error(f"{flag} {n}: expected 1 to {len(SeedSets().report)} (a family's report seed set)")
     grid = list(GRID) if args.grid == "all" else [g for g in args.grid.split(",") if g]
     if any(g not in GRID for g in grid):
         ap.error(f"--grid: unknown {', '.join(g for g in grid if g not in GRID)}; expected all or some of {', '.join(GRID)}")
@@ -752,8 +775,10 @@ def main() -> None:
             jobs.add(("pool",), job_pool, str(base), str(pool_wds[0]), COLLECTED, args.pool_episodes, 1001, given)
         jobs.add(("pool",), job_pool, str(base), str(pool_wds[1]), HELD_OUT, max(args.pool_episodes // 6, 10), 1002,
                  given)
-        jobs.add(("eval", "v1"), job_eval, base_root, "v1", args.report_seeds, str(evals / "v1.json"), given)
-        jobs.add(("eval", "idm"), job_eval, None, "idm", args.report_seeds, str(evals / "idm.json"), given)
+        jobs.add(("eval", "v1"), job_eval, base_root, "v1", args.report_seeds, str(evals / "v1.json"), given,
+                 args.nominal_report_seeds)
+        jobs.add(("eval", "idm"), job_eval, None, "idm", args.report_seeds, str(evals / "idm.json"), given,
+                 args.nominal_report_seeds)
         for m in methods:
             for s in seeds:
                 jobs.add(("loop", m, s), job_loop, str(base), str(work / "loops" / f"{m}-s{s}"), m, s, args.rounds,
@@ -769,7 +794,7 @@ def main() -> None:
                     if r["candidate"]:
                         key = f"{what[1]}-s{what[2]}-{r['candidate'].split('@')[-1]}"
                         jobs.add(("eval", key), job_eval, str(Path(res["workdir"]) / "registry"), r["candidate"],
-                                 args.report_seeds, str(evals / f"{key}.json"), given)
+                                 args.report_seeds, str(evals / f"{key}.json"), given, args.nominal_report_seeds)
             elif what[0] == "pool":
                 say(f"pool {res['families']}: {res['answered']} answered takeovers in {res['episodes']} episodes")
                 if res["families"] == COLLECTED:
@@ -809,7 +834,8 @@ def main() -> None:
                + "".join(f" --set {item}" for item in given))
     doc: dict = {"command": command, "machine": _machine(),
                  "args": {"rounds": args.rounds, "takeovers": args.takeovers, "seeds": seeds,
-                          "report_seeds": args.report_seeds, "budgets": budgets,
+                          "report_seeds": args.report_seeds, "nominal_report_seeds": args.nominal_report_seeds,
+                          "budgets": budgets,
                           "gate_seeds": [args.gate_look_seeds, args.gate_max_seeds], "sets": list(given)},
                  "groups": GROUPS, "prestage": prestage,
                  "references": {"idm": group_stats([load_eval("idm")]), "oracle": group_stats([load_eval("oracle")])},

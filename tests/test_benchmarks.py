@@ -434,3 +434,18 @@ def test_efficacy_set_reaches_every_loop_before_the_variant_and_a_cache_holds_on
     r = subprocess.run([sys.executable, script, "--work", str(work), "--set", "learner.pretrain_epoch=12"],
                        capture_output=True, text=True, timeout=120)
     assert r.returncode == 2 and "learner.pretrain_epoch: unknown key" in r.stderr, r.stderr
+
+
+def test_an_evaluation_may_drive_more_seeds_of_the_nominal_families(tmp_path):
+    """`--nominal-report-seeds`: real `idm` episodes, one report seed a long-tail family and three a
+    nominal one; the cache holds for those counts and is redone for others."""
+    out = tmp_path / "idm.json"
+    doc = efficacy.job_eval(None, "idm", 1, str(out), (), 3)
+    counts = {f: sum(r["family"] == f for r in doc["rows"]) for f in {r["family"] for r in doc["rows"]}}
+    assert {f: counts[f] for f in efficacy.NOMINAL} == {"highway-dense": 3, "merge-ramp": 3}
+    assert all(counts[f] == 1 for f in efficacy.COLLECTED + efficacy.HELD_OUT)
+    seeds = [r["seed"] for r in doc["rows"] if r["family"] == "merge-ramp"]
+    assert seeds == [2_000_000, 2_000_001, 2_000_002]  # the report set's first seeds
+    assert efficacy.job_eval(None, "idm", 1, str(out), (), 3) == doc  # cached
+    again = efficacy.job_eval(None, "idm", 1, str(out), (), 2)  # other counts: driven again
+    assert sum(r["family"] == "merge-ramp" for r in again["rows"]) == 2 and again["nominal_seeds"] == 2

@@ -44,7 +44,7 @@ class SeedSets:
 
     collection: range = range(0, 100_000)
     gate: range = range(1_000_000, 1_001_000)
-    report: range = range(2_000_000, 2_000_100)
+    report: range = range(2_000_000, 2_001_000)
 
     def __post_init__(self) -> None:
         sets = [self.collection, self.gate, self.report]
