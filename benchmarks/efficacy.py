@@ -37,7 +37,9 @@ steps), ``dpo-beta-0.5-steps``, ``dpo-fixed-steps`` (beta 0.1, fixed steps), ``d
 ``dpo-beta-0.5-before-6`` (beta 0.5 with ``queue.takeover_before_s=6``: the takeover starts 6 s before the
 failure); ``dpo-gate-20`` (the default method with the gate at its configured size, 20 seeds a family a look
 up to 40, whatever ``--gate-look-seeds`` and ``--gate-max-seeds`` say); ``dpo-pool-long-tail`` (the loop's
-gate pools the long-tail families on the promotion side: ``loop.gate_pool_long_tail=true``).
+gate pools the long-tail families on the promotion side: ``loop.gate_pool_long_tail=true``); ``dpo-floor-0.95``
+(the loop's gate also shows the candidate's nominal success at 0.95 or more on 300 gate seeds of each nominal
+family: ``loop.gate_nominal_floor=0.95``).
 """
 
 from __future__ import annotations
@@ -86,6 +88,8 @@ VARIANTS = {
     "dpo-gate-20": ("dpo", ["loop.gate_look_seeds=20", "loop.gate_max_seeds=40"]),
     # the gate may show the long-tail families non-inferior together (each still rejects alone)
     "dpo-pool-long-tail": ("dpo", ["loop.gate_pool_long_tail=true"]),
+    # the gate also shows the candidate's nominal success at 0.95 or more, absolute (gate.nominal_floor)
+    "dpo-floor-0.95": ("dpo", ["loop.gate_nominal_floor=0.95"]),
 }
 #: ``--grid``: one-round variants of the default (method, config overrides), run beside the
 #: budget sweep at each of ``--budgets`` on the same pool: which term or setting helps when a

@@ -151,6 +151,8 @@ def test_a_loop_variant_may_change_the_budget_and_the_gate(tmp_path):
     old = load_config(None, efficacy.loop_sets("dpo-beta-0.5", 0, 20, (10, 20)), tmp_path)
     assert (old.learner.beta, old.learner.steps_per_takeover, old.loop.gate_look_seeds) == (0.5, 0.0, 10)
     assert set(old.scenarios.mix) == set(efficacy.COLLECTED)
+    floor = load_config(None, efficacy.loop_sets("dpo-floor-0.95", 0, 20, (20, 40)), tmp_path)
+    assert (floor.loop.gate_nominal_floor, floor.loop.gate_floor_seeds, floor.learner.method.value) == (0.95, 300, "dpo")
 
 
 def test_the_sweep_reads_the_pool_from_its_export_while_another_process_owns_the_queue(tmp_path):
