@@ -28,12 +28,14 @@ from __future__ import annotations
 
 import argparse
 import json
-import platform
 import sys
 import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+from efficacy import _machine  # noqa: E402  (the machine as every efficacy report names it)
 
 RESULTS = Path(__file__).parent / "results"
 FLOORS = (0.95, 0.98, 0.99)
@@ -215,7 +217,7 @@ def main() -> None:
                + (f" --policies {args.policies}" if args.policies != "idm,oracle,v1" else "")
                + "".join(f" --pretrain {s}" for s in args.pretrain))
     doc = {"command": command, "seeds": args.seeds, "families": families, "alpha": ALPHA, "floors": list(FLOORS),
-           "machine": f"{platform.machine()}, Python {platform.python_version()}, {args.jobs} process(es)",
+           "machine": f"{_machine()}, {args.jobs} process(es)",
            "policies": rows, "pretrain": pre}
     args.out.mkdir(parents=True, exist_ok=True)
     (args.out / f"{args.name}.json").write_text(json.dumps(doc, indent=1))

@@ -451,3 +451,20 @@ def test_an_evaluation_may_drive_more_seeds_of_the_nominal_families(tmp_path):
     assert efficacy.job_eval(None, "idm", 1, str(out), (), 3) == doc  # cached
     again = efficacy.job_eval(None, "idm", 1, str(out), (), 2)  # other counts: driven again
     assert sum(r["family"] == "merge-ramp" for r in again["rows"]) == 2 and again["nominal_seeds"] == 2
+
+
+def test_the_committed_nominal_report_is_what_its_json_makes_and_the_readme_quotes_it():
+    """Nominal driving on 600 episodes a policy: the Markdown is the JSON's, the floor columns are
+    the gate's own test, and the README quotes the command and each policy's pooled figure."""
+    import nominal
+    from orchestrator.stats import floor_p
+
+    doc = json.loads((RESULTS / "nominal.json").read_text())
+    assert nominal.render(doc) == (RESULTS / "nominal.md").read_text()
+    readme = " ".join((RESULTS.parents[1] / "README.md").read_text().split())
+    assert doc["command"] in readme
+    for row in doc["policies"]:
+        p = row["pooled"]
+        assert p["n"] == 2 * doc["seeds"] == sum(f["n"] for f in row["families"].values())
+        assert p["floors"]["0.99"]["p"] == floor_p(p["successes"], p["n"], 0.99)
+        assert f"{p['successes']}/{p['n']}" in readme, row["label"]
