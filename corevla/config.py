@@ -14,6 +14,7 @@ Example:
 from __future__ import annotations
 
 import enum
+import math
 import reprlib
 from pathlib import Path
 from typing import Any, Literal
@@ -433,15 +434,42 @@ def _is_path(text: str) -> bool:
         return False
 
 
+def floor_min_episodes(floor: float, alpha: float) -> int:
+    """The fewest episodes that can show a success floor at ``alpha`` (the gate's nominal floor,
+    :func:`orchestrator.stats.floor_p`): all of them succeeding, ``floor ** n ≤ alpha``."""
+    if floor <= 0:
+        return 1
+    n = max(1, math.ceil(math.log(alpha) / math.log(floor)))
+    while floor ** n > alpha:  # guard the rounding of the logarithms
+        n += 1
+    return n
+
+
+#: the error rate of the loop's gate (the suite's default ``gate.alpha``)
+LOOP_GATE_ALPHA = 0.05
+
+
 def _loop_problems(cfg: CorevlaConfig) -> list[str]:
-    from corevla.scenarios.suite import ScenarioSuite
+    from corevla.scenarios.suite import FamilyKind, ScenarioSuite
 
     try:
-        names = ScenarioSuite.default(cfg.scenarios.extra).names()
+        suite = ScenarioSuite.default(cfg.scenarios.extra)
     except ConfigError:
         return []  # reported by semantic_problems
-    return [f"loop.gate_families.{f}: unknown scenario family; known: {', '.join(names)}"
-            for f in cfg.loop.gate_families if f not in names]
+    names, lc = suite.names(), cfg.loop
+    problems = [f"loop.gate_families.{f}: unknown scenario family; known: {', '.join(names)}"
+                for f in lc.gate_families if f not in names]
+    if lc.gate_nominal_floor > 0:
+        nominal = [f.name for f in suite.by_kind(FamilyKind.NOMINAL) if not lc.gate_families or f.name in lc.gate_families]
+        need = floor_min_episodes(lc.gate_nominal_floor, LOOP_GATE_ALPHA)
+        if not nominal:
+            problems.append(f"loop.gate_nominal_floor: {lc.gate_nominal_floor:g} needs a nominal family in the round's "
+                            f"gate; loop.gate_families {lc.gate_families} has none")
+        elif lc.gate_floor_seeds * len(nominal) < need:
+            problems.append(f"loop.gate_floor_seeds: {lc.gate_floor_seeds} seeds × {len(nominal)} nominal family(ies) "
+                            f"cannot show a nominal floor of {lc.gate_nominal_floor:g} at alpha {LOOP_GATE_ALPHA:g} even "
+                            f"with none failed: {need} episodes are needed (at least {-(-need // len(nominal))} seeds)")
+    return problems
 
 
 def _backend_problems(cfg: CorevlaConfig) -> list[str]:

@@ -24,6 +24,8 @@ from typing import Sequence
 import numpy as np
 from scipy import stats
 
+from corevla.config import floor_min_episodes  # the config checks a floor with it, before any episode
+
 
 def wilson(successes: int, n: int, confidence: float = 0.95) -> tuple[float, float]:
     """The Wilson score interval of ``successes / n`` (``(0, 1)`` when ``n`` is 0)."""
@@ -145,7 +147,7 @@ def floor_p(successes: int, n: int, floor: float) -> float:
 def floor_failures_allowed(n: int, floor: float, alpha: float) -> int:
     """The most failures in ``n`` episodes with which the floor is still shown at ``alpha``
     (−1: not even none; see :func:`floor_min_episodes`)."""
-    if n <= 0:
+    if n < floor_min_episodes(floor, alpha):
         return -1
     # floor_p(n − f, n) grows with f: the largest f with p ≤ alpha
     f = int(stats.binom.ppf(alpha, n, 1.0 - floor))  # a first guess near the quantile, then step
@@ -154,17 +156,6 @@ def floor_failures_allowed(n: int, floor: float, alpha: float) -> int:
     while f + 1 <= n and floor_p(n - f - 1, n, floor) <= alpha:
         f += 1
     return f
-
-
-def floor_min_episodes(floor: float, alpha: float) -> int:
-    """The fewest episodes that can show a success floor at ``alpha``: all of them succeeding,
-    ``floor ** n ≤ alpha``."""
-    if floor <= 0:
-        return 1
-    n = max(1, math.ceil(math.log(alpha) / math.log(floor)))
-    while floor ** n > alpha:  # guard the rounding of the logarithms
-        n += 1
-    return n
 
 
 def holm(pvalues: Sequence[float], alpha: float) -> list[bool]:

@@ -146,6 +146,30 @@ def test_a_floor_that_cannot_be_shown_is_refused_with_what_it_takes():
     assert cfg.loop.gate_nominal_floor == 0.99 and cfg.loop.gate_floor_seeds == 300
 
 
+def test_the_loops_gate_carries_the_nominal_floor_and_a_floor_it_cannot_show_is_refused_at_load():
+    from types import SimpleNamespace
+
+    from corevla.config import LOOP_GATE_ALPHA
+    from orchestrator.bench import GateSettings
+    from orchestrator.controller import Controller, RoundState
+
+    assert GateSettings().alpha == LOOP_GATE_ALPHA  # the loop's config check sizes the floor at the gate's alpha
+    cfg = load_config(None, ["loop.gate_nominal_floor=0.97", "loop.gate_floor_seeds=200"])
+    me = SimpleNamespace(cfg=cfg, scenarios=ScenarioSuite.default())  # what gate_suite reads of its controller
+    suite = Controller.gate_suite(me, RoundState(number=2, families={"cut-in": 3}))
+    assert set(suite.families) == {"highway-dense", "merge-ramp", "cut-in"}
+    assert (suite.gate.nominal_floor, suite.gate.floor_seeds) == (0.97, 200)
+    off = Controller.gate_suite(SimpleNamespace(cfg=load_config(None), scenarios=me.scenarios), RoundState(number=1))
+    assert off.gate.nominal_floor == 0.0
+    with pytest.raises(ConfigError) as info:
+        load_config(None, ["loop.gate_nominal_floor=0.99", "loop.gate_floor_seeds=100"])
+    assert "100 seeds × 2 nominal family(ies) cannot show a nominal floor of 0.99" in squash(str(info.value))
+    assert "299 episodes are needed (at least 150 seeds)" in squash(str(info.value))
+    with pytest.raises(ConfigError) as info:
+        load_config(None, ["loop.gate_nominal_floor=0.9", "loop.gate_families=[cut-in]"])
+    assert "needs a nominal family in the round's gate" in squash(str(info.value))
+
+
 # -- the scores -------------------------------------------------------------------------------
 def _det(reason, **detail):
     return Detection(reason=reason, step=1, time=0.5, severity=0.5, score=1.0, detail=detail)
