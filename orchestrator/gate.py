@@ -475,9 +475,10 @@ def render_markdown(res: GateResult) -> str:
                   + (f" at look {s.look}" if s.look else "") + "."]
     if res.floor is not None:
         f = res.floor
-        lines += ["", f"Nominal floor: {'shown' if f.shown else 'not shown'}: {f.describe()} (the exact binomial "
-                      f"test, once, at alpha {g.alpha:g}; {f.episodes} episodes driven for it alone)."
-                      + (f" Failed: {', '.join(f.failed)}." if f.failed else "")]
+        lines += ["", f"Nominal floor: {f.describe()}." if not f.tested else
+                  f"Nominal floor: {'shown' if f.shown else 'not shown'}: {f.describe()} (the exact binomial "
+                  f"test, once, at alpha {g.alpha:g}; {f.episodes} episodes driven for it alone)."
+                  + (f" Failed: {', '.join(f.failed)}." if f.failed else "")]
     return "\n".join(lines) + "\n"
 
 
