@@ -27,6 +27,21 @@ REPO = Path(__file__).resolve().parents[1]
 COREVLA = str(Path(sys.executable).with_name("corevla"))
 
 
+def stop_rerun_server(server: subprocess.Popen, timeout_s: float = 90.0) -> bool:
+    """SIGINT a ``rerun --save`` server (it then finishes its file) and wait for it; killed after
+    ``timeout_s`` (the full suite's load made 30 s short). Whether it finished on its own."""
+    import signal
+
+    server.send_signal(signal.SIGINT)
+    try:
+        server.wait(timeout=timeout_s)
+        return True
+    except subprocess.TimeoutExpired:
+        server.kill()
+        server.wait()
+        return False
+
+
 def squash(text: str) -> str:
     """Collapse all whitespace (rich may wrap long lines on stderr) into single spaces."""
     return " ".join(text.split())

@@ -21,7 +21,7 @@ from corevla.takeover import ItemState
 from registry.store import RegistryStore
 from takeover.queue_store import QueueStore
 from corevla.transport import free_port
-from tests.conftest import COREVLA, REPO, _cli_env
+from tests.conftest import COREVLA, REPO, _cli_env, stop_rerun_server
 
 PROFILE = REPO / "configs" / "test-profile.yaml"
 RERUN = Path(sys.executable).with_name("rerun")  # the viewer binary rerun-sdk installs
@@ -186,8 +186,8 @@ def test_the_serial_loop_runs_the_same_rounds_in_one_process_and_resumes(bootstr
         second = run_loop_serial(cfg.model_copy(update={"rerun": cfg.rerun.model_copy(
             update={"url": f"rerun+http://127.0.0.1:{port}/proxy"})}))
     finally:
-        server.send_signal(signal.SIGINT)
-        server.wait(timeout=30)
+        finished = stop_rerun_server(server)
+    assert finished, "the rerun server did not finish its file within 90 s of SIGINT"
     assert first.endpoint == second.endpoint == "serial"
     r1, r2 = second.rounds
     assert [r.number for r in first.rounds] == [1] and (r1.number, r2.number) == (1, 2)

@@ -30,7 +30,7 @@ from corevla.scenarios.suite import ScenarioSuite
 from corevla.takeover import Claim
 from takeover.oracle import oracle_answer
 from corevla.transport import free_port
-from tests.conftest import squash
+from tests.conftest import squash, stop_rerun_server
 
 DETECTORS = CorevlaConfig().detectors
 RERUN = Path(sys.executable).with_name("rerun")  # the viewer binary rerun-sdk installs
@@ -201,8 +201,8 @@ def test_a_run_streams_its_actors_live_to_a_viewer(cli, tmp_path):
                 "--rerun-url", f"rerun+http://127.0.0.1:{port}/proxy", timeout=300)
         assert r.returncode == 0, r.stderr[-3000:]
     finally:
-        server.send_signal(2)  # SIGINT: the server finishes the file
-        server.wait(timeout=30)
+        finished = stop_rerun_server(server)
+    assert finished, "the rerun server did not finish its file within 90 s of SIGINT"
     entities = {c.entity_path for c in RrdReader(saved).stream().to_chunks()}
     assert {"/actors/actor-0/world/vehicles", "/actors/actor-0/world/lanes", "/actors/actor-0/speed",
             "/actors/actor-0/log"} <= entities, sorted(entities)
