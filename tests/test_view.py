@@ -191,9 +191,11 @@ def test_a_run_streams_its_actors_live_to_a_viewer(cli, tmp_path):
     """``corevla run --rerun --rerun-url``: a Rerun server on loopback saving what it receives."""
     if not RERUN.is_file():
         pytest.skip(f"the rerun binary is not beside {sys.executable} (rerun-sdk installs it there)")
-    port, saved = free_port(), tmp_path / "live.rrd"
-    server = subprocess.Popen([str(RERUN), "--save", str(saved), "--port", str(port), "--bind", "127.0.0.1"],
-                              stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    port, saved, log = free_port(), tmp_path / "live.rrd", tmp_path / "rerun.log"
+    # its log goes to a file: a pipe nobody reads fills up and blocks the server, which then never exits
+    with open(log, "wb") as err:  # the server holds its own copy of the descriptor
+        server = subprocess.Popen([str(RERUN), "--save", str(saved), "--port", str(port), "--bind", "127.0.0.1"],
+                                  stdout=subprocess.DEVNULL, stderr=err)
     try:
         time.sleep(1.0)
         r = cli("run", "--collect-only", "--episodes", "1", "--actors", "1", "--workdir", tmp_path / "wd",
@@ -202,7 +204,7 @@ def test_a_run_streams_its_actors_live_to_a_viewer(cli, tmp_path):
         assert r.returncode == 0, r.stderr[-3000:]
     finally:
         finished = stop_rerun_server(server)
-    assert finished, "the rerun server did not finish its file within 90 s of SIGINT"
+    assert finished, f"the rerun server did not finish its file within 90 s of SIGINT: {log.read_text()[-2000:]}"
     entities = {c.entity_path for c in RrdReader(saved).stream().to_chunks()}
     assert {"/actors/actor-0/world/vehicles", "/actors/actor-0/world/lanes", "/actors/actor-0/speed",
             "/actors/actor-0/log"} <= entities, sorted(entities)
