@@ -27,19 +27,22 @@ REPO = Path(__file__).resolve().parents[1]
 COREVLA = str(Path(sys.executable).with_name("corevla"))
 
 
-def stop_rerun_server(server: subprocess.Popen, timeout_s: float = 90.0) -> bool:
-    """SIGINT a ``rerun --save`` server (it then finishes its file) and wait for it; killed after
-    ``timeout_s`` (the full suite's load made 30 s short). Whether it finished on its own."""
+def stop_rerun_server(server: subprocess.Popen, timeout_s: float = 30.0) -> bool:
+    """Stop a ``rerun --save`` server so that it finishes its file: SIGINT, then SIGTERM (a pytest
+    worker may leave SIGINT ignored in its children), each given ``timeout_s``; killed after that.
+    Whether it exited on a signal it could handle."""
     import signal
 
-    server.send_signal(signal.SIGINT)
-    try:
-        server.wait(timeout=timeout_s)
-        return True
-    except subprocess.TimeoutExpired:
-        server.kill()
-        server.wait()
-        return False
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        server.send_signal(sig)
+        try:
+            server.wait(timeout=timeout_s)
+            return True
+        except subprocess.TimeoutExpired:
+            continue
+    server.kill()
+    server.wait()
+    return False
 
 
 def squash(text: str) -> str:

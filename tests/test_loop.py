@@ -187,7 +187,7 @@ def test_the_serial_loop_runs_the_same_rounds_in_one_process_and_resumes(bootstr
             update={"url": f"rerun+http://127.0.0.1:{port}/proxy"})}))
     finally:
         finished = stop_rerun_server(server)
-    assert finished, "the rerun server did not finish its file within 90 s of SIGINT"
+    assert finished, "the rerun server did not stop on SIGINT or SIGTERM"
     assert first.endpoint == second.endpoint == "serial"
     r1, r2 = second.rounds
     assert [r.number for r in first.rounds] == [1] and (r1.number, r2.number) == (1, 2)

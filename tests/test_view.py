@@ -204,7 +204,7 @@ def test_a_run_streams_its_actors_live_to_a_viewer(cli, tmp_path):
         assert r.returncode == 0, r.stderr[-3000:]
     finally:
         finished = stop_rerun_server(server)
-    assert finished, f"the rerun server did not finish its file within 90 s of SIGINT: {log.read_text()[-2000:]}"
+    assert finished, f"the rerun server did not stop on SIGINT or SIGTERM: {log.read_text()[-2000:]}"
     entities = {c.entity_path for c in RrdReader(saved).stream().to_chunks()}
     assert {"/actors/actor-0/world/vehicles", "/actors/actor-0/world/lanes", "/actors/actor-0/speed",
             "/actors/actor-0/log"} <= entities, sorted(entities)
