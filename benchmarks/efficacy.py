@@ -64,6 +64,8 @@ COLLECTED = ["stalled-reveal", "cut-in", "hard-brake", "construction-zone", "mer
 HELD_OUT = ["sudden-obstacle", "jam-tail"]
 NOMINAL = ["highway-dense", "merge-ramp"]
 GROUPS = {"collected": COLLECTED, "held-out": HELD_OUT, "nominal": NOMINAL}
+#: ``dpo-collect-nominal``: the actors' weight of each nominal family against 1 for each collected one
+NOMINAL_WEIGHT = 20
 
 
 def _log(path: Path):
@@ -90,6 +92,11 @@ VARIANTS = {
     "dpo-pool-long-tail": ("dpo", ["loop.gate_pool_long_tail=true"]),
     # the gate also shows the candidate's nominal success at 0.95 or more, absolute (gate.nominal_floor)
     "dpo-floor-0.95": ("dpo", ["loop.gate_nominal_floor=0.95"]),
+    # the actors also drive the nominal families, 20 times as often as each collected family
+    # (v1 flags about 5% of nominal episodes, 70% of collected ones): the loop also learns from
+    # its nominal failures, on the same budget
+    "dpo-collect-nominal": ("dpo", ["scenarios.mix={" + ", ".join(
+        [f"{f}: 1" for f in COLLECTED] + [f"{f}: {NOMINAL_WEIGHT}" for f in NOMINAL]) + "}"]),
 }
 #: ``--grid``: one-round variants of the default (method, config overrides), run beside the
 #: budget sweep at each of ``--budgets`` on the same pool: which term or setting helps when a
