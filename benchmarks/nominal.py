@@ -13,8 +13,9 @@ default ``gate.floor_seeds``) for:
   other configs: ``--pretrain LABEL=KEY.PATH=VALUE[,KEY.PATH=VALUE...]`` (repeatable), each trained
   in ``--work``/LABEL and cached there.
 
-For each: success with its Wilson 95% interval, per family and pooled, the failures by reason, and
-for the floors 0.95, 0.98 and 0.99 the p-value of the gate's floor test
+For each: success with its Wilson 95% interval, per family and pooled, the failures by reason, what
+ended each failed episode (driven again, the same episode: its last lane change, and whether ``idm``
+would have made it in that state; not for the oracle), and for the floors 0.95, 0.98 and 0.99 the p-value of the gate's floor test
 (:func:`orchestrator.stats.floor_p`, H0: success < floor) on these episodes and whether it is shown
 at alpha 0.05. Writes ``--name``.md and ``--name``.json under ``--out``.
 
@@ -53,6 +54,57 @@ def _oracle_episode(task: tuple[str, int]) -> dict:
     res = run_episode(w["suite"].get(family), int(seed), LookaheadPlanner(), w["detectors"])
     return {"family": family, "seed": int(seed), "success": bool(res.success),
             "failure_reason": res.failure_reason.value if res.failure_reason else None, "steps": int(res.steps)}
+
+
+def _anatomy(task: tuple[str, int]) -> dict:
+    """One failed episode driven again by the pool worker's policy (deterministic: the same
+    episode), and its last lane change checked against ``idm`` in the state it was taken in."""
+    from corevla.episode.evaluate import worker_state
+    from corevla.episode.rollout import run_episode
+    from corevla.policy.builtin import LANE_LEFT, LANE_RIGHT, IDMPolicy
+
+    family, seed = task
+    w = worker_state()
+    fam = w["suite"].get(family)
+    res = run_episode(fam, int(seed), w["policy"], w["detectors"])
+    actions = list(res.replay_key.actions)
+    changes = [k for k, a in enumerate(actions) if a in (LANE_LEFT, LANE_RIGHT)]
+    if not changes:
+        return {"family": family, "seed": int(seed), "lane_change": None, "idm_agrees": None, "step": None}
+    last = changes[-1]
+    env, obs = fam.make_env(int(seed), config=res.replay_key.config)
+    for a in actions[:last]:
+        obs, *_ = env.step(a)
+    said = IDMPolicy().act(obs, env.unwrapped).action
+    env.close()
+    return {"family": family, "seed": int(seed), "lane_change": "left" if actions[last] == LANE_LEFT else "right",
+            "idm_agrees": said == actions[last], "step": last, "steps": len(actions)}
+
+
+def anatomy(label: str, ref, doc: dict, jobs: int, cache: Path, say) -> dict:
+    """What ended each failed episode of ``doc``: its last lane change, and whether ``idm`` would
+    have made it in that state (cached in ``cache``)."""
+    from corevla.episode.evaluate import run_pool
+
+    failed = [(r["family"], r["seed"]) for r in doc["rows"] if not r["success"]]
+    if cache.is_file():
+        got = json.loads(cache.read_text())
+        if got.get("tasks") == [list(t) for t in failed]:
+            return got
+    say(f"{label}: the last lane change of {len(failed)} failed episodes")
+    rows = run_pool(_anatomy, failed, policy=ref, processes=jobs)
+    got = {"tasks": [list(t) for t in failed], "rows": rows}
+    cache.write_text(json.dumps(got))
+    return got
+
+
+def _anatomy_counts(got: dict) -> dict:
+    rows = got["rows"]
+    unsafe = [r for r in rows if r["lane_change"] and not r["idm_agrees"]]
+    return {"failed": len(rows), "no_lane_change": sum(r["lane_change"] is None for r in rows),
+            "idm_would_too": sum(bool(r["lane_change"]) and bool(r["idm_agrees"]) for r in rows),
+            "idm_would_not": len(unsafe), "idm_would_not_first_decision": sum(r["step"] == 0 for r in unsafe),
+            "idm_would_not_left": sum(r["lane_change"] == "left" for r in unsafe)}
 
 
 def pretrained(work: Path, label: str, sets: list[str], say) -> Path:
@@ -103,7 +155,7 @@ def drive(label: str, ref, oracle: bool, tasks: list[tuple[str, int]], jobs: int
     return doc
 
 
-def summarise(doc: dict, families: list[str]) -> dict:
+def summarise(doc: dict, families: list[str], why: dict | None = None) -> dict:
     from orchestrator.stats import floor_p, wilson
 
     def part(rows: list[dict]) -> dict:
@@ -122,7 +174,8 @@ def summarise(doc: dict, families: list[str]) -> dict:
                                    "shown": floor_p(pooled["successes"], pooled["n"], f) <= ALPHA} for f in FLOORS}
     return {"label": doc["label"], "wall_s": doc["wall_s"], "pooled": pooled,
             "families": {f: part([r for r in rows if r["family"] == f]) for f in families},
-            "failed": [f"{r['family']}/{r['seed']}" for r in rows if not r["success"]]}
+            "failed": [f"{r['family']}/{r['seed']}" for r in rows if not r["success"]],
+            "anatomy": _anatomy_counts(why) if why else None, "anatomy_rows": why["rows"] if why else None}
 
 
 def render(doc: dict) -> str:
@@ -143,6 +196,16 @@ def render(doc: dict) -> str:
         why = ", ".join(f"{k} {v}" for k, v in p["failures"].items()) or "none"
         lines.append(f"| {row['label']} | " + " | ".join(cells) + f" | {p['successes']}/{p['n']} {p['rate']:.1%} "
                      f"[{p['low']:.1%}, {p['high']:.1%}] | {why} | " + " | ".join(fl) + " |")
+    told = [row for row in doc["policies"] if row.get("anatomy")]
+    if told:
+        lines += ["", "What ended the failed episodes: each was driven again (the same episode) and its last lane "
+                  "change checked against `idm` in the state the policy took it in.", "",
+                  "| policy | failed | a lane change idm would not make (at the first decision; to the left) "
+                  "| a lane change idm makes too | no lane change |", "|---|---|---|---|---|"]
+        for row in told:
+            a = row["anatomy"]
+            lines.append(f"| {row['label']} | {a['failed']} | {a['idm_would_not']} ({a['idm_would_not_first_decision']}; "
+                         f"{a['idm_would_not_left']}) | {a['idm_would_too']} | {a['no_lane_change']} |")
     lines += ["", "Pre-stages: " + "; ".join(f"`{k}`: {', '.join(v['sets']) or 'the default config'} "
                                               f"({v['version']}, trained in {v['wall_s']:.0f} s)"
                                               for k, v in doc["pretrain"].items()) + "."]
@@ -198,8 +261,10 @@ def main() -> None:
     try:
         for label in [p for p in wanted if p != "v1"]:
             ref = None if label == "oracle" else PolicyRef.builtin(label)
-            rows.append(summarise(drive(label, ref, label == "oracle", tasks, args.jobs,
-                                        args.work / "episodes" / f"{label}.json", say), families))
+            doc = drive(label, ref, label == "oracle", tasks, args.jobs, args.work / "episodes" / f"{label}.json", say)
+            why = None if label == "oracle" else anatomy(label, ref, doc, args.jobs,
+                                                         args.work / "episodes" / f"{label}-anatomy.json", say)
+            rows.append(summarise(doc, families, why))
         for label, sets in pretrain_sets.items():
             wd = pretrained(args.work, label, sets, say)
             marker = json.loads((wd / "pretrain.json").read_text())
@@ -209,8 +274,9 @@ def main() -> None:
                 ref = resolve_policy(marker["version"], reg).ref
             finally:
                 reg.close()
-            rows.append(summarise(drive(label, ref, False, tasks, args.jobs,
-                                        args.work / "episodes" / f"{label}.json", say), families))
+            doc = drive(label, ref, False, tasks, args.jobs, args.work / "episodes" / f"{label}.json", say)
+            why = anatomy(label, ref, doc, args.jobs, args.work / "episodes" / f"{label}-anatomy.json", say)
+            rows.append(summarise(doc, families, why))
     except CorevlaError as exc:
         raise SystemExit(f"error: {exc}") from None
     command = ("python benchmarks/nominal.py" + (f" --seeds {args.seeds}" if args.seeds != 300 else "")

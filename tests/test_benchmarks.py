@@ -153,6 +153,9 @@ def test_a_loop_variant_may_change_the_budget_and_the_gate(tmp_path):
     assert set(old.scenarios.mix) == set(efficacy.COLLECTED)
     floor = load_config(None, efficacy.loop_sets("dpo-floor-0.95", 0, 20, (20, 40)), tmp_path)
     assert (floor.loop.gate_nominal_floor, floor.loop.gate_floor_seeds, floor.learner.method.value) == (0.95, 300, "dpo")
+    both = load_config(None, efficacy.loop_sets("dpo-collect-nominal", 0, 20, (20, 40)), tmp_path)
+    assert both.scenarios.mix == {**{f: 1.0 for f in efficacy.COLLECTED},
+                                  **{f: float(efficacy.NOMINAL_WEIGHT) for f in efficacy.NOMINAL}}
 
 
 def test_the_sweep_reads_the_pool_from_its_export_while_another_process_owns_the_queue(tmp_path):
@@ -321,7 +324,7 @@ def test_the_committed_efficacy_report_is_what_its_json_makes_and_the_readme_quo
                                   "efficacy-pretrain-40-gate-20", "efficacy-pretrain-40-gate-80", "efficacy-epochs-60",
                                   "efficacy-rerun", "efficacy-takeovers-60", "efficacy-takeovers-60-gate-20",
                                   "efficacy-takeovers-60-pool-long-tail", "efficacy-takeovers-150-pool-long-tail",
-                                  "efficacy-floor-0.95"])
+                                  "efficacy-floor-0.95", "efficacy-collect-nominal"])
 def test_the_committed_efficacy_studies_are_what_their_json_makes_and_the_readme_names_them(tmp_path, name):
     """The budget sweep, the grid and the loop at the default gate: each Markdown is its JSON's,
     and the README quotes the command that made it."""
@@ -454,14 +457,21 @@ def test_an_evaluation_may_drive_more_seeds_of_the_nominal_families(tmp_path):
     assert sum(r["family"] == "merge-ramp" for r in again["rows"]) == 2 and again["nominal_seeds"] == 2
 
 
-def test_the_committed_nominal_report_is_what_its_json_makes_and_the_readme_quotes_it():
+@pytest.mark.parametrize("name", ["nominal", "nominal-prestage"])
+def test_the_committed_nominal_report_is_what_its_json_makes_and_the_readme_quotes_it(name):
     """Nominal driving on 600 episodes a policy: the Markdown is the JSON's, the floor columns are
-    the gate's own test, and the README quotes the command and each policy's pooled figure."""
+    the gate's own test, the anatomy of the failures counts every failed episode once, and the
+    README quotes the command and each policy's pooled figure."""
     import nominal
     from orchestrator.stats import floor_p
 
-    doc = json.loads((RESULTS / "nominal.json").read_text())
-    assert nominal.render(doc) == (RESULTS / "nominal.md").read_text()
+    doc = json.loads((RESULTS / f"{name}.json").read_text())
+    assert nominal.render(doc) == (RESULTS / f"{name}.md").read_text()
+    for row in doc["policies"]:
+        if row.get("anatomy"):
+            a = row["anatomy"]
+            assert a["failed"] == len(row["failed"]) == a["no_lane_change"] + a["idm_would_too"] + a["idm_would_not"]
+            assert [f"{r['family']}/{r['seed']}" for r in row["anatomy_rows"]] == row["failed"]
     readme = " ".join((RESULTS.parents[1] / "README.md").read_text().split())
     assert doc["command"] in readme
     for row in doc["policies"]:
@@ -469,3 +479,28 @@ def test_the_committed_nominal_report_is_what_its_json_makes_and_the_readme_quot
         assert p["n"] == 2 * doc["seeds"] == sum(f["n"] for f in row["families"].values())
         assert p["floors"]["0.99"]["p"] == floor_p(p["successes"], p["n"], 0.99)
         assert f"{p['successes']}/{p['n']}" in readme, row["label"]
+
+
+def test_the_anatomy_of_a_failed_episode_is_its_last_lane_change_checked_against_idm(tmp_path):
+    """Real `random` episodes (a policy that changes lanes into traffic): each failed one is
+    driven again and its last lane change found and put to `idm` in the state it was taken in."""
+    import nominal
+    from corevla.episode.evaluate import PolicyRef, evaluate
+
+    ref = PolicyRef.builtin("random")
+    tasks = [("highway-dense", 1_000_000 + i) for i in range(6)]
+    doc = {"rows": evaluate(ref, tasks, processes=1)}
+    failed = [r for r in doc["rows"] if not r["success"]]
+    assert failed, "random drives every one of these seeds: pick others"
+    got = nominal.anatomy("random", ref, doc, 1, tmp_path / "why.json", lambda _: None)
+    assert [(r["family"], r["seed"]) for r in got["rows"]] == [(r["family"], r["seed"]) for r in failed]
+    for row, ep in zip(got["rows"], failed):
+        if row["lane_change"] is None:
+            assert row["idm_agrees"] is None
+        else:
+            assert row["lane_change"] in ("left", "right") and isinstance(row["idm_agrees"], bool)
+            assert 0 <= row["step"] < row["steps"] == ep["steps"]
+    counts = nominal._anatomy_counts(got)
+    assert counts["failed"] == len(failed) == (counts["no_lane_change"] + counts["idm_would_too"]
+                                               + counts["idm_would_not"])
+    assert nominal.anatomy("random", ref, doc, 1, tmp_path / "why.json", None) == got  # from the cache
