@@ -3,7 +3,8 @@
 Every method starts from the same pre-stage checkpoint (the default ``corevla pretrain``, v1,
 deterministic; ``--set`` overrides its config and every loop's, e.g. ``learner.pretrain_epochs=40``) and runs ``--rounds`` rounds of the real loop (:func:`orchestrator.launch.run_loop_serial`:
 the controller, the actors on ``registry:@champion``, the oracle worker, the learner and the
-sequential gate, each loop in a process of its own) with ``--takeovers`` takeovers a round,
+sequential gate, each loop in a process of its own, its rounds fitted on one thread: ``learner.threads=1``,
+as every committed run was) with ``--takeovers`` takeovers a round,
 collecting on the *collected* long-tail families only, for each training seed. The *held-out*
 long-tail families are never collected, gated or tuned on. Then every round's candidate (and so
 the champion after every round) is driven on the report seeds of every family (never used for
@@ -179,7 +180,7 @@ def loop_sets(method: str, seed: int, takeovers: int, gate: tuple[int, int], giv
     variant's (last, so that a variant may also change the budget or the gate)."""
     learner_method, extra = VARIANTS.get(method, (method, []))
     return [f"learner.method={learner_method}", f"learner.seed={seed}", f"loop.takeovers={takeovers}",
-            "learner.processes=1", "actor.count=1", "actor.record=false", "run.serial=true", _mix(COLLECTED),
+            "learner.processes=1", "learner.threads=1", "actor.count=1", "actor.record=false", "run.serial=true", _mix(COLLECTED),
             f"loop.gate_look_seeds={gate[0]}", f"loop.gate_max_seeds={gate[1]}", *given, *extra]
 
 
@@ -352,7 +353,7 @@ def job_sweep(base: str, pool_wd: str, wd: str, method: str, budget: int, seeds:
     if done.is_file():
         return json.loads(done.read_text())
     _seed_workdir(Path(base), wd_p)
-    cfg = load_config(None, [*given, f"learner.method={method}", "learner.processes=1", *sets]
+    cfg = load_config(None, [*given, f"learner.method={method}", "learner.processes=1", "learner.threads=1", *sets]
                       + ([f"learner.epochs={epochs}"] if epochs else []), wd_p)
     takeovers = pool_takeovers(Path(pool_wd), COLLECTED)[:budget]
     registry = wiring.open_registry_store(cfg)

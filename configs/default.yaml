@@ -101,6 +101,7 @@ learner:
   device: cpu
   seed: 0
   processes: 2
+  threads: 2
   batch_size: 256
   pretrain_expert: idm
   demo_episodes: 120

@@ -249,6 +249,7 @@ class LearnerSection(_Frozen):
     device: str = Field("cpu", pattern=r"^(cpu|cuda(:[0-9]+)?)$", description="torch device for training: cpu, cuda or cuda:N")
     seed: int = Field(0, ge=0, description="training seed: the same seed and data give the same weights")
     processes: int = Field(2, ge=1, le=64, description="processes that collect demonstrations and evaluate")
+    threads: int = Field(2, ge=1, le=256, description="torch threads of the pre-stage and of a round (fitting, and what they drive in this process): the same seed and data give the same weights on every machine only at the same count (corevla.numerics)")
     batch_size: int = Field(256, ge=1, description="minibatch size (states or pairs)")
     # pre-stage (behaviour cloning from the idm demonstrator on nominal collection seeds, then DAgger)
     pretrain_expert: Literal["idm", "oracle"] = Field("idm", description="the pre-stage's demonstrator, who drives the demonstrations and labels the DAgger states: idm, or the lookahead oracle (idm overridden where its lookahead foresees a failure; about 2.5 times slower to label)")

@@ -403,6 +403,8 @@ def test_pretrain_publishes_v1_as_champion_with_lineage(trained):
     assert rec.data_manifest["demonstrations"]["demonstrator"] == "idm"
     assert rec.data_manifest["dagger"][0]["states"] > 0
     assert rec.spec["observation"]["frames"] == F
+    assert rec.hyperparams["threads"] == trained["cfg"].learner.threads  # how it was fitted (corevla.numerics)
+    assert rec.hyperparams["cpu_kernels"] == torch.backends.cpu.get_cpu_capability()
     store.close()
     data, manifest = load_dataset(trained["workdir"] / "learner" / "demos")
     assert manifest["kind"] == "demonstrations" and data.batch_size[0] > 0
@@ -468,6 +470,7 @@ def test_round_publishes_a_candidate_whose_lineage_names_parent_and_takeovers(tr
         assert rec.parents == ["policy@v1"] and rec.producer == "learner" and rec.round == 1
         assert [t["id"] for t in rec.data_manifest["takeovers"]] == [r.episode_id for r in trained["records"]]
         assert rec.hyperparams["anchor"] == 1.0 and rec.hyperparams["kl"] == 1.0 and rec.tags["method"] == "dpo"
+        assert rec.hyperparams["threads"] == cfg.learner.threads and rec.hyperparams["cpu_kernels"]
         for key in ("train/rewards/accuracies", "train/rewards/margins", "train/logps/chosen", "train/kl",
                     "retention/agreement", "pairs/chosen_greedy"):
             assert key in rec.metrics
