@@ -325,7 +325,7 @@ def test_the_committed_efficacy_report_is_what_its_json_makes_and_the_readme_quo
                                   "efficacy-rerun", "efficacy-takeovers-60", "efficacy-takeovers-60-gate-20",
                                   "efficacy-takeovers-60-pool-long-tail", "efficacy-takeovers-150-pool-long-tail",
                                   "efficacy-floor-0.95", "efficacy-collect-nominal",
-                                  "efficacy-pretrain-dagger"])
+                                  "efficacy-pretrain-dagger", "efficacy-pretrain-dagger-pool"])
 def test_the_committed_efficacy_studies_are_what_their_json_makes_and_the_readme_names_them(tmp_path, name):
     """The budget sweep, the grid and the loop at the default gate: each Markdown is its JSON's,
     and the README quotes the command that made it."""
