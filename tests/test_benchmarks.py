@@ -505,3 +505,16 @@ def test_the_anatomy_of_a_failed_episode_is_its_last_lane_change_checked_against
     assert counts["failed"] == len(failed) == (counts["no_lane_change"] + counts["idm_would_too"]
                                                + counts["idm_would_not"])
     assert nominal.anatomy("random", ref, doc, 1, tmp_path / "why.json", None) == got  # from the cache
+
+
+def test_the_long_tail_profile_is_the_configuration_its_study_measured(tmp_path):
+    """``configs/long-tail.yaml`` is the committed study's ``--set`` overrides plus its variant's
+    (the pooled long-tail gate), and nothing else."""
+    from corevla.config import load_config
+
+    doc = json.loads((RESULTS / "efficacy-pretrain-dagger-pool.json").read_text())
+    profile = load_config(RESULTS.parents[1] / "configs" / "long-tail.yaml", [], tmp_path)
+    measured = load_config(None, [*doc["args"]["sets"], *efficacy.VARIANTS["dpo-pool-long-tail"][1]], tmp_path)
+    assert profile == measured
+    assert profile != load_config(None, [], tmp_path)
+    assert doc["args"]["seeds"] == [0, 1, 2] and "dpo-pool-long-tail" in doc["methods"]
