@@ -6,10 +6,13 @@ same order. On a CPU, two things change that order between machines:
 - the kernels ATen picks for the CPU: AVX-512 ones where the CPU has it, AVX2 ones elsewhere.
   The two round differently, and a pre-stage fitted with one drives differently from one fitted
   with the other (closed-loop DAgger rounds amplify the last bit). :func:`pin_cpu_kernels`,
-  run when ``corevla`` is imported, asks torch for the AVX2 kernels on x86-64 (every x86-64 CPU
-  of the last decade has them), unless ``ATEN_CPU_CAPABILITY`` is set already;
+  run when ``corevla`` is imported, asks torch (and MKL, for its matrix products) for the AVX2
+  kernels on x86-64 (every x86-64 CPU of the last decade has them), unless
+  ``ATEN_CPU_CAPABILITY`` (``MKL_ENABLE_INSTRUCTIONS``) is set already;
 - the threads of a fit: BLAS splits a product's sums across them. The pre-stage and the
   learner's rounds fit on ``learner.threads`` threads (:func:`fit_threads`), not one per core.
+
+A version records both (:func:`record`).
 
 Other architectures (aarch64) have kernels of their own: their weights agree with each other,
 not with x86-64's. A GPU fit is reproducible on one device at most.
@@ -38,10 +41,10 @@ def x86_64() -> bool:
 
 
 def pin_cpu_kernels() -> None:
-    """Ask torch for the AVX2 kernels on x86-64 (inherited by the processes this one starts).
+    """Ask torch and MKL for the AVX2 kernels on x86-64 (inherited by the processes this one starts).
 
     Takes effect where torch has run no kernel yet in this process (importing it runs none);
-    an explicit ``ATEN_CPU_CAPABILITY`` is left as it is.
+    an explicit ``ATEN_CPU_CAPABILITY`` or ``MKL_ENABLE_INSTRUCTIONS`` is left as it is.
     """
     if x86_64():
         os.environ.setdefault(CAPABILITY_ENV, PINNED_CAPABILITY)
@@ -70,15 +73,21 @@ def check_cpu_kernels() -> str:
     return cap
 
 
+def record(threads: int) -> dict:
+    """What a version records beside its weights: the kernels and the threads they were fitted with."""
+    return {"threads": threads, "cpu_kernels": cpu_capability()}
+
+
 @contextmanager
-def fit_threads(threads: int) -> Iterator[dict]:
-    """Run the body on ``threads`` torch threads (restored after); yields what to record beside
-    the weights: the kernels and the threads they were fitted with."""
+def fit_threads(threads: int) -> Iterator[None]:
+    """Run the body on ``threads`` torch threads (restored after), warning first when the
+    kernels are not the pinned ones (:func:`check_cpu_kernels`)."""
     import torch
 
+    check_cpu_kernels()
     before = torch.get_num_threads()
     torch.set_num_threads(threads)
     try:
-        yield {"cpu_kernels": check_cpu_kernels(), "threads": threads}
+        yield
     finally:
         torch.set_num_threads(before)

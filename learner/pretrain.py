@@ -35,7 +35,7 @@ from tensordict import TensorDict
 from corevla.config import CorevlaConfig
 from corevla.episode.evaluate import PolicyRef, evaluate, gate_tasks, success_table
 from corevla.errors import BadInputError, CorevlaError
-from corevla.numerics import cpu_capability, fit_threads
+from corevla import numerics
 from corevla.policy.checkpoint import weights_bytes
 from corevla.policy.network import PolicySpec, build_policy, observation_spec
 from corevla.registry_api import AliasConflictError, Registry, VersionDraft, code_version
@@ -262,7 +262,7 @@ def publish_pretrain(cfg: CorevlaConfig, registry: Registry, plan: PretrainPlan,
     save_demos(cfg, demos.demos, demos.summaries, plan.nominal, lc.pretrain_expert)
     hyper = {"epochs": lc.pretrain_epochs, "lr": lc.pretrain_lr, "batch_size": lc.batch_size, "seed": lc.seed,
              "dagger_rounds": lc.dagger_rounds, "dagger_episodes": lc.dagger_episodes, "device": plan.device,
-             "fine_tuning": "full", "threads": lc.threads, "cpu_kernels": cpu_capability()}
+             "fine_tuning": "full", **numerics.record(lc.threads)}
     manifest = {"demonstrations": {"demonstrator": lc.pretrain_expert, "episodes": plan.episodes, "held_out": plan.held_out,
                                    "states": demos.states, "families": [f.name for f in plan.nominal],
                                    "seed_set": "collection", "tasks": [list(t) for t in plan.tasks]},
@@ -296,7 +296,7 @@ def run_pretrain(cfg: CorevlaConfig, registry: Registry, *, episodes: int | None
     say = say or log.info
     plan = plan_pretrain(cfg, episodes=episodes, device=device)
     t_start = time.perf_counter()
-    with fit_threads(cfg.learner.threads):
+    with numerics.fit_threads(cfg.learner.threads):
         demos = collect_demonstrations(cfg, plan, say=say, progress=progress)
         fit = fit_pretrain(cfg, plan, demos, say=say, progress=progress)
         measure = measure_pretrain(cfg, plan, demos, fit, say=say, progress=progress)

@@ -50,7 +50,7 @@ from tensordict import TensorDict
 from corevla.config import CorevlaConfig, Method
 from corevla.durable import write_file_atomic
 from corevla.errors import BadInputError, IntegrityError
-from corevla.numerics import cpu_capability, fit_threads
+from corevla import numerics
 from corevla.policy.checkpoint import weights_bytes
 from corevla.registry_api import Registry, SearchQuery, VersionDraft, VersionRecord, code_version, load_policy
 from corevla.rpc import validation_problems
@@ -389,8 +389,8 @@ def publish_round(cfg: CorevlaConfig, registry: Registry, prep: PreparedRound, d
                        "pairs": {k: m[k] for k in ("state_pairs", "trajectory_pairs", "anchor_states",
                                                    "failure_window", "failure_window_weight")},
                        "retention_states": int(data.retention.batch_size[0])},
-        hyperparams={**prep.hp.as_dict(), "device": prep.device, "threads": cfg.learner.threads,
-                     "cpu_kernels": cpu_capability()}, metrics=metrics,
+        hyperparams={**prep.hp.as_dict(), "device": prep.device, **numerics.record(cfg.learner.threads)},
+        metrics=metrics,
         config={"learner": cfg.learner.model_dump(mode="json")}, code_version=code_version(),
         tags={"round_id": prep.round_id, "method": prep.method.value, "stage": "refine"})
     return registry.publish(weights_bytes(trained.policy), prep.reference.spec.model_dump(mode="json"), draft)
@@ -438,7 +438,7 @@ def run_round(cfg: CorevlaConfig, registry: Registry, takeovers: Sequence[Answer
     also = f" and {len(prep.earlier)} of its lineage's earlier rounds" if prep.earlier else ""
     say(f"round {prep.round_id}: {prep.method.value} on {len(takeovers)} takeovers{also} against "
         f"{prep.base.label}; replaying them")
-    with fit_threads(cfg.learner.threads):  # the same weights on every machine (corevla.numerics)
+    with numerics.fit_threads(cfg.learner.threads):  # the same weights on every machine (corevla.numerics)
         data = round_data(cfg, prep, say)
         m = data.pairs.manifest
         say(f"{m['state_pairs']} per-state pairs, {m['trajectory_pairs']} trajectory pairs, {m['anchor_states']} "

@@ -78,13 +78,13 @@ def _bc_weights(outer_threads: int) -> dict[str, torch.Tensor]:
     before = torch.get_num_threads()
     torch.set_num_threads(outer_threads)
     try:
-        with fit_threads(2) as record:
+        with fit_threads(2):
             assert torch.get_num_threads() == 2
             fit_bc(net, data, epochs=2, lr=1e-3, batch_size=128, seed=0)
         assert torch.get_num_threads() == outer_threads  # restored
     finally:
         torch.set_num_threads(before)
-    assert record == {"cpu_kernels": torch.backends.cpu.get_cpu_capability(), "threads": 2}
+    assert numerics.record(2) == {"cpu_kernels": torch.backends.cpu.get_cpu_capability(), "threads": 2}
     return {k: v.clone() for k, v in net.state_dict().items()}
 
 
