@@ -97,6 +97,8 @@ def gate(candidate: Annotated[str, typer.Option(help="The candidate: a registry 
          report: Annotated[Optional[Path], typer.Option(help="Write gate.md and gate.json into this folder.")] = None,
          junit: Annotated[Optional[Path], typer.Option(help="Write JUnit XML here: one test case per family × metric.")] = None,
          promote: Annotated[bool, typer.Option("--promote", help="On PROMOTE, move champion to the candidate (through the promotion path).")] = False,
+         root: Annotated[str, typer.Option(help="What the candidate must also be within gate.root_margin of, on the nominal families: 'lineage' (the first champion of the baseline's lineage, when the baseline is a registry version), 'none', or a reference.")] = "lineage",
+         seed_offset: Annotated[int, typer.Option(min=0, help="Start this far into each family's seed set (0: its first seeds). Gates that decide one after another should not reuse seeds: the loop moves on by the budget every round.")] = 0,
          connect: ConnectOpt = None, config: ConfigOpt = None, set_: SetOpt = None, workdir: WorkdirOpt = None,
          as_json: JsonOpt = False) -> None:
     """The regression gate: candidate and baseline drive the same episodes, a batch per look, until every
@@ -104,7 +106,8 @@ def gate(candidate: Annotated[str, typer.Option(help="The candidate: a registry 
     inconclusive (never promoted); 2: bad input, before any episode."""
     from corevla.registry_api import CHAMPION
     from orchestrator.bench import resolve_policy
-    from orchestrator.gate import record_verdict, run_gate, writable_folder, write_reports
+    from orchestrator.gate import lineage_root, record_verdict, run_gate
+    from orchestrator.gate_report import writable_folder, write_reports
 
     cfg = load_cfg(config, set_, workdir)
     suite = _suite(cfg, suite_path, families)
@@ -113,8 +116,13 @@ def gate(candidate: Annotated[str, typer.Option(help="The candidate: a registry 
     if junit is not None:
         writable_folder(junit.parent, "--junit folder")
     say = say_to(as_json)
-    with _registry_if_needed(cfg, connect, [candidate, baseline], needed=promote) as reg:
+    refs = [candidate, baseline] + ([root] if root not in ("lineage", "none") else [])
+    with _registry_if_needed(cfg, connect, refs, needed=promote) as reg:
         cand, base = resolve_policy(candidate, reg), resolve_policy(baseline, reg)
+        if root == "lineage":
+            first = lineage_root(base, reg)
+        else:
+            first = None if root == "none" else resolve_policy(root, reg)
         expect = reg.aliases(cand.record.name).get(f"{cand.record.name}@{CHAMPION}") if (reg and cand.record) else None
         if promote and cand.record is None:
             from corevla.errors import BadInputError
@@ -123,7 +131,7 @@ def gate(candidate: Annotated[str, typer.Option(help="The candidate: a registry 
         say(f"gate {cand.label} against {base.label}: {len(suite.families) or 'every'} family(ies), "
             f"{suite.gate.look_seeds} seeds per look up to {suite.gate.max_seeds}, alpha {suite.gate.alpha:g}")
         with progress_bars(as_json, err) as progress:
-            res = run_gate(cfg, cand, base, suite, say=say, progress=progress)
+            res = run_gate(cfg, cand, base, suite, say=say, progress=progress, seed_offset=seed_offset, root=first)
         write_reports(res, report, junit)
         if reg is not None:
             record_verdict(res, reg, cand, base, promote=promote, expect=expect)

@@ -16,5 +16,7 @@ gate:
   bootstrap: 2000
   pool_nominal: true
   pool_long_tail: false
+  pooled_alpha_share: 0.5
+  root_margin: 0.1
   nominal_floor: 0.0
   floor_seeds: 300

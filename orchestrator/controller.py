@@ -81,6 +81,7 @@ class RoundState(BaseModel):
     reasons: list[str] = []
     promoted: str | None = None
     report: str | None = None
+    gate_seeds: dict[str, Any] = {}  # the seeds the gate drove: set, offset, pairs per family
     error: str | None = None
 
 
@@ -322,14 +323,16 @@ class Controller:
 
     def gate(self, r: RoundState) -> None:
         from orchestrator.bench import resolve_policy
-        from orchestrator.gate import record_verdict, run_gate, write_reports
+        from orchestrator.gate import lineage_root, record_verdict, round_seed_offset, run_gate
+        from orchestrator.gate_report import write_reports
 
         suite = self.gate_suite(r)
         cand, base = resolve_policy(r.candidate, self.registry), resolve_policy(r.champion, self.registry)
         report = self.dir / f"round-{r.number}"
         report.mkdir(parents=True, exist_ok=True)
         self.say(f"round {r.number}: gate {cand.label} against {base.label} on {', '.join(suite.families)}")
-        res = run_gate(self.cfg, cand, base, suite, say=self.say,
+        res = run_gate(self.cfg, cand, base, suite, say=self.say, seed_offset=round_seed_offset(r.number, suite),
+                       root=lineage_root(base, self.registry),
                        progress=lambda label, d, t: self._status(r, gate=f"{label}: {d}/{t} episodes", done=d,
                                                                   total=t))
         write_reports(res, report, None)
@@ -340,7 +343,7 @@ class Controller:
             res.reasons.append(f"not promoted: {exc}")
         r.timings["promote"] = time.time() - t0
         r.verdict, r.reasons, r.promoted = res.verdict.value, res.reasons, res.promoted
-        r.report = res.report
+        r.report, r.gate_seeds = res.report, res.seeds
         self.say(f"round {r.number}: {res.verdict.value}" + (f" — {res.promoted}" if res.promoted else ""))
         self._enter(r, Phase.DONE)
 

@@ -7,8 +7,9 @@ per family and per metric (success, driving score), with Δ = candidate − base
 metric's margin δ:
 
 - **non-inferior** when H0: Δ ≤ −δ is rejected (success: the exact unconditional test on the
-  discordant pairs, :func:`orchestrator.stats.paired_success_p`; driving score: the paired
-  bootstrap of the mean difference, :func:`orchestrator.stats.paired_mean_p`);
+  discordant pairs ordered by Tango's score, :func:`orchestrator.stats.paired_success_p`;
+  driving score: the test by betting on the bounded differences, valid at every look,
+  :func:`orchestrator.stats.bounded_mean_p`);
 - **inferior** when H0: Δ ≥ −δ is rejected (worse than the margin allows);
 - **superior** (one hypothesis, success pooled over the target families: those the candidate's
   takeovers came from, else every family) when H0: Δ ≤ 0 is rejected.
@@ -19,10 +20,11 @@ Pocock-type by default, or O'Brien–Fleming-type; :data:`orchestrator.stats.SPE
 may spend α(t_k) − α(t_{k−1}), t_k the share of the budget driven, and the union bound over
 looks adds the increments up to ``alpha``. Within a look:
 
-- rejection needs only one inferior family × metric (a union of tests): Holm's procedure runs
-  over all of them at the look's increment, which keeps the family-wise error of the look at
-  the increment whatever the dependence between the tests. So a candidate that is not worse
-  is rejected with probability at most ``alpha``;
+- rejection needs only one inferior family × metric or pooled cell (a union of tests): the
+  look's increment is split in advance (``gate.pooled_alpha_share`` to the pooled cells, the
+  rest to the family × metric cells) and Holm's procedure runs within each part, which keeps the
+  family-wise error of the look at the increment whatever the dependence between the tests. So
+  a candidate that is not worse is rejected with probability at most ``alpha``;
 - promotion needs every family × metric non-inferior *and* the candidate better (an
   intersection-union test, Berger 1982): the promotion is wrong only if one of those claims is,
   and each is tested at the increment, so a worse candidate is promoted with probability at most
@@ -34,15 +36,16 @@ margin, so one lost nominal episode blocked a candidate for the whole budget. Wi
 nominal families in the suite, the promotion side may instead claim non-inferiority of the
 nominal families *together* (one cell per metric over their pooled pairs); a nominal family's
 own cell is then marked non-inferior ``via`` the pooled cell. The promotion's claim is then
-"no worse on nominal driving as a whole, and on each long-tail family"; the rejection side is
-unchanged: every nominal family is still tested alone and rejects alone.
+"no worse on nominal driving as a whole, and on each long-tail family". A cell non-inferior only
+via a pooled cell is not settled: its family keeps driving and its cell stays in the rejection
+side's Holm procedure, so a nominal family worse than the margin still rejects alone.
 
 Pooled long-tail cells (``gate.pool_long_tail``, off by default; ``loop.gate_pool_long_tail``
 for the loop's gate). The same for the long-tail families: the promotion side may claim "no
 worse on the long tail as a whole" (one cell per metric over their pooled pairs) in place of
 each long-tail family's own non-inferiority. A refined policy moves outcomes both ways on a
 family it already drives half the time: 70% against 70% with 12 discordant pairs in 40 cannot be
-shown within 0.10 (nor within 0.20) at a look's share of alpha, so a candidate 20 points better
+shown within 0.10 at a look's share of alpha, so a candidate 20 points better
 on the long tail as a whole was held back by such ties in every round after the first. The claim
 it buys is weaker: a long-tail family may lose up to what its own rejection test cannot see at
 the budget. The rejection side is unchanged: every family is tested alone and rejects alone.
@@ -60,7 +63,16 @@ at the floor is not promoted (inconclusive: the floor is not a comparison with t
 the rejection side is unchanged). Showing 0.99 at alpha 0.05 takes 299 episodes with none failed
 (:func:`orchestrator.stats.floor_min_episodes`); 473 allow one failure.
 
-A decision, once made, stands.
+Drift (``gate.root_margin``). With a root (the first champion of the baseline's lineage), the
+promotion side also claims the candidate within ``root_margin`` of it on the nominal families
+pooled: one more claim of the intersection-union test, so losses cannot add up over promotions.
+
+Seeds. ``seed_offset`` moves the gate along each family's seed set; the loop gives round n the
+offset (n − 1) × budget (:func:`round_seed_offset`), so no decision reuses an earlier one's
+episodes. Each cell reports the smallest regression its rejection test would have seen with 80%
+power (:func:`detectable`).
+
+A decision on a cell's own test, once made, stands.
 
 Verdict: **reject** as soon as any family × metric is inferior (the report names each, with
 the effect and its interval); **promote** when every one is non-inferior, the candidate is
@@ -69,23 +81,19 @@ superior on the target families and, with a floor, shown at it; **inconclusive**
 
 from __future__ import annotations
 
-import json
 import math
-import os
 import time
-import xml.etree.ElementTree as ET
 from dataclasses import asdict, dataclass, field
-from pathlib import Path
 from typing import Any, Callable
 
 from corevla.config import CorevlaConfig
 from corevla.episode.evaluate import EpisodePool
 from corevla.errors import BadInputError, ExitCode
 from corevla.registry_api import CHAMPION, GateAnnotation, GateVerdict, Registry
-from corevla.scenarios.suite import ScenarioSuite
-from orchestrator.bench import ResolvedPolicy, Suite
-from orchestrator.stats import (SPENDING, bootstrap_mean, floor_failures_allowed, floor_p, holm, paired_mean_p,
-                                paired_success_p, wilson)
+from corevla.scenarios.suite import FamilyKind, ScenarioSuite
+from orchestrator.bench import ResolvedPolicy, Suite, resolve_policy
+from orchestrator.stats import (SPENDING, bootstrap_mean, bounded_mean_p, floor_failures_allowed, floor_p, holm,
+                                mde_mean, mde_success, paired_success_p, wilson)
 
 METRICS = ("success", "driving_score")
 EXIT_CODES = {GateVerdict.PROMOTE: ExitCode.OK, GateVerdict.REJECT: ExitCode.FAILED,
@@ -111,6 +119,8 @@ class Cell:
     p_noninferior: float = 1.0
     p_inferior: float = 1.0
     level: float = math.nan  # the share of alpha the last look that tested it spent: decided when p ≤ level
+    mde: float = math.nan  # the smallest regression the rejection test would have seen, 80% power
+    mde_level: float = math.nan  # the level that power is at: the last look's first Holm step
     via: str | None = None  # non-inferior through a pooled cell (its name), not on its own pairs
     members: list[str] = field(default_factory=list)  # a pooled cell: the families it pools
 
@@ -118,10 +128,23 @@ class Cell:
     def name(self) -> str:
         return f"{self.family}/{self.metric}"
 
+    @property
+    def settled(self) -> bool:
+        """Decided on its own test (inferior, or non-inferior on its own pairs): no longer tested.
+        A cell non-inferior only ``via`` a pooled cell is not settled: it is still tested for
+        inferiority, and its family still drives."""
+        return self.decision == "inferior" or (self.decision == "non-inferior" and self.via is None)
+
     def describe(self) -> str:
+        mde = "" if math.isnan(self.mde) else f"; detects {_mde_text(self.mde)} at 80% power"
         return (f"{self.family} {self.metric}: Δ {self.delta:+.3f} [{self.low:+.3f}, {self.high:+.3f}] over {self.n} "
                 f"pairs (candidate {self.candidate:.3f}, baseline {self.baseline:.3f}; margin {self.margin:g}; "
-                f"p non-inferior {self.p_noninferior:.4f}, p inferior {self.p_inferior:.4f}, level {self.level:.4f})")
+                f"p non-inferior {self.p_noninferior:.4f}, p inferior {self.p_inferior:.4f}, level {self.level:.4f}"
+                f"{mde})")
+
+
+def _mde_text(mde: float) -> str:
+    return "no regression" if math.isinf(mde) else f"a loss of {mde:.3f}"
 
 
 @dataclass
@@ -187,6 +210,9 @@ class GateResult:
     report: str | None = None  # where the Markdown report was written
     promoted: str | None = None  # the alias move, when --promote moved champion
     floor: Floor | None = None  # the nominal floor, when the suite sets one
+    seeds: dict[str, Any] = field(default_factory=dict)  # which seeds the pairs drove: set, offset, per family
+    drift: list[Cell] = field(default_factory=list)  # the candidate against the lineage's root, nominal pooled
+    root: str | None = None  # the root those cells compare with
 
     @property
     def exit_code(self) -> int:
@@ -198,7 +224,8 @@ class GateResult:
                 "reasons": self.reasons, "cells": [asdict(c) for c in self.cells],
                 "pooled": [asdict(c) for c in self.pooled],
                 "superiority": asdict(self.superiority), "looks": self.looks,
-                "floor": asdict(self.floor) if self.floor else None,
+                "floor": asdict(self.floor) if self.floor else None, "seeds": self.seeds,
+                "root": self.root, "drift": [asdict(c) for c in self.drift],
                 "suite": self.suite.model_dump(mode="json"), "report": self.report, "promoted": self.promoted}
 
 
@@ -206,8 +233,14 @@ def _metric(row: dict, metric: str) -> float:
     return float(row["success"]) if metric == "success" else float(row["metrics"][metric])
 
 
-def _update_cell(cell: Cell, pairs: list[tuple[dict, dict]], alpha: float, resamples: int) -> None:
-    """Means, effect, interval and the two p-values of ``cell`` on ``pairs`` (candidate, baseline)."""
+def _update_cell(cell: Cell, pairs: list[tuple[dict, dict]], alpha: float, resamples: int,
+                 blocks: list[list[tuple[dict, dict]]] | None = None) -> None:
+    """Means, effect, interval and the two p-values of ``cell`` on ``pairs`` (candidate, baseline).
+
+    ``blocks`` (a pooled cell: its pairs by family, in seed order): the driving-score test takes
+    one pair of each family per round and bets once per round (``bounded_mean_p``'s ``group``),
+    so that its null is the families' average, not each family's (a bet fitted on one family and
+    spent on another would not be)."""
     cand = [_metric(c, cell.metric) for c, _ in pairs]
     base = [_metric(b, cell.metric) for _, b in pairs]
     diffs = [a - b for a, b in zip(cand, base)]
@@ -219,9 +252,21 @@ def _update_cell(cell: Cell, pairs: list[tuple[dict, dict]], alpha: float, resam
         losses = sum(a < b for a, b in zip(cand, base))
         cell.p_noninferior = paired_success_p(wins, losses, cell.n, cell.margin, alternative="greater")
         cell.p_inferior = paired_success_p(wins, losses, cell.n, cell.margin, alternative="less")
-    else:
-        cell.p_noninferior = paired_mean_p(diffs, -cell.margin, alternative="greater", resamples=resamples)
-        cell.p_inferior = paired_mean_p(diffs, -cell.margin, alternative="less", resamples=resamples)
+    else:  # scores in [0, 1]: their paired differences lie in [−1, 1]
+        group = 1
+        if blocks is not None:
+            diffs, group = _interleaved(blocks, cell.metric), len(blocks)
+        cell.p_noninferior = bounded_mean_p(diffs, -cell.margin, alternative="greater", group=group)
+        cell.p_inferior = bounded_mean_p(diffs, -cell.margin, alternative="less", group=group)
+
+
+def _interleaved(blocks: list[list[tuple[dict, dict]]], metric: str, side: int | None = None) -> list[float]:
+    """One value of each family per round, rounds in seed order, up to the shortest family: the
+    paired differences (``side`` None), or the candidate's (0) or the baseline's (1) values."""
+    depth = min(len(b) for b in blocks)
+    pick = (lambda p: _metric(p[0], metric) - _metric(p[1], metric)) if side is None else (
+        lambda p: _metric(p[side], metric))
+    return [pick(b[i]) for i in range(depth) for b in blocks]
 
 
 def _update_superiority(sup: Superiority, pairs: list[tuple[dict, dict]], alpha: float, resamples: int) -> None:
@@ -233,33 +278,45 @@ def _update_superiority(sup: Superiority, pairs: list[tuple[dict, dict]], alpha:
     sup.p = paired_success_p(wins, losses, sup.n, 0.0, alternative="greater")
 
 
-def decide_look(cells: list[Cell], pooled: list[Cell], sup: Superiority, increment: float, look: int) -> None:
+def decide_look(cells: list[Cell], pooled: list[Cell], sup: Superiority, increment: float, look: int,
+                pooled_share: float = 0.0, drift: list[Cell] = ()) -> None:
     """One look's decisions, in place, from the cells' current p-values.
 
-    Rejection side: Holm over every family × metric at the look's increment (any one inferior
-    cell rejects: a union of tests). Promotion side: each cell, each pooled cell and the
-    superiority claim at the increment, unadjusted (an intersection-union test). A family's
-    open cell is non-inferior on its own test, or ``via`` a pooled cell shown non-inferior at
-    this look or before. A decision, once made, stands."""
+    Rejection side (a union of tests: any one inferior cell rejects), at the look's increment,
+    split in advance: ``pooled_share`` of it goes to the pooled cells' inferiority tests (Holm
+    among them), the rest to every family × metric (Holm among them). Promotion side: each cell,
+    each pooled cell and the superiority claim at the increment, unadjusted (an
+    intersection-union test). A family's cell is non-inferior on its own test, or ``via`` a pooled
+    cell shown non-inferior at this look or before; a cell non-inferior only ``via`` a pooled cell
+    is still tested for inferiority at every look, and rejects alone. The ``drift`` cells (the
+    candidate against the lineage's root) are promotion-side claims only, at the increment. A
+    decision on a cell's own test, once made, stands."""
+    for c in drift:
+        if not c.settled:
+            c.level = increment
+            if c.p_noninferior <= increment:
+                c.decision, c.look = "non-inferior", look
     for c in (*cells, *pooled):
-        if c.decision == "open":
+        if not c.settled:
             c.level = increment
     if not sup.decided:
         sup.level = increment
-    inf_p = [0.0 if c.decision == "inferior" else (1.0 if c.decision == "non-inferior" else c.p_inferior)
-             for c in cells]
-    inferior = holm(inf_p, increment)
-    for p in pooled:
-        if p.decision == "open" and p.p_noninferior <= increment:
-            p.decision, p.look = "non-inferior", look
-    for c, yes_inf in zip(cells, inferior):
-        if c.decision != "open":
+    share = pooled_share if pooled else 0.0
+    fam_inferior = holm([_p_inferior(c) for c in cells], increment * (1.0 - share))
+    pool_inferior = holm([_p_inferior(c) for c in pooled], increment * share) if pooled else []
+    for c, yes_inf in zip(pooled, pool_inferior):
+        if c.decision == "open" and yes_inf:
+            c.decision, c.look = "inferior", look
+        elif c.decision == "open" and c.p_noninferior <= increment:
+            c.decision, c.look = "non-inferior", look
+    for c, yes_inf in zip(cells, fam_inferior):
+        if c.settled:
             continue
         if yes_inf:
-            c.decision, c.look = "inferior", look
+            c.decision, c.look, c.via = "inferior", look, None
         elif c.p_noninferior <= increment:
-            c.decision, c.look = "non-inferior", look
-        else:
+            c.decision, c.look, c.via = "non-inferior", look, None
+        elif c.via is None:
             by = next((p for p in pooled if p.decision == "non-inferior" and p.metric == c.metric
                        and c.family in p.members), None)
             if by is not None:
@@ -268,12 +325,38 @@ def decide_look(cells: list[Cell], pooled: list[Cell], sup: Superiority, increme
         sup.decided, sup.look = True, look
 
 
+def _p_inferior(c: Cell) -> float:
+    """The p-value a cell brings to the rejection side's Holm procedure: 0 once inferior, 1 once
+    non-inferior on its own test (it can no longer be rejected), its own while still under test."""
+    if c.decision == "inferior":
+        return 0.0
+    return 1.0 if c.settled else c.p_inferior
+
+
+def detectable(c: Cell, pairs: list[tuple[dict, dict]], level: float,
+               blocks: list[list[tuple[dict, dict]]] | None = None) -> None:
+    """``c.mde``: the smallest regression its rejection test sees with 80% power at ``level`` on the
+    pairs it had (:func:`orchestrator.stats.mde_success`, :func:`orchestrator.stats.mde_mean`)."""
+    c.mde_level = level
+    if not pairs:
+        return
+    if c.metric == "success":
+        wins = sum(_metric(a, "success") > _metric(b, "success") for a, b in pairs)
+        c.mde = mde_success(len(pairs), wins / len(pairs), c.margin, level)
+        return
+    if blocks is not None:  # the pooled test bets on the families' pairs interleaved
+        cand, base = _interleaved(blocks, c.metric, 0), _interleaved(blocks, c.metric, 1)
+    else:
+        cand, base = [_metric(a, c.metric) for a, _ in pairs], [_metric(b, c.metric) for _, b in pairs]
+    failed = [_metric(r, c.metric) for pair in pairs for r in pair if not r["success"]]
+    c.mde = mde_mean(cand, base, c.margin, level, fail_score=sum(failed) / len(failed) if failed else None,
+                     draws=200)
+
+
 def pooled_cells(families: list[str], scenarios: ScenarioSuite, margins: Any, enabled: bool,
                  long_tail: bool = False) -> list[Cell]:
     """The promotion side's pooled cells (one per metric): the nominal families' when ``enabled``,
     the long-tail families' when ``long_tail``, each where the suite has two or more of them."""
-    from corevla.scenarios.suite import FamilyKind
-
     nominal = [f for f in families if scenarios.get(f).kind is FamilyKind.NOMINAL]
     tail = [f for f in families if scenarios.get(f).kind is not FamilyKind.NOMINAL]
     out = []
@@ -295,6 +378,23 @@ def target_families(candidate: ResolvedPolicy, suite: Suite, scenarios: Scenario
         if found:
             return found
     return names
+
+
+def lineage_root(baseline: ResolvedPolicy, registry: Registry | None) -> ResolvedPolicy | None:
+    """The first champion of the baseline's lineage (its oldest ancestor; the baseline itself when it
+    has none), or None when the baseline is not a registry version."""
+    if baseline.record is None or registry is None:
+        return None
+    ancestors = registry.lineage(baseline.record.label).ancestors
+    return resolve_policy(ancestors[-1], registry) if ancestors else baseline
+
+
+def round_seed_offset(number: int, suite: Suite) -> int:
+    """Where round ``number``'s gate starts in each family's seed set: past every seed the earlier
+    rounds' gates could have driven (the pairs' budget, or the nominal floor's seeds when larger),
+    so that no decision reuses the episodes a champion was selected on."""
+    g = suite.gate
+    return (number - 1) * max(g.max_seeds, g.floor_seeds if g.nominal_floor > 0 else 0)
 
 
 def check_comparable(candidate: ResolvedPolicy, baseline: ResolvedPolicy, scenarios: ScenarioSuite) -> None:
@@ -344,11 +444,15 @@ def drive_floor(floor: Floor, pool: EpisodePool, scenarios: ScenarioSuite, suite
 
 def run_gate(cfg: CorevlaConfig, candidate: ResolvedPolicy, baseline: ResolvedPolicy, suite: Suite, *,
              say: Say | None = None, progress: Callable[[str, int, int], None] | None = None,
-             seed_offset: int = 0, baseline_seed_offset: int = 0) -> GateResult:
+             seed_offset: int = 0, baseline_seed_offset: int = 0, root: ResolvedPolicy | None = None) -> GateResult:
     """Drive the gate to a verdict (see the module docstring).
 
     Args:
         progress: called with (look label, episodes done, episodes of the look).
+        root: the first champion of the baseline's lineage (:func:`lineage_root`): with
+            ``gate.root_margin`` set, the candidate must also be shown within that margin of it on
+            the nominal families, pooled, so that losses cannot add up over promotions. It drives
+            the nominal seeds beside the pairs unless it is the baseline itself.
         seed_offset: start this far into each family's seed set (0: its first seeds).
         baseline_seed_offset: drive the baseline on seeds this far along the seed set from the
             candidate's (the pairing is then broken: for measuring the gate's error rates with a
@@ -363,23 +467,35 @@ def run_gate(cfg: CorevlaConfig, candidate: ResolvedPolicy, baseline: ResolvedPo
     cells = [Cell(f, m, getattr(g.margins, m)) for f in families for m in METRICS]
     pooled = pooled_cells(families, scenarios, g.margins, g.pool_nominal, g.pool_long_tail)
     sup = Superiority(families=targets)
-    floor = None
-    if g.nominal_floor > 0:
-        from corevla.scenarios.suite import FamilyKind
-
-        floor = Floor(g.nominal_floor, [f for f in families if scenarios.get(f).kind is FamilyKind.NOMINAL],
-                      g.floor_seeds)
+    nominal = [f for f in families if scenarios.get(f).kind is FamilyKind.NOMINAL]
+    floor = Floor(g.nominal_floor, nominal, g.floor_seeds) if g.nominal_floor > 0 else None
     pairs: dict[str, list[tuple[dict, dict]]] = {f: [] for f in families}
+    drift = [Cell("root", m, g.root_margin, members=nominal) for m in METRICS] if (
+        root is not None and g.root_margin is not None and nominal) else []
+    if drift and candidate.ref == root.ref:
+        drift = []  # the candidate is the root itself: nothing drifted
+    drives_root = bool(drift) and root.ref != baseline.ref
+    if drives_root:
+        check_comparable(candidate, root, scenarios)
+    # (candidate, root) pairs: the baseline's own rows when the root is the baseline
+    root_pairs: dict[str, list[tuple[dict, dict]]] = {f: [] if drives_root else pairs[f] for f in nominal}
+    policies = {"candidate": candidate.ref, "baseline": baseline.ref, **({"root": root.ref} if drives_root else {})}
     looks: list[dict] = []
     t0 = time.perf_counter()
     looks_n = math.ceil(g.max_seeds / g.look_seeds)
     spent = 0.0
     verdict = None
-    with EpisodePool({"candidate": candidate.ref, "baseline": baseline.ref}, processes=cfg.learner.processes,
-                     extra_families=cfg.scenarios.extra, detectors=cfg.detectors.model_dump(mode="json")) as pool:
+    with EpisodePool(policies, processes=cfg.learner.processes, extra_families=cfg.scenarios.extra,
+                     detectors=cfg.detectors.model_dump(mode="json")) as pool:
         for k in range(1, looks_n + 1):
-            open_families = [f for f in families if any(c.decision == "open" for c in cells if c.family == f)
-                             or (not sup.decided and f in targets)]
+            drift_open = not all(c.settled for c in drift)
+            # the pairs drive while a family's own cells or the superiority claim need them; the root
+            # drives the nominal families while the drift claim is open (through the pairs, when
+            # the root is the baseline)
+            paired = [f for f in families if any(not c.settled for c in cells if c.family == f)
+                      or (not sup.decided and f in targets) or (drift_open and not drives_root and f in nominal)]
+            rooted = [f for f in nominal if drift_open and drives_root]
+            open_families = [f for f in families if f in paired or f in rooted]
             if not open_families:
                 break
             lo, hi = (k - 1) * g.look_seeds, min(k * g.look_seeds, g.max_seeds)
@@ -387,41 +503,64 @@ def run_gate(cfg: CorevlaConfig, candidate: ResolvedPolicy, baseline: ResolvedPo
             for f in open_families:
                 seeds = list(scenarios.get(f).seeds.of(suite.seed_set))
                 for i in range(seed_offset + lo, seed_offset + hi):
-                    tasks += [("candidate", f, int(seeds[i % len(seeds)])),
-                              ("baseline", f, int(seeds[(i + baseline_seed_offset) % len(seeds)]))]
+                    tasks.append(("candidate", f, int(seeds[i % len(seeds)])))
+                    if f in paired:
+                        tasks.append(("baseline", f, int(seeds[(i + baseline_seed_offset) % len(seeds)])))
+                    if f in rooted:
+                        tasks.append(("root", f, int(seeds[i % len(seeds)])))
             say(f"look {k}/{looks_n}: seeds {lo}–{hi - 1} of {len(open_families)} family(ies), {len(tasks)} episodes")
             rows = pool.run(tasks, progress=(lambda d, t, k=k: progress(f"look {k}", d, t)) if progress else None)
-            for i in range(0, len(rows), 2):
-                pairs[rows[i]["family"]].append((rows[i], rows[i + 1]))
+            for (who, f, _), row in zip(tasks, rows):  # each candidate row comes first, then who it is paired with
+                if who == "candidate":
+                    driven = row
+                else:
+                    (pairs if who == "baseline" else root_pairs)[f].append((driven, row))
             t = hi / g.max_seeds
             increment = SPENDING[g.spending](t, g.alpha) - spent
             spent += increment
             for c in cells:
-                if c.decision == "open":
+                if not c.settled:
                     _update_cell(c, pairs[c.family], g.alpha, g.bootstrap)
             for c in pooled:
-                if c.decision == "open":
-                    _update_cell(c, [p for f in c.members for p in pairs[f]], g.alpha, g.bootstrap)
+                if not c.settled:
+                    _update_cell(c, [p for f in c.members for p in pairs[f]], g.alpha, g.bootstrap,
+                                 blocks=[pairs[f] for f in c.members])
+            for c in drift:
+                if not c.settled:
+                    _update_cell(c, [p for f in nominal for p in root_pairs[f]], g.alpha, g.bootstrap,
+                                 blocks=[root_pairs[f] for f in nominal])
             if not sup.decided:
                 _update_superiority(sup, [p for f in targets for p in pairs[f]], g.alpha, g.bootstrap)
-            decide_look(cells, pooled, sup, increment, k)
+            decide_look(cells, pooled, sup, increment, k, g.pooled_alpha_share, drift)
             looks.append({"look": k, "seeds": hi, "families": open_families, "episodes": len(tasks),
                           "alpha_spent": spent, "alpha_increment": increment,
                           "decided": sum(c.decision != "open" for c in cells), "superior": sup.decided})
-            if any(c.decision == "inferior" for c in cells):
+            if any(c.decision == "inferior" for c in (*cells, *pooled)):
                 verdict = GateVerdict.REJECT
                 break
-        if (verdict is None and floor is not None and all(c.decision == "non-inferior" for c in cells)
+        if (verdict is None and floor is not None and all(c.decision == "non-inferior" for c in (*cells, *drift))
                 and sup.decided):
             driven = {(c["family"], c["seed"]): c for f in floor.families for c, _ in pairs[f]}
             drive_floor(floor, pool, scenarios, suite, driven, seed_offset=seed_offset, say=say, progress=progress)
+    if looks:  # what each rejection test could see, at the last look's first Holm step
+        last = looks[-1]["alpha_increment"]
+        share = g.pooled_alpha_share if pooled else 0.0
+        for c in cells:
+            detectable(c, pairs[c.family], last * (1 - share) / len(cells))
+        for c in pooled:
+            detectable(c, [p for f in c.members for p in pairs[f]], last * share / len(pooled),
+                       blocks=[pairs[f] for f in c.members])
     episodes = sum(look["episodes"] for look in looks) + (floor.episodes if floor else 0)
     reasons: list[str] = []
+    drifted = [c for c in drift if c.decision != "non-inferior"]
     if verdict is None:
-        if all(c.decision == "non-inferior" for c in cells) and sup.decided and (floor is None or floor.shown):
+        if all(c.decision == "non-inferior" for c in cells) and sup.decided and not drifted and (
+                floor is None or floor.shown):
             verdict = GateVerdict.PROMOTE
             reasons.append(f"non-inferior on every family and metric, and better on {', '.join(targets)} "
                            f"(success Δ {sup.delta:+.3f} [{sup.low:+.3f}, {sup.high:+.3f}])"
+                           + (f"; within {g.root_margin:g} of the lineage's root {root.label} on "
+                              f"{', '.join(nominal)}" if drift else "")
                            + (f"; at the {floor.describe()}" if floor else ""))
         elif floor is not None and floor.tested:
             verdict = GateVerdict.INCONCLUSIVE
@@ -436,118 +575,19 @@ def run_gate(cfg: CorevlaConfig, candidate: ResolvedPolicy, baseline: ResolvedPo
             if not sup.decided:
                 reasons.append(f"not shown better on {', '.join(targets)} (success Δ {sup.delta:+.3f} "
                                f"[{sup.low:+.3f}, {sup.high:+.3f}] over {sup.n} pairs)")
+            reasons += [f"not shown within {c.margin:g} of the lineage's root {root.label} (gate.root_margin): "
+                        f"{c.describe()}" for c in drifted]
     else:
         reasons += [f"worse than the margin: {c.describe()}" for c in cells if c.decision == "inferior"]
+        reasons += [f"worse than the margin, {' + '.join(c.members)} together: {c.describe()}" for c in pooled
+                    if c.decision == "inferior"]
+    extent = {f: max(g.max_seeds, floor.seeds if floor is not None and f in floor.families else 0) for f in families}
+    used = {"set": suite.seed_set, "offset": seed_offset, "families": {f: len(pairs[f]) for f in families},
+            "wrapped": [f for f in families if seed_offset + extent[f] > len(scenarios.get(f).seeds.of(suite.seed_set))]}
     return GateResult(verdict=verdict, candidate=candidate.label, baseline=baseline.label, suite=suite, cells=cells,
                       superiority=sup, pooled=pooled, looks=looks, episodes=episodes, wall_s=time.perf_counter() - t0,
-                      reasons=reasons, floor=floor)
-
-
-# -- reports ------------------------------------------------------------------------------------
-def render_markdown(res: GateResult) -> str:
-    g = res.suite.gate
-    head = {GateVerdict.PROMOTE: "✅ PROMOTE", GateVerdict.REJECT: "❌ REJECT",
-            GateVerdict.INCONCLUSIVE: "⚠️ INCONCLUSIVE"}[res.verdict]
-    lines = [f"# Gate: {res.candidate} against {res.baseline} — {head}", "",
-             *[f"- {r}" for r in res.reasons], "",
-             f"{res.episodes} episodes in {len(res.looks)} look(s), {res.wall_s:.0f} s; suite `{res.suite.name}` "
-             f"({res.suite.seed_set} seeds, at most {g.max_seeds} per family, {g.look_seeds} per look), "
-             f"alpha {g.alpha:g} per side, margins success {g.margins.success:g}, driving score "
-             f"{g.margins.driving_score:g}. Intervals: paired bootstrap, {1 - 2 * g.alpha:.0%} two-sided, at the full "
-             f"alpha: they describe the effect. The decisions are the tests': a cell is decided at a look when "
-             f"its p-value is at most that look's share of alpha (level; the rejection side's Holm procedure "
-             f"divides it further among the open cells), so a cell whose interval clears the margin may stay "
-             f"open. Looks: " + ", ".join(f"{x['look']} (seeds < {x['seeds']}, level {x['alpha_increment']:.4f})"
-                                         for x in res.looks) + ".", "",
-             "| family | metric | pairs | candidate | baseline | Δ [interval] | p non-inferior | p inferior | level "
-             "| decision | look |",
-             "|---|---|---|---|---|---|---|---|---|---|---|"]
-    for c in res.cells + res.pooled:
-        family = f"{c.family} ({' + '.join(c.members)}, pooled)" if c.members else c.family
-        decision = f"{c.decision} via {c.via}" if c.via else c.decision
-        lines.append(f"| {family} | {c.metric} | {c.n} | {c.candidate:.3f} | {c.baseline:.3f} | "
-                     f"{c.delta:+.3f} [{c.low:+.3f}, {c.high:+.3f}] | {c.p_noninferior:.4f} | {c.p_inferior:.4f} | "
-                     f"{c.level:.4f} | {decision} | {c.look or '-'} |")
-    s = res.superiority
-    lines += ["", f"Better on {', '.join(s.families)} (success, pooled): Δ {s.delta:+.3f} [{s.low:+.3f}, "
-                  f"{s.high:+.3f}] over {s.n} pairs, p {s.p:.4f} (level {s.level:.4f}): "
-                  f"{'shown' if s.decided else 'not shown'}"
-                  + (f" at look {s.look}" if s.look else "") + "."]
-    if res.floor is not None:
-        f = res.floor
-        lines += ["", f"Nominal floor: {f.describe()}." if not f.tested else
-                  f"Nominal floor: {'shown' if f.shown else 'not shown'}: {f.describe()} (the exact binomial "
-                  f"test, once, at alpha {g.alpha:g}; {f.episodes} episodes driven for it alone)."
-                  + (f" Failed: {', '.join(f.failed)}." if f.failed else "")]
-    return "\n".join(lines) + "\n"
-
-
-def render_junit(res: GateResult) -> bytes:
-    """JUnit XML: one test case per family × metric (a failure carries the effect and its
-    interval), and the promotion's superiority case in a suite of its own."""
-    root = ET.Element("testsuites", name="corevla-gate")
-    cells = ET.SubElement(root, "testsuite", name="corevla-gate", tests=str(len(res.cells)),
-                          failures=str(sum(c.decision == "inferior" for c in res.cells)),
-                          skipped=str(sum(c.decision == "open" for c in res.cells)), time=f"{res.wall_s:.1f}")
-    for c in res.cells:
-        case = ET.SubElement(cells, "testcase", classname=f"gate.{c.family}", name=c.metric)
-        if c.decision == "inferior":
-            ET.SubElement(case, "failure", message=f"worse than the margin: {c.describe()}", type="regression")
-        elif c.decision == "open":
-            ET.SubElement(case, "skipped", message=f"not decided when the gate stopped (look {len(res.looks)}): "
-                                                   f"{c.describe()}")
-    floor_failed = res.floor is not None and res.floor.tested and not res.floor.shown
-    promo = ET.SubElement(root, "testsuite", name="corevla-gate-promotion", tests="2" if res.floor else "1",
-                          failures=str(int(not res.superiority.decided) + int(floor_failed)),
-                          skipped=str(int(res.floor is not None and not res.floor.tested)))
-    case = ET.SubElement(promo, "testcase", classname="gate.promotion", name="better-on-targets")
-    if not res.superiority.decided:
-        s = res.superiority
-        ET.SubElement(case, "failure", type="no-improvement",
-                      message=f"not shown better on {', '.join(s.families)}: success Δ {s.delta:+.3f} "
-                              f"[{s.low:+.3f}, {s.high:+.3f}] over {s.n} pairs")
-    if res.floor is not None:
-        case = ET.SubElement(promo, "testcase", classname="gate.promotion", name="nominal-floor")
-        if floor_failed:
-            ET.SubElement(case, "failure", type="below-floor", message=f"not shown: {res.floor.describe()}")
-        elif not res.floor.tested:
-            ET.SubElement(case, "skipped", message=res.floor.describe())
-    return ET.tostring(root, encoding="utf-8", xml_declaration=True)
-
-
-def writable_folder(path: Path, what: str) -> Path:
-    """``path`` created and writable, or a clear error (checked before any episode runs)."""
-    path = Path(path)
-    try:
-        path.mkdir(parents=True, exist_ok=True)
-        probe = path / f".corevla-probe-{os.getpid()}"
-        probe.write_bytes(b"")
-        probe.unlink()
-    except OSError as exc:
-        raise BadInputError(f"{what} {path}: cannot be written ({exc.strerror or exc})") from None
-    return path
-
-
-def write_reports(res: GateResult, report_dir: Path | None, junit: Path | None) -> None:
-    """The Markdown and JSON report, the JUnit file, and the step summary of a CI job
-    (``$GITHUB_STEP_SUMMARY``, appended to, when set)."""
-    from corevla.durable import write_file_atomic
-    from corevla.viz.plots import gate_forest
-
-    md = render_markdown(res)
-    if report_dir is not None:
-        res.report = str(Path(report_dir) / "gate.md")
-        doc = res.to_json()
-        plot = gate_forest(doc, Path(report_dir) / "gate.png")
-        figure = "\n![each cell's effect with its interval, against the margin](gate.png)\n" if plot else ""
-        write_file_atomic(Path(report_dir) / "gate.md", (md + figure).encode())
-        write_file_atomic(Path(report_dir) / "gate.json", json.dumps(doc, indent=1, default=str).encode())
-    if junit is not None:
-        write_file_atomic(junit, render_junit(res))
-    summary = os.environ.get("GITHUB_STEP_SUMMARY")
-    if summary:
-        with open(summary, "a", encoding="utf-8") as fh:
-            fh.write(md + "\n")
+                      reasons=reasons, floor=floor, seeds=used, drift=drift,
+                      root=root.label if drift else None)
 
 
 def record_verdict(res: GateResult, registry: Registry, candidate: ResolvedPolicy, baseline: ResolvedPolicy, *,
@@ -558,6 +598,8 @@ def record_verdict(res: GateResult, registry: Registry, candidate: ResolvedPolic
         return
     detail = {"baseline": res.baseline, "episodes": res.episodes, "reasons": res.reasons,
               "cells": {c.name: c.decision for c in res.cells}, "superior": res.superiority.decided,
+              "seeds": res.seeds,
+              **({"root": res.root, "drift": {c.name: c.decision for c in res.drift}} if res.drift else {}),
               **({"floor": {"floor": res.floor.floor, "shown": res.floor.shown, "n": res.floor.n,
                             "successes": res.floor.successes, "p": res.floor.p}} if res.floor else {})}
     registry.annotate_gate(candidate.record.label, GateAnnotation(verdict=res.verdict, report=res.report or "",

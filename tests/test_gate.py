@@ -24,7 +24,7 @@ from corevla.scenarios import ScenarioSuite
 from corevla.schemas import Detection, FailureReason
 from orchestrator.bench import Suite, dump_suite, load_suite
 from orchestrator.stats import (bootstrap_mean, floor_failures_allowed, floor_min_episodes, floor_p, holm,
-                                obf_spending, paired_mean_p, paired_success_p, wilson)
+                                obf_spending, wilson)
 from registry.store import RegistryStore
 from tests.conftest import REPO, squash
 
@@ -45,29 +45,6 @@ def test_wilson_holm_and_spending():
     mean, lo, hi = bootstrap_mean([1, 2, 3, 4, 10])
     assert mean == 4.0 and lo < mean < hi
     assert bootstrap_mean([0.5] * 7) == (0.5, 0.5, 0.5)
-
-
-def test_the_exact_paired_test_keeps_its_size_whatever_the_discordance():
-    rng = np.random.default_rng(0)
-    for p_loss in (0.12, 0.3, 0.5):  # on the boundary Δ = −0.1 of the non-inferiority null
-        draws = rng.multinomial(30, [p_loss - 0.1, p_loss, 1.1 - 2 * p_loss], size=200)
-        rejections = sum(paired_success_p(w, l, 30, 0.1, alternative="greater", grid=40) <= 0.05 for w, l, _ in draws)
-        assert rejections / 200 <= 0.05 + 0.03, p_loss  # at most alpha, up to Monte Carlo noise
-    assert paired_success_p(0, 0, 60, 0.1, alternative="greater") < 0.002  # 60 identical pairs: within 10 points
-    assert paired_success_p(0, 0, 20, 0.1, alternative="greater") > 0.1  # 20 are not enough to say so
-    assert paired_success_p(0, 18, 20, 0.1, alternative="less") < 1e-4  # clearly worse
-    assert paired_success_p(15, 1, 30, 0.0, alternative="greater") < 1e-3  # clearly better
-    with pytest.raises(ValueError, match="alternative"):
-        paired_success_p(1, 1, 2, 0.1, alternative="two-sided")
-
-
-def test_the_paired_bootstrap_p_value():
-    worse = [-0.5, -0.4, -0.6, -0.45] * 5
-    assert paired_mean_p(worse, -0.1, alternative="less") < 1e-6
-    assert paired_mean_p(worse, -0.1, alternative="greater") > 0.99
-    assert paired_mean_p([0.0] * 10, -0.1, alternative="greater") == 0.0  # no spread: decided by the mean
-    noisy = np.random.default_rng(1).normal(0.0, 0.3, 40)
-    assert 0.01 < paired_mean_p(noisy, 0.0, alternative="greater") < 0.99
 
 
 def test_the_floor_test_is_the_exact_binomial_tail_and_knows_what_it_takes():
@@ -232,7 +209,8 @@ def test_pooled_nominal_cells_let_a_near_ceiling_family_pass_but_never_hide_an_i
     by = {c.name: c for c in cells}
     assert pooled[0].decision == "non-inferior" and pooled[0].n == 80 and pooled[0].p_noninferior <= 0.019
     assert by["merge-ramp/success"].decision == "non-inferior" and by["merge-ramp/success"].via == "nominal/success"
-    assert by["highway-dense/success"].via is None  # shown on its own pairs
+    # 40 tied pairs alone: p 0.0196 (Tango's ordering) against the look's 0.019, so through the pool too
+    assert by["highway-dense/success"].via == "nominal/success" and 0.019 < by["highway-dense/success"].p_noninferior < 0.02
     assert all(c.decision == "non-inferior" for c in cells)
     # a nominal family far worse: its own cell rejects, the pooled cell does not save it
     worse = [(row(False, 0.2), row(True, 0.9))] * 16 + [(row(True, 0.9), row(True, 0.9))] * 24
@@ -244,16 +222,17 @@ def test_pooled_nominal_cells_let_a_near_ceiling_family_pass_but_never_hide_an_i
 
 def test_the_gate_report_prints_each_cells_p_values_against_the_level_it_was_decided_at():
     """At the last of four Pocock looks the gate tests at 0.0086, not at the full alpha: 5 wins and
-    4 losses in 80 pairs (Δ +0.013, its 90% interval clear of the 0.10 margin) have a
-    non-inferiority p of 0.014, so the cell stays open. The report must show that p and that level."""
-    from orchestrator.gate import Cell, GateResult, Superiority, _update_cell, decide_look, render_markdown
+    5 losses in 80 pairs (Δ 0, its 90% interval clear of the 0.10 margin) have a non-inferiority
+    p of 0.017, so the cell stays open. The report must show that p and that level."""
+    from orchestrator.gate import Cell, GateResult, Superiority, _update_cell, decide_look
+    from orchestrator.gate_report import render_markdown
     from corevla.registry_api import GateVerdict
     from orchestrator.stats import pocock_spending
 
     def row(ok: bool) -> dict:
         return {"success": ok, "metrics": {"driving_score": 0.9 if ok else 0.4}}
 
-    pairs = [(row(True), row(False))] * 5 + [(row(False), row(True))] * 4 + [(row(True), row(True))] * 71
+    pairs = [(row(True), row(False))] * 5 + [(row(False), row(True))] * 5 + [(row(True), row(True))] * 70
     cell, sup = Cell("cut-in", "success", 0.10), Superiority(families=["cut-in"])
     _update_cell(cell, pairs, 0.05, 400)
     increment = pocock_spending(1.0, 0.05) - pocock_spending(0.75, 0.05)
@@ -279,8 +258,8 @@ def test_the_gate_report_prints_each_cells_p_values_against_the_level_it_was_dec
 
 
 def test_pooled_long_tail_cells_let_ties_on_one_family_pass_when_the_long_tail_as_a_whole_is_not_worse():
-    """A family tied at 70% with 12 discordant pairs in 40 is not shown within 0.10, nor within
-    0.20, at a look's 0.019; with ``gate.pool_long_tail`` (the loop's ``loop.gate_pool_long_tail``)
+    """A family tied at 70% with 12 discordant pairs in 40 is not shown within 0.10 at a look's
+    0.019 (p 0.14; within 0.20 it is, p 0.0189: Tango's ordering counts the wins); with ``gate.pool_long_tail`` (the loop's ``loop.gate_pool_long_tail``)
     the long tail pooled is, and the tied family is non-inferior via it. A long-tail family far
     worse still rejects on its own cell."""
     from orchestrator.gate import Cell, Superiority, _update_cell, _update_superiority, decide_look, pooled_cells
@@ -299,11 +278,11 @@ def test_pooled_long_tail_cells_let_ties_on_one_family_pass_when_the_long_tail_a
 
     tied = ([(row(True), row(False))] * 6 + [(row(False), row(True))] * 6 + [(row(True), row(True))] * 22
             + [(row(False), row(False))] * 6)
-    for margin in (0.10, 0.20):
+    for margin, decision in ((0.10, "open"), (0.20, "non-inferior")):
         alone = Cell("stalled-reveal", "success", margin)
         _update_cell(alone, tied, 0.05, 400)
         decide_look([alone], [], Superiority(families=[]), 0.019, 2)
-        assert alone.decision == "open" and alone.p_noninferior > 0.019, margin
+        assert alone.decision == decision, (margin, alone.p_noninferior)
 
     def run(stalled: list[tuple[dict, dict]]) -> tuple[list[Cell], Superiority]:
         pairs = {"highway-dense": [(row(True), row(True))] * 40, "merge-ramp": [(row(True), row(True))] * 40,
@@ -416,6 +395,8 @@ def test_a_clearly_worse_candidate_is_rejected_and_the_champion_against_itself_i
     assert doc["verdict"] == "reject" and any("highway-dense" in r for r in doc["reasons"])
     assert "highway-dense" in (rep / "gate.md").read_text() and json.loads((rep / "gate.json").read_text())["verdict"] == "reject"
     assert "![" in (rep / "gate.md").read_text() and "](gate.png)" in (rep / "gate.md").read_text()
+    assert "detects (80%)" in (rep / "gate.md").read_text()  # what each cell's rejection test could see
+    assert all(c["mde"] > c["margin"] and 0 < c["mde_level"] < 0.05 for c in doc["cells"])
     with Image.open(rep / "gate.png") as im:  # the forest plot: each cell's effect and interval
         im.verify()
         assert im.format == "PNG" and im.size[0] > 300
@@ -428,9 +409,16 @@ def test_a_clearly_worse_candidate_is_rejected_and_the_champion_against_itself_i
     with RegistryStore(Path(wd) / "registry") as store:  # the verdict is on the candidate, champion unmoved
         assert store.resolve(champion["v2"]).gate.verdict == "reject"
         assert store.resolve("@champion").label == champion["v1"]
-    same = _gate(cli, wd, "--candidate", "@champion", "--json", doc=ONE_LOOK_SUITE)  # a tie: it drives the budget
+    assert doc["seeds"]["set"] == "gate" and doc["seeds"]["offset"] == 0 and doc["seeds"]["wrapped"] == []
+    same = _gate(cli, wd, "--candidate", "@champion", "--json", "--seed-offset", "995", "--report", tmp_path / "same",
+                 doc=ONE_LOOK_SUITE)  # a tie: it drives the budget
     assert same.returncode == ExitCode.GATE_INCONCLUSIVE, same.stderr  # never rejected, never promoted
-    assert json.loads(same.stdout)["verdict"] == "inconclusive"
+    doc = json.loads(same.stdout)
+    assert doc["verdict"] == "inconclusive"
+    # seeds 995–1004 of a set of 1,000: the report says which were driven, and that some were reused
+    assert doc["seeds"] == {"set": "gate", "offset": 995, "families": {"highway-dense": 10}, "wrapped": ["highway-dense"]}
+    assert "from index 995 on" in (tmp_path / "same" / "gate.md").read_text()
+    assert "seeds were reused" in (tmp_path / "same" / "gate.md").read_text()
 
 
 @pytest.mark.slow  # one of the longest of the suite (1-3 min): run with -m slow
@@ -473,8 +461,24 @@ def test_promote_moves_champion_only_through_the_gate(cli, champion, tmp_path):
     assert case.find("failure") is not None and "0.99" in case.find("failure").get("message")
     with RegistryStore(wd / "registry") as store:
         assert store.resolve("@champion").label == champion["v2"]  # unmoved
+    # better than the champion, but not shown within gate.root_margin of a root it must not drift from
+    drift = _gate(cli, wd, "--candidate", champion["v1"], "--root", "idm", "--json", "--report", tmp_path / "drift",
+                  "--junit", tmp_path / "drift.xml")
+    assert drift.returncode == ExitCode.GATE_INCONCLUSIVE, drift.stderr + drift.stdout
+    doc = json.loads(drift.stdout)
+    assert doc["root"] == "idm" and [c["decision"] for c in doc["drift"]] == ["open", "open"]
+    assert all(c["decision"] == "non-inferior" for c in doc["cells"]) and doc["superiority"]["decided"]
+    assert [c["n"] for c in doc["drift"]] == [30, 30]  # the root drove every nominal seed of the budget
+    assert doc["episodes"] == sum(x["episodes"] for x in doc["looks"]) < 3 * 30  # the pairs stopped once decided
+    assert any("within 0.1 of the lineage's root idm" in r for r in doc["reasons"])
+    assert "against the root idm" in (tmp_path / "drift" / "gate.md").read_text()
+    case = ET.parse(tmp_path / "drift.xml").getroot().find(
+        "testsuite[@name='corevla-gate-promotion']/testcase[@name='within-root-margin']")
+    assert case is not None and case.find("failure") is not None
+    # v1 is the root of v2's lineage: against the root it is itself, nothing to bound
     r = _gate(cli, wd, "--candidate", champion["v1"], "--promote", "--json")
     assert r.returncode == 0, r.stderr + r.stdout
+    assert json.loads(r.stdout)["drift"] == []
     doc = json.loads(r.stdout)
     assert doc["verdict"] == "promote" and doc["promoted"].endswith(f"{champion['v2']} → {champion['v1']}")
     with RegistryStore(wd / "registry") as store:

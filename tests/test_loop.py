@@ -196,6 +196,8 @@ def test_the_serial_loop_runs_the_same_rounds_in_one_process_and_resumes(bootstr
         assert set(r.timings) == {"collect", "learn", "gate", "promote"} and len(r.takeovers) >= 2
     assert r2.champion == (r1.candidate if r1.verdict == "promote" else "policy@v1")
     assert not set(r1.takeovers) & set(r2.takeovers)
+    # each round's gate drives fresh seeds: round 2 starts past round 1's whole budget
+    assert (r1.gate_seeds["offset"], r2.gate_seeds["offset"]) == (0, cfg.loop.gate_max_seeds)
     with QueueStore(wd / "queue" / "queue.db") as q:  # consumed by the learner round of each candidate
         with RegistryStore(wd / "registry") as store:
             for r in (r1, r2):
