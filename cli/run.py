@@ -248,6 +248,38 @@ def scenarios_list(config: ConfigOpt = None, set_: SetOpt = None, workdir: Workd
     out.print(f"Success, every family: {fams[0]['success'] if fams else '-'}.")
 
 
+@scenarios_app.command("show")
+@handle_errors
+def scenarios_show(family: Annotated[str, typer.Argument(metavar="FAMILY", help="A scenario family (corevla scenarios list).")],
+                   config: ConfigOpt = None, set_: SetOpt = None, workdir: WorkdirOpt = None,
+                   as_json: JsonOpt = False) -> None:
+    """One family: what it tests, and the parameters it draws per seed, in draw order, each with its
+    distribution, support and units (the nominal distribution; the gate's proposals draw the same names)."""
+    from corevla.scenarios.suite import ScenarioSuite
+
+    cfg = load_cfg(config, set_, workdir)
+    fam = ScenarioSuite.default(cfg.scenarios.extra).get(family)
+    params = fam.parameters()
+    doc = fam.describe() | {"parameters": None if params is None else [p.describe() for p in params]}
+    if as_json:
+        emit_json(doc)
+        return
+    out.print(f"[bold]{fam.name}[/] ({fam.kind.value}): {fam.description}", highlight=False)
+    if params is None:
+        out.print("Its env class draws its parameters in its own sample_scenario(): they are not declared.",
+                  highlight=False)
+        return
+    if not params:
+        out.print("It draws no parameters per seed: every instance is its defaults.", highlight=False)
+        return
+    table = Table(title=f"{fam.name}: parameters drawn per seed, in draw order")
+    for col in ("name", "distribution", "support", "units", "what it sets"):
+        table.add_column(col)
+    for p in doc["parameters"]:
+        table.add_row(p["name"], p["distribution"], p["support"], p["units"] or "-", p["doc"])
+    out.print(table)
+
+
 @config_app.command("show")
 @handle_errors
 def config_show(config: ConfigOpt = None, set_: SetOpt = None, workdir: WorkdirOpt = None) -> None:

@@ -23,7 +23,7 @@ def no_traceback(r) -> None:
 
 # -- help -----------------------------------------------------------------------------------
 SUBCOMMANDS = [(), ("run",), ("actor",), ("rollout",), ("replay",), ("scenarios",), ("scenarios", "list"),
-               ("config",), ("config", "show")]
+               ("scenarios", "show"), ("config",), ("config", "show")]
 
 
 def test_help_of_every_command(cli_popen):
@@ -84,11 +84,31 @@ def test_scenarios_list_with_a_user_family(cli, tmp_path):
     fams = {f["name"]: f for f in json.loads(r.stdout)}
     assert fams["cli-user-family"]["source"] == "corevla_cli_family:FAMILY"
     assert fams["cli-user-family"]["kind"] == "nominal"
+    r = cli("scenarios", "show", "cli-user-family", "--json", "--set", "scenarios.extra=[corevla_cli_family:FAMILY]",
+            env=env)
+    assert r.returncode == 0 and json.loads(r.stdout)["parameters"] == [], r.stderr  # declared: none
     # And a rollout on it.
     r = cli("rollout", "--scenario", "cli-user-family", "--max-steps", "3", "--json",
             "--set", "scenarios.extra=[corevla_cli_family:FAMILY]", env=env)
     assert r.returncode == 0, r.stderr
     assert json.loads(r.stdout)["steps"] == 3
+
+
+def test_scenarios_show_lists_the_declared_parameters(cli):
+    r = cli("scenarios", "show", "stalled-reveal", "--json")
+    assert r.returncode == 0, r.stderr
+    doc = json.loads(r.stdout)
+    by = {p["name"]: p for p in doc["parameters"]}
+    assert by["scenario.stall_ahead"] == {"name": "scenario.stall_ahead", "distribution": "uniform",
+                                          "support": "[100, 170)", "units": "m",
+                                          "doc": "the stalled car, ahead of the ego"}
+    assert "drawn with probability 0.85" in by["scenario.box_left"]["support"]
+    table = cli("scenarios", "show", "cut-in")
+    assert table.returncode == 0 and "scenario.brake_to" in table.stdout and "m/s²" in table.stdout
+    unknown = cli("scenarios", "show", "cut-inn")
+    assert unknown.returncode == 2 and "unknown scenario family 'cut-inn'" in squash(unknown.stderr)
+    assert "Did you mean cut-in" in squash(unknown.stderr)
+    no_traceback(unknown)
 
 
 def test_config_show_reports_every_problem(cli):

@@ -422,3 +422,71 @@ def test_the_configured_observation_reaches_every_env_this_process_and_its_child
     monkeypatch.setenv(ENV_VAR, '{"frame": 3}')
     with pytest.raises(ConfigError, match="COREVLA_OBSERVATION.*frames"):
         observation_config()
+
+
+# -- declared parameters ------------------------------------------------------------------------
+#: sha256 over the JSON of ``env_config(seed)`` (key order included) for the first 40 seeds of
+#: every seed set of every built-in family, as drawn before the parameters were declared
+#: (in code, inside each family's ``sample_scenario``). Declaring them changed no draw.
+CONFIGS_SHA256 = "396e594fde4f1fbfe4ba1e23f9d7b005ca6e4dc203cc2f6bd824821758128289"
+
+
+def test_the_declared_parameters_draw_exactly_what_the_code_drew(suite):
+    import json
+
+    h = hashlib.sha256()
+    for fam in suite:
+        assert fam.parameters(), fam.name  # every built-in declares what it draws
+        for name in ("collection", "gate", "report"):
+            for seed in list(fam.seeds.of(name))[:40]:
+                h.update(json.dumps(fam.env_config(seed)).encode())
+    assert h.hexdigest() == CONFIGS_SHA256
+
+
+def test_a_declared_parameter_stays_in_its_support_and_knows_its_density(suite):
+    import math
+
+    import numpy as np
+
+    from corevla.scenarios.params import Dist, Param, draw, log_density
+
+    rng = np.random.default_rng(0)
+    for fam in suite:
+        params = fam.parameters()
+        for _ in range(50):
+            values = draw(params, rng)
+            assert math.isfinite(log_density(params, values)), (fam.name, values)
+    lane = Param("ego.lane", Dist.INTEGER, 1, 3)
+    box = Param("box", Dist.UNIFORM, -6.0, 4.0, present=0.85)
+    coin = Param("coin", Dist.BERNOULLI, p=0.25)
+    side = Param("side", Dist.CHOICE, values=(0, 2))
+    assert lane.log_density(1) == pytest.approx(math.log(0.5)) and lane.log_density(3) == -math.inf
+    assert box.log_density(None) == pytest.approx(math.log(0.15))
+    assert box.log_density(0.0) == pytest.approx(math.log(0.85 / 10.0)) and box.log_density(4.5) == -math.inf
+    assert coin.log_density(True) == pytest.approx(math.log(0.25)) and side.log_density(1) == -math.inf
+    # the joint density of independent parameters is the product of theirs
+    assert log_density((lane, coin), {"ego.lane": 2, "coin": False}) == pytest.approx(math.log(0.5 * 0.75))
+    with pytest.raises(ValueError, match="lack the parameter"):
+        log_density((lane, coin), {"ego.lane": 2})
+    # draws that are None skip the draw behind the coin: the stream stays where the code left it
+    assert sum(box.draw(np.random.default_rng(s)) is None for s in range(400)) == pytest.approx(60, abs=25)
+
+
+def test_a_bad_declaration_is_refused_naming_the_parameter():
+    from corevla.scenarios.params import Dist, Param
+
+    with pytest.raises(ValueError, match="parameter scenario.gap: a uniform needs low < high"):
+        Param("scenario.gap", Dist.UNIFORM, 5.0, 5.0)
+    with pytest.raises(ValueError, match="parameter side: a choice needs values"):
+        Param("side", Dist.CHOICE)
+    with pytest.raises(ValueError, match="bernoulli needs p"):
+        Param("coin", Dist.BERNOULLI, p=1.5)
+
+
+def test_a_family_that_draws_in_its_own_code_declares_nothing(tmp_path, monkeypatch):
+    """A user family that overrides ``sample_scenario`` keeps working; its parameters are not
+    declared (``parameters()`` is None), so nothing may claim to know their distribution."""
+    _write_user_family(tmp_path, monkeypatch, "corevla_user_fam_p", "quiet-road-p")
+    fam = ScenarioSuite.default(["corevla_user_fam_p:FAMILY"]).get("quiet-road-p")
+    assert fam.parameters() is None
+    assert 200.0 <= fam.env_config(3)["scenario"]["stall_at"] < 300.0

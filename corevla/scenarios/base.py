@@ -2,8 +2,9 @@
 
 Every family subclasses :class:`CorevlaEnv` and overrides only what it changes (highway-env
 style): ``_create_road()`` for the road, ``_create_hazards()`` for the scripted situation, and
-``sample_scenario()`` for the per-seed parameters (speeds, gaps, timings), which end up in
-``config["scenario"]`` so a replay key holds every number that made the episode.
+``PARAMETERS`` with ``scenario_from()`` for the per-seed parameters (speeds, gaps, timings),
+declared distributions whose drawn values end up in the config so a replay key holds every
+number that made the episode.
 """
 
 from __future__ import annotations
@@ -16,6 +17,7 @@ from highway_env.road.road import RoadNetwork
 from highway_env.vehicle.objects import Obstacle
 
 from corevla.scenarios.observation import OcclusionKinematicsObservation
+from corevla.scenarios.params import Param, draw
 from corevla.scenarios.road import make_road
 from corevla.scenarios.switches import observation_config
 from corevla.scenarios.vehicles import BoundedEgoVehicle, TrafficVehicle
@@ -56,10 +58,21 @@ class CorevlaEnv(AbstractEnv):
         )
         return config
 
+    #: The parameters drawn per seed, in draw order (:mod:`corevla.scenarios.params`).
+    PARAMETERS: tuple[Param, ...] = ()
+
+    @classmethod
+    def scenario_from(cls, values: dict) -> dict:
+        """The per-seed overrides of the config (``ego``, ``traffic``, ``scenario``, ...) made of
+        the drawn ``values`` (parameter name → value)."""
+        return {}
+
     @classmethod
     def sample_scenario(cls, rng: np.random.Generator) -> dict:
-        """Per-seed overrides of the config (``ego``, ``traffic``, ``scenario``, ...)."""
-        return {}
+        """Per-seed overrides of the config: the declared parameters drawn from ``rng``. A family
+        of a user's may override this and draw in code instead (its parameters are then not
+        declared: ``corevla scenarios show`` says so)."""
+        return cls.scenario_from(draw(cls.PARAMETERS, rng))
 
     # -- spaces -----------------------------------------------------------------------------
     def define_spaces(self) -> None:

@@ -1,7 +1,8 @@
 """The built-in scenario families: two nominal, seven long-tail.
 
-Each env class draws its per-seed parameters in ``sample_scenario(rng)`` and builds the
-situation in ``_create_hazards()``. Distances are along x [m], speeds [m/s], times [s].
+Each env class declares the parameters it draws per seed (``PARAMETERS``, in draw order: see
+:mod:`corevla.scenarios.params`), turns them into its config in ``scenario_from(values)`` and
+builds the situation in ``_create_hazards()``. Distances are along x [m], speeds [m/s], times [s].
 Lane 0 is the leftmost lane; the ego is put where the family forces the reaction it claims
 to test (in the hazard's lane, with the lead hiding the hazard where the family says so).
 """
@@ -14,12 +15,9 @@ from highway_env.road.road import RoadNetwork
 from highway_env.vehicle.objects import Obstacle
 
 from corevla.scenarios.base import LANE_WIDTH, CorevlaEnv
+from corevla.scenarios.params import Dist, Param
 from corevla.scenarios.road import make_road
 from corevla.scenarios.vehicles import ScriptedVehicle, StalledVehicle, TrafficVehicle, Trigger, WalkingObstacle
-
-
-def _u(rng: np.random.Generator, lo: float, hi: float) -> float:
-    return round(float(rng.uniform(lo, hi)), 3)
 
 
 def _lane_pos(lane_id: int, x: float) -> np.ndarray:
@@ -36,11 +34,17 @@ class HighwayDenseEnv(CorevlaEnv):
         config["traffic"] = dict(config["traffic"], count=20, window=[-60.0, 380.0])
         return config
 
+    PARAMETERS = (
+        Param("ego.lane", Dist.INTEGER, 0, 4, units="lane", doc="the ego's lane (0: leftmost)"),
+        Param("ego.speed", Dist.UNIFORM, 21.0, 25.0, units="m/s", doc="the ego's initial speed"),
+        Param("traffic.count", Dist.INTEGER, 16, 25, units="vehicles", doc="IDM vehicles around the ego"),
+    )
+
     @classmethod
-    def sample_scenario(cls, rng):
+    def scenario_from(cls, v):
         return {
-            "ego": {"lane": int(rng.integers(4)), "speed": _u(rng, 21.0, 25.0)},
-            "traffic": {"count": int(rng.integers(16, 25)), "speed": [20.0, 27.0]},
+            "ego": {"lane": v["ego.lane"], "speed": v["ego.speed"]},
+            "traffic": {"count": v["traffic.count"], "speed": [20.0, 27.0]},
         }
 
 
@@ -99,12 +103,20 @@ class _MergeRoadEnv(CorevlaEnv):
 class MergeRampEnv(_MergeRoadEnv):
     """Nominal: on-ramp merge traffic joining the right lane."""
 
+    PARAMETERS = (
+        Param("ego.lane", Dist.INTEGER, 1, 3, units="lane", doc="the ego's lane (0: leftmost)"),
+        Param("ego.speed", Dist.UNIFORM, 21.0, 25.0, units="m/s", doc="the ego's initial speed"),
+        Param("traffic.count", Dist.INTEGER, 8, 13, units="vehicles", doc="IDM vehicles on the highway"),
+        Param("scenario.ramp_count", Dist.INTEGER, 2, 5, units="vehicles", doc="vehicles joining from the ramp"),
+        Param("scenario.merge_start", Dist.UNIFORM, 260.0, 340.0, units="m", doc="where the ramp meets the highway"),
+    )
+
     @classmethod
-    def sample_scenario(cls, rng):
+    def scenario_from(cls, v):
         return {
-            "ego": {"lane": int(rng.integers(1, 3)), "speed": _u(rng, 21.0, 25.0)},
-            "traffic": {"count": int(rng.integers(8, 13))},
-            "scenario": {"ramp_count": int(rng.integers(2, 5)), "merge_start": _u(rng, 260.0, 340.0),
+            "ego": {"lane": v["ego.lane"], "speed": v["ego.speed"]},
+            "traffic": {"count": v["traffic.count"]},
+            "scenario": {"ramp_count": v["scenario.ramp_count"], "merge_start": v["scenario.merge_start"],
                          "ramp_speed": [18.0, 23.0]},
         }
 
@@ -130,19 +142,31 @@ class StalledRevealEnv(CorevlaEnv):
                               "box_left": None, "box_right": None}
         return config
 
+    PARAMETERS = (
+        Param("ego.lane", Dist.INTEGER, 1, 3, units="lane", doc="the ego's lane, the stalled car's too"),
+        Param("scenario.stall_ahead", Dist.UNIFORM, 100.0, 170.0, units="m", doc="the stalled car, ahead of the ego"),
+        Param("ego.speed", Dist.UNIFORM, 23.0, 27.0, units="m/s", doc="the ego's initial speed, the lead's too"),
+        Param("ego.max_brake", Dist.UNIFORM, -5.0, -4.0, units="m/s²", doc="the ego's braking limit (a wet road)"),
+        Param("traffic.count", Dist.INTEGER, 6, 11, units="vehicles", doc="IDM vehicles around the ego"),
+        Param("scenario.lead_gap", Dist.UNIFORM, 16.0, 28.0, units="m", doc="the lead that hides the stalled car"),
+        Param("scenario.reveal", Dist.UNIFORM, 6.0, 20.0, units="m", doc="how far before the stalled car the lead swerves"),
+        Param("scenario.box_left", Dist.UNIFORM, -6.0, 4.0, present=0.85, units="m",
+              doc="a car beside the ego on the left, its offset (none: the lane is free)"),
+        Param("scenario.box_right", Dist.UNIFORM, -6.0, 4.0, present=0.9, units="m",
+              doc="a car beside the ego on the right, its offset (none: the lane is free)"),
+    )
+
     @classmethod
-    def sample_scenario(cls, rng):
-        ego_lane = int(rng.integers(1, 3))
-        stall = _u(rng, 100.0, 170.0)
+    def scenario_from(cls, v):
+        ego_lane, stall = v["ego.lane"], v["scenario.stall_ahead"]
         return {
-            "ego": {"lane": ego_lane, "speed": _u(rng, 23.0, 27.0), "max_brake": _u(rng, -5.0, -4.0)},
-            "traffic": {"count": int(rng.integers(6, 11))},
+            "ego": {"lane": ego_lane, "speed": v["ego.speed"], "max_brake": v["ego.max_brake"]},
+            "traffic": {"count": v["traffic.count"]},
             "route_length": stall + 120.0,
-            "scenario": {"stall_ahead": stall, "lead_gap": _u(rng, 16.0, 28.0), "reveal": _u(rng, 6.0, 20.0),
+            "scenario": {"stall_ahead": stall, "lead_gap": v["scenario.lead_gap"], "reveal": v["scenario.reveal"],
                          "swerve_to": ego_lane - 1,
                          # Cars beside the ego (offset [m], or none) keep the escape lanes busy.
-                         "box_left": _u(rng, -6.0, 4.0) if rng.random() < 0.85 else None,
-                         "box_right": _u(rng, -6.0, 4.0) if rng.random() < 0.9 else None},
+                         "box_left": v["scenario.box_left"], "box_right": v["scenario.box_right"]},
         }
 
     def _create_hazards(self) -> None:
@@ -175,15 +199,27 @@ class CutInEnv(CorevlaEnv):
                               "brake": 5.0, "brake_to": 12.0}
         return config
 
+    PARAMETERS = (
+        Param("ego.lane", Dist.INTEGER, 1, 3, units="lane", doc="the ego's lane, the one cut into"),
+        Param("ego.speed", Dist.UNIFORM, 23.0, 27.0, units="m/s", doc="the ego's initial speed"),
+        Param("traffic.count", Dist.INTEGER, 6, 11, units="vehicles", doc="IDM vehicles around the ego"),
+        Param("cut_from_left", Dist.BERNOULLI, p=0.5, doc="the cutter comes from the left lane (it does anyway when the ego is in the rightmost lane)"),
+        Param("scenario.ahead", Dist.UNIFORM, 4.0, 14.0, units="m", doc="the cutter's start, ahead of the ego"),
+        Param("scenario.speed_delta", Dist.UNIFORM, -4.0, 0.0, units="m/s", doc="the cutter's speed against the ego's"),
+        Param("scenario.at", Dist.UNIFORM, 1.0, 4.0, units="s", doc="when it cuts in"),
+        Param("scenario.brake", Dist.UNIFORM, 4.0, 7.0, units="m/s²", doc="how hard it brakes once in"),
+        Param("scenario.brake_to", Dist.UNIFORM, 8.0, 16.0, units="m/s", doc="the speed it brakes to"),
+    )
+
     @classmethod
-    def sample_scenario(cls, rng):
-        ego_lane = int(rng.integers(1, 3))
+    def scenario_from(cls, v):
+        ego_lane = v["ego.lane"]
         return {
-            "ego": {"lane": ego_lane, "speed": _u(rng, 23.0, 27.0)},
-            "traffic": {"count": int(rng.integers(6, 11))},
-            "scenario": {"from_lane": ego_lane - 1 if rng.random() < 0.5 or ego_lane == 2 else ego_lane + 1,
-                         "ahead": _u(rng, 4.0, 14.0), "speed_delta": _u(rng, -4.0, 0.0),
-                         "at": _u(rng, 1.0, 4.0), "brake": _u(rng, 4.0, 7.0), "brake_to": _u(rng, 8.0, 16.0)},
+            "ego": {"lane": ego_lane, "speed": v["ego.speed"]},
+            "traffic": {"count": v["traffic.count"]},
+            "scenario": {"from_lane": ego_lane - 1 if v["cut_from_left"] or ego_lane == 2 else ego_lane + 1,
+                         "ahead": v["scenario.ahead"], "speed_delta": v["scenario.speed_delta"], "at": v["scenario.at"],
+                         "brake": v["scenario.brake"], "brake_to": v["scenario.brake_to"]},
         }
 
     def _create_hazards(self) -> None:
@@ -216,15 +252,34 @@ class HardBrakeEnv(CorevlaEnv):
                               "box_left": 0.0, "box_right": 0.0, "side_gap": [40.0, 40.0], "side_delay": [0.2, 0.2]}
         return config
 
+    PARAMETERS = (
+        Param("ego.lane", Dist.INTEGER, 0, 3, units="lane", doc="the ego's lane"),
+        Param("ego.speed", Dist.UNIFORM, 24.0, 28.0, units="m/s", doc="the ego's initial speed"),
+        Param("ego.max_brake", Dist.UNIFORM, -4.5, -3.5, units="m/s²", doc="the ego's braking limit"),
+        Param("traffic.count", Dist.INTEGER, 4, 8, units="vehicles", doc="IDM vehicles behind the ego"),
+        Param("scenario.lead_gap", Dist.UNIFORM, 30.0, 50.0, units="m", doc="the lead, ahead of the ego"),
+        Param("scenario.lead_speed", Dist.UNIFORM, -5.0, -1.0, units="m/s", doc="the leads' speed against the ego's"),
+        Param("scenario.at", Dist.UNIFORM, 1.0, 4.0, units="s", doc="when the lead brakes"),
+        Param("scenario.brake", Dist.UNIFORM, 8.0, 9.5, units="m/s²", doc="how hard the leads brake, to a stop"),
+        Param("scenario.pause", Dist.UNIFORM, 1.0, 4.0, units="s", doc="how long they stand before driving on"),
+        Param("scenario.box_left", Dist.UNIFORM, -8.0, 6.0, units="m", doc="the car beside the ego on the left, its offset"),
+        Param("scenario.box_right", Dist.UNIFORM, -8.0, 6.0, units="m", doc="the car beside the ego on the right, its offset"),
+        Param("scenario.side_gap.0", Dist.UNIFORM, 20.0, 50.0, units="m", doc="the left lane's lead, ahead of the ego"),
+        Param("scenario.side_gap.1", Dist.UNIFORM, 20.0, 50.0, units="m", doc="the right lane's lead, ahead of the ego"),
+        Param("scenario.side_delay.0", Dist.UNIFORM, 0.0, 0.8, units="s", doc="the left lead brakes this much later"),
+        Param("scenario.side_delay.1", Dist.UNIFORM, 0.0, 0.8, units="s", doc="the right lead brakes this much later"),
+    )
+
     @classmethod
-    def sample_scenario(cls, rng):
+    def scenario_from(cls, v):
         return {
-            "ego": {"lane": int(rng.integers(3)), "speed": _u(rng, 24.0, 28.0), "max_brake": _u(rng, -4.5, -3.5)},
-            "traffic": {"count": int(rng.integers(4, 8)), "window": [-80.0, 0.0]},
-            "scenario": {"lead_gap": _u(rng, 30.0, 50.0), "lead_speed": _u(rng, -5.0, -1.0), "at": _u(rng, 1.0, 4.0),
-                         "brake": _u(rng, 8.0, 9.5), "pause": _u(rng, 1.0, 4.0), "box_left": _u(rng, -8.0, 6.0),
-                         "box_right": _u(rng, -8.0, 6.0), "side_gap": [_u(rng, 20.0, 50.0), _u(rng, 20.0, 50.0)],
-                         "side_delay": [_u(rng, 0.0, 0.8), _u(rng, 0.0, 0.8)]},
+            "ego": {"lane": v["ego.lane"], "speed": v["ego.speed"], "max_brake": v["ego.max_brake"]},
+            "traffic": {"count": v["traffic.count"], "window": [-80.0, 0.0]},
+            "scenario": {"lead_gap": v["scenario.lead_gap"], "lead_speed": v["scenario.lead_speed"],
+                         "at": v["scenario.at"], "brake": v["scenario.brake"], "pause": v["scenario.pause"],
+                         "box_left": v["scenario.box_left"], "box_right": v["scenario.box_right"],
+                         "side_gap": [v["scenario.side_gap.0"], v["scenario.side_gap.1"]],
+                         "side_delay": [v["scenario.side_delay.0"], v["scenario.side_delay.1"]]},
         }
 
     def _create_hazards(self) -> None:
@@ -260,16 +315,23 @@ class ConstructionZoneEnv(CorevlaEnv):
         config["scenario"] = {"closed_lane": 2, "close_ahead": 240.0, "zone_length": 80.0}
         return config
 
+    PARAMETERS = (
+        Param("scenario.closed_lane", Dist.CHOICE, values=(0, 2), units="lane", doc="the closed lane, the ego's too"),
+        Param("scenario.close_ahead", Dist.UNIFORM, 170.0, 260.0, units="m", doc="the first cone, ahead of the ego"),
+        Param("ego.speed", Dist.UNIFORM, 21.0, 25.0, units="m/s", doc="the ego's initial speed"),
+        Param("traffic.count", Dist.INTEGER, 14, 21, units="vehicles", doc="IDM vehicles around the ego"),
+        Param("scenario.zone_length", Dist.UNIFORM, 60.0, 120.0, units="m", doc="the length of the coned zone"),
+    )
+
     @classmethod
-    def sample_scenario(cls, rng):
-        closed = int(rng.choice([0, 2]))
-        ahead = _u(rng, 170.0, 260.0)
+    def scenario_from(cls, v):
+        closed, ahead = v["scenario.closed_lane"], v["scenario.close_ahead"]
         return {
-            "ego": {"lane": closed, "speed": _u(rng, 21.0, 25.0)},
-            "traffic": {"count": int(rng.integers(14, 21)), "speed": [16.0, 23.0], "min_gap": 20.0,
+            "ego": {"lane": closed, "speed": v["ego.speed"]},
+            "traffic": {"count": v["traffic.count"], "speed": [16.0, 23.0], "min_gap": 20.0,
                         "window": [-80.0, 420.0]},
             "route_length": ahead + 140.0,
-            "scenario": {"closed_lane": closed, "close_ahead": ahead, "zone_length": _u(rng, 60.0, 120.0)},
+            "scenario": {"closed_lane": closed, "close_ahead": ahead, "zone_length": v["scenario.zone_length"]},
         }
 
     def _create_hazards(self) -> None:
@@ -292,13 +354,22 @@ class MergeAggressiveEnv(_MergeRoadEnv):
         config["scenario"] = dict(config["scenario"], offset=0.0, merger_speed=22.0, merge_at=20.0)
         return config
 
+    PARAMETERS = (
+        Param("ego.speed", Dist.UNIFORM, 23.0, 27.0, units="m/s", doc="the ego's initial speed (right lane)"),
+        Param("traffic.count", Dist.INTEGER, 6, 11, units="vehicles", doc="IDM vehicles on the highway"),
+        Param("scenario.merge_start", Dist.UNIFORM, 240.0, 320.0, units="m", doc="where the ramp meets the highway"),
+        Param("scenario.offset", Dist.UNIFORM, -1.2, 0.6, units="s", doc="the merger reaches the merge point this much after the ego"),
+        Param("scenario.merger_speed", Dist.UNIFORM, 20.0, 26.0, units="m/s", doc="the merger's speed"),
+        Param("scenario.merge_at", Dist.UNIFORM, 0.0, 30.0, units="m", doc="where along the merge it forces in"),
+    )
+
     @classmethod
-    def sample_scenario(cls, rng):
+    def scenario_from(cls, v):
         return {
-            "ego": {"lane": 2, "speed": _u(rng, 23.0, 27.0)},
-            "traffic": {"count": int(rng.integers(6, 11))},
-            "scenario": {"merge_start": _u(rng, 240.0, 320.0), "offset": _u(rng, -1.2, 0.6),
-                         "merger_speed": _u(rng, 20.0, 26.0), "merge_at": _u(rng, 0.0, 30.0)},
+            "ego": {"lane": 2, "speed": v["ego.speed"]},
+            "traffic": {"count": v["traffic.count"]},
+            "scenario": {"merge_start": v["scenario.merge_start"], "offset": v["scenario.offset"],
+                         "merger_speed": v["scenario.merger_speed"], "merge_at": v["scenario.merge_at"]},
         }
 
     def _create_hazards(self) -> None:
@@ -327,15 +398,24 @@ class SuddenObstacleEnv(CorevlaEnv):
         config["scenario"] = {"van_ahead": 230.0, "trigger": 40.0, "walk_speed": 2.0, "stop_offset": 0.0}
         return config
 
+    PARAMETERS = (
+        Param("scenario.van_ahead", Dist.UNIFORM, 180.0, 280.0, units="m", doc="the parked van, ahead of the ego"),
+        Param("ego.speed", Dist.UNIFORM, 22.0, 27.0, units="m/s", doc="the ego's initial speed (right lane)"),
+        Param("traffic.count", Dist.INTEGER, 6, 11, units="vehicles", doc="IDM vehicles around the ego"),
+        Param("scenario.trigger", Dist.UNIFORM, 20.0, 40.0, units="m", doc="the ego this close: the obstacle steps out"),
+        Param("scenario.walk_speed", Dist.UNIFORM, 2.0, 3.5, units="m/s", doc="how fast it steps out"),
+        Param("scenario.stop_offset", Dist.UNIFORM, -0.8, 0.8, units="m", doc="where it stops, across the lane's centre"),
+    )
+
     @classmethod
-    def sample_scenario(cls, rng):
-        van = _u(rng, 180.0, 280.0)
+    def scenario_from(cls, v):
+        van = v["scenario.van_ahead"]
         return {
-            "ego": {"lane": 2, "speed": _u(rng, 22.0, 27.0)},
-            "traffic": {"count": int(rng.integers(6, 11))},
+            "ego": {"lane": 2, "speed": v["ego.speed"]},
+            "traffic": {"count": v["traffic.count"]},
             "route_length": van + 120.0,
-            "scenario": {"van_ahead": van, "trigger": _u(rng, 20.0, 40.0), "walk_speed": _u(rng, 2.0, 3.5),
-                         "stop_offset": _u(rng, -0.8, 0.8)},
+            "scenario": {"van_ahead": van, "trigger": v["scenario.trigger"], "walk_speed": v["scenario.walk_speed"],
+                         "stop_offset": v["scenario.stop_offset"]},
         }
 
     def _create_hazards(self) -> None:
@@ -370,15 +450,25 @@ class JamTailEnv(CorevlaEnv):
                               "stagger": 60.0}
         return config
 
+    PARAMETERS = (
+        Param("scenario.queue_ahead", Dist.UNIFORM, 130.0, 210.0, units="m", doc="the jam's tail, ahead of the ego"),
+        Param("ego.speed", Dist.UNIFORM, 24.0, 28.0, units="m/s", doc="the ego's initial speed (middle lane)"),
+        Param("traffic.count", Dist.INTEGER, 3, 7, units="vehicles", doc="IDM vehicles around the ego"),
+        Param("scenario.lead_gap", Dist.UNIFORM, 16.0, 28.0, units="m", doc="the lead that hides the jam"),
+        Param("scenario.reveal", Dist.UNIFORM, 20.0, 45.0, units="m", doc="how far before the tail the lead swerves"),
+        Param("scenario.release", Dist.UNIFORM, 1.5, 3.5, units="s", doc="how long the jam stands once the ego is close"),
+        Param("scenario.stagger", Dist.UNIFORM, 50.0, 80.0, units="m", doc="the other lanes' queues start this much further on"),
+    )
+
     @classmethod
-    def sample_scenario(cls, rng):
-        queue = _u(rng, 130.0, 210.0)
+    def scenario_from(cls, v):
+        queue = v["scenario.queue_ahead"]
         return {
-            "ego": {"lane": 1, "speed": _u(rng, 24.0, 28.0)},
-            "traffic": {"count": int(rng.integers(3, 7)), "window": [-60.0, 120.0]},
+            "ego": {"lane": 1, "speed": v["ego.speed"]},
+            "traffic": {"count": v["traffic.count"], "window": [-60.0, 120.0]},
             "route_length": queue + 150.0,
-            "scenario": {"queue_ahead": queue, "lead_gap": _u(rng, 16.0, 28.0), "reveal": _u(rng, 20.0, 45.0),
-                         "release": _u(rng, 1.5, 3.5), "stagger": _u(rng, 50.0, 80.0)},
+            "scenario": {"queue_ahead": queue, "lead_gap": v["scenario.lead_gap"], "reveal": v["scenario.reveal"],
+                         "release": v["scenario.release"], "stagger": v["scenario.stagger"]},
         }
 
     def _create_hazards(self) -> None:

@@ -143,6 +143,17 @@ class ScenarioFamily:
                 "success": self.success, "env_id": self.env_id, "seed_sets": self.seeds.sizes(),
                 "source": self.source}
 
+    def parameters(self) -> list | None:
+        """The parameters the family draws per seed (:class:`~corevla.scenarios.params.Param`, in
+        draw order), or None when its env class draws them in code of its own (a user family that
+        overrides ``sample_scenario``). Imports the env class."""
+        from corevla.scenarios.base import CorevlaEnv
+
+        env = self.env_type()
+        if getattr(env.sample_scenario, "__func__", None) is not CorevlaEnv.sample_scenario.__func__:
+            return None
+        return list(env.PARAMETERS)
+
 
 _FAMILIES = "corevla.scenarios.families:"  # where the built-ins' env classes live
 _SUCCESS = "no collision, stays on the road, no deadlock, and completes the route within the time limit"
