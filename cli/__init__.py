@@ -6,6 +6,7 @@ module                    commands
 :mod:`cli.run`            ``run`` (the embedded default), ``scenarios``, ``config``
 :mod:`cli.actors`         ``actor``, ``rollout``, ``replay``
 :mod:`cli.queue`          ``queue …``, ``takeover``
+:mod:`cli.bank`           ``bank …``
 :mod:`cli.registry`       ``registry …``
 :mod:`cli.db`             ``db migrate``, ``db status`` (the PostgreSQL schemas)
 :mod:`cli.learner`        ``pretrain``, ``learn``, ``learner serve``
@@ -30,7 +31,7 @@ from typing import Annotated
 
 import typer
 
-from cli import actors, chaos, db, gate, health, learner, queue, registry, router, run, view
+from cli import actors, bank, chaos, db, gate, health, learner, queue, registry, router, run, view
 from cli.common import handle_errors, out
 
 app = typer.Typer(no_args_is_help=True, pretty_exceptions_enable=False,
@@ -65,6 +66,7 @@ app.command("actor")(actors.actor)
 app.command("rollout")(actors.rollout)
 app.command("replay")(actors.replay)
 app.add_typer(queue.app, name="queue")
+app.add_typer(bank.app, name="bank")
 app.command("takeover")(handle_errors(queue.takeover))
 app.add_typer(registry.app, name="registry")
 app.add_typer(db.app, name="db")

@@ -18,6 +18,7 @@ from pathlib import Path
 
 import zenoh
 
+from corevla.bank import BankAck, BankCase, BankCaseRequest, BankCasesRequest, BankOutcome, BankRecordRequest, BankStats
 from corevla.durable import write_file_atomic
 from corevla.errors import CorevlaError, ServiceUnavailable, WireError
 from corevla.retry import Stopped, retry
@@ -112,6 +113,19 @@ class QueueClient:
 
     def show(self, item_id: str) -> QueueItem:
         return QueueItem.model_validate(self.rpc.call("show", ShowRequest(id=item_id)))
+
+    def bank_record(self, outcomes: list[BankOutcome]) -> BankAck:
+        return BankAck.model_validate(self.rpc.call("bank_record", BankRecordRequest(outcomes=list(outcomes))))
+
+    def bank_cases(self, family: str | None = None, limit: int = 1000) -> list[BankCase]:
+        return [BankCase.model_validate(d) for d in self.rpc.call("bank_cases", BankCasesRequest(family=family,
+                                                                                               limit=limit))]
+
+    def bank_case(self, family: str, seed: int) -> BankCase:
+        return BankCase.model_validate(self.rpc.call("bank_case", BankCaseRequest(family=family, seed=seed)))
+
+    def bank_stats(self) -> BankStats:
+        return BankStats.model_validate(self.rpc.call("bank_stats"))
 
     def close(self) -> None:
         """Nothing to release: the session belongs to whoever opened it."""

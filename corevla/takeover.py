@@ -24,6 +24,7 @@ from typing import Any, Literal, Protocol
 
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
+from corevla.bank import Bank
 from corevla.errors import CorevlaError, ExitCode
 from corevla.rpc import Request
 from corevla.schemas import FailureReport
@@ -284,8 +285,9 @@ class AnsweredRequest(Request):
 
 
 # -- the protocol -----------------------------------------------------------------------------
-class TakeoverQueue(Protocol):
-    """What every role may ask of the takeover queue, on its store or over zenoh."""
+class TakeoverQueue(Bank, Protocol):
+    """What every role may ask of the takeover queue, on its store or over zenoh (the regression
+    bank's ops included: :class:`corevla.bank.Bank`)."""
 
     def submit(self, report: FailureReport) -> SubmitAck:
         """Queue a flagged episode; committed before it returns; idempotent by episode id."""

@@ -82,6 +82,7 @@ class RoundState(BaseModel):
     promoted: str | None = None
     report: str | None = None
     gate_seeds: dict[str, Any] = {}  # the seeds the gate drove: set, offset, pairs per family
+    bank: dict[str, int] = {}  # what the gate added to the regression bank
     error: str | None = None
 
 
@@ -336,6 +337,11 @@ class Controller:
                        progress=lambda label, d, t: self._status(r, gate=f"{label}: {d}/{t} episodes", done=d,
                                                                   total=t))
         write_reports(res, report, None)
+        try:  # every episode the gate saw fail becomes a bank case; what versions passed is kept on them
+            ack = self.queue.bank_record(res.outcomes)
+            r.bank = {"cases_added": ack.cases_added, "outcomes_added": ack.outcomes_added}
+        except CorevlaError as exc:  # the gate's verdict stands without it; the next gate records its own
+            self.say(f"round {r.number}: the bank did not take the gate's outcomes: {exc}")
         t0 = time.time()
         try:
             record_verdict(res, self.registry, cand, base, promote=True, expect=r.champion)

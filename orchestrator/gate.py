@@ -86,6 +86,7 @@ import time
 from dataclasses import asdict, dataclass, field
 from typing import Any, Callable
 
+from corevla.bank import BankOutcome, BankSource
 from corevla.config import CorevlaConfig
 from corevla.episode.evaluate import EpisodePool
 from corevla.errors import BadInputError, ExitCode
@@ -213,6 +214,7 @@ class GateResult:
     seeds: dict[str, Any] = field(default_factory=dict)  # which seeds the pairs drove: set, offset, per family
     drift: list[Cell] = field(default_factory=list)  # the candidate against the lineage's root, nominal pooled
     root: str | None = None  # the root those cells compare with
+    outcomes: list[BankOutcome] = field(default_factory=list, repr=False)  # for the regression bank
 
     @property
     def exit_code(self) -> int:
@@ -380,6 +382,16 @@ def target_families(candidate: ResolvedPolicy, suite: Suite, scenarios: Scenario
     return names
 
 
+def bank_outcomes(rows: list[tuple[str, dict]], source: BankSource) -> list[BankOutcome]:
+    """What each version did on each episode, as the regression bank records it (a failed one
+    enters its case; a passed one is kept where the bank has the case)."""
+    return [BankOutcome(family=r["family"], seed=int(r["seed"]), version=version, success=bool(r["success"]),
+                        driving_score=min(max(float(r["metrics"]["driving_score"]), 0.0), 1.0)
+                        if r["metrics"].get("driving_score") is not None else None,
+                        reason=None if r["success"] else (r.get("failure_reason") or "unknown"), source=source)
+            for version, r in rows]
+
+
 def lineage_root(baseline: ResolvedPolicy, registry: Registry | None) -> ResolvedPolicy | None:
     """The first champion of the baseline's lineage (its oldest ancestor; the baseline itself when it
     has none), or None when the baseline is not a registry version."""
@@ -480,6 +492,8 @@ def run_gate(cfg: CorevlaConfig, candidate: ResolvedPolicy, baseline: ResolvedPo
     # (candidate, root) pairs: the baseline's own rows when the root is the baseline
     root_pairs: dict[str, list[tuple[dict, dict]]] = {f: [] if drives_root else pairs[f] for f in nominal}
     policies = {"candidate": candidate.ref, "baseline": baseline.ref, **({"root": root.ref} if drives_root else {})}
+    labels = {"candidate": candidate.label, "baseline": baseline.label, "root": root.label if root else ""}
+    seen: list[tuple[str, dict]] = []  # (version, row) of every episode the pairs drove: for the bank
     looks: list[dict] = []
     t0 = time.perf_counter()
     looks_n = math.ceil(g.max_seeds / g.look_seeds)
@@ -511,6 +525,7 @@ def run_gate(cfg: CorevlaConfig, candidate: ResolvedPolicy, baseline: ResolvedPo
             say(f"look {k}/{looks_n}: seeds {lo}–{hi - 1} of {len(open_families)} family(ies), {len(tasks)} episodes")
             rows = pool.run(tasks, progress=(lambda d, t, k=k: progress(f"look {k}", d, t)) if progress else None)
             for (who, f, _), row in zip(tasks, rows):  # each candidate row comes first, then who it is paired with
+                seen.append((labels[who], row))
                 if who == "candidate":
                     driven = row
                 else:
@@ -587,7 +602,7 @@ def run_gate(cfg: CorevlaConfig, candidate: ResolvedPolicy, baseline: ResolvedPo
     return GateResult(verdict=verdict, candidate=candidate.label, baseline=baseline.label, suite=suite, cells=cells,
                       superiority=sup, pooled=pooled, looks=looks, episodes=episodes, wall_s=time.perf_counter() - t0,
                       reasons=reasons, floor=floor, seeds=used, drift=drift,
-                      root=root.label if drift else None)
+                      root=root.label if drift else None, outcomes=bank_outcomes(seen, BankSource.GATE))
 
 
 def record_verdict(res: GateResult, registry: Registry, candidate: ResolvedPolicy, baseline: ResolvedPolicy, *,

@@ -206,7 +206,7 @@ def build_queue_service(cfg: CorevlaConfig, session, store=None):
     """The queue service on ``session``, over ``store`` (default: the workdir's)."""
     from takeover.service import QueueService
 
-    return QueueService(store or open_queue_store(cfg), session, keys_of(cfg))
+    return QueueService(store or open_queue_store(cfg), session, keys_of(cfg), families=suite_of(cfg).names())
 
 
 def build_registry_service(cfg: CorevlaConfig, session, store=None):
@@ -333,9 +333,12 @@ def serve_queue(cfg: CorevlaConfig, *, listen: list[str] | None = None, connect:
                 ident: str = "queue-0") -> None:
     """The queue service role: own the workdir's queue (or be one replica over PostgreSQL), serve it
     until ``stop`` (or a signal)."""
+    import functools
+
     from takeover.service import serve
 
     store = open_queue_store(cfg)
+    serve = functools.partial(serve, families=suite_of(cfg).names())  # the bank refuses other families
     _serve(cfg, store, serve, f"queue service: database {store.where}, keys {keys_of(cfg).queue.base}/**",
            listen=listen, connect=connect, stop=stop, on_ready=on_ready, ident=ident)
 

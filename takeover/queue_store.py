@@ -29,10 +29,13 @@ import threading
 import time
 import uuid
 from pathlib import Path
-from typing import Callable
+from typing import Callable, Collection
 
+import pydantic
+
+from corevla.bank import BankAck, BankCase, BankOutcome, BankSource, BankStats, seed_set_of
 from corevla.durable import OwnerLock
-from corevla.errors import BadInputError, NotFoundError
+from corevla.errors import BadInputError, IntegrityError, NotFoundError
 from corevla.schemas import FailureReport
 from corevla.sql import Database, Migration, Schema, SqliteDatabase
 from corevla.takeover import (
@@ -112,8 +115,40 @@ CREATE INDEX events_item ON events (item_id, seq);
 CREATE INDEX events_at ON events (state, at);
 """
 
-SCHEMA = Schema(store="queue", fmt=FORMAT, sqlite=_SCHEMA, meta={"round": "1"},
-                postgres=(Migration(1, "items, events, meta", _PG_V1),))
+# the regression bank (corevla.bank): cases and the outcomes of versions on them
+_BANK = """
+CREATE TABLE IF NOT EXISTS bank_cases (
+    family TEXT NOT NULL, seed BIGINT NOT NULL, seed_set TEXT NOT NULL, source TEXT NOT NULL,
+    first_seen {real} NOT NULL, reason TEXT, episode_id TEXT,
+    PRIMARY KEY (family, seed)
+);
+CREATE TABLE IF NOT EXISTS bank_outcomes (
+    family TEXT NOT NULL, seed BIGINT NOT NULL, version TEXT NOT NULL, success INTEGER NOT NULL,
+    driving_score {real}, reason TEXT, source TEXT NOT NULL, at {real} NOT NULL,
+    PRIMARY KEY (family, seed, version)
+);
+CREATE INDEX IF NOT EXISTS bank_outcomes_case ON bank_outcomes (family, seed);
+CREATE TABLE IF NOT EXISTS bank_episodes (
+    episode_id TEXT PRIMARY KEY, family TEXT NOT NULL, seed BIGINT NOT NULL
+);
+CREATE INDEX IF NOT EXISTS bank_episodes_case ON bank_episodes (family, seed);
+"""
+_BANK_SQLITE = _BANK.format(real="REAL")
+
+SCHEMA = Schema(store="queue", fmt=FORMAT, sqlite=_SCHEMA + _BANK_SQLITE, meta={"round": "1"},
+                postgres=(Migration(1, "items, events, meta", _PG_V1),
+                          Migration(2, "regression bank", _BANK.format(real="DOUBLE PRECISION"))))
+
+
+def _succeeded(report: FailureReport) -> bool:
+    """Whether the flagged episode still succeeded (a near miss on a completed route)."""
+    done = report.metrics.get("route_completion")
+    return not report.reason.terminal and isinstance(done, (int, float)) and done >= 1.0
+
+
+def _score(x) -> float | None:
+    """A driving score in [0, 1] from a report's metrics, or None."""
+    return min(max(float(x), 0.0), 1.0) if isinstance(x, (int, float)) else None
 
 
 def cluster_of(report: FailureReport) -> str:
@@ -186,6 +221,11 @@ class QueueStore:
                 raise
         self.where = self.db.where
         self._closed = False
+        if self.db.dialect == "sqlite":  # a file from before the bank: its tables, added in place
+            with self.db.tx() as db:
+                for stmt in _BANK_SQLITE.split(";\n"):
+                    if stmt.strip():
+                        db.execute(stmt)
         self._load_counts()
 
     # -- plumbing --------------------------------------------------------------------------
@@ -265,6 +305,11 @@ class QueueStore:
                            (item_id, fam, report.reason.value, report.severity, priority, cluster, now, now,
                             report.model_dump_json(by_alias=True)))
                 self._event(db, item_id, ItemState.PENDING, now, report.sender, "submitted")
+                self._bank_insert(db, BankOutcome(
+                    family=fam, seed=report.replay_key.seed, version=report.policy_version,
+                    success=_succeeded(report), reason=report.reason.value,
+                    driving_score=_score(report.metrics.get("driving_score")), source=BankSource.COLLECTION, at=now),
+                    episode_id=item_id)
                 acks.append(SubmitAck(item_id=item_id, created=True, state=ItemState.PENDING))
                 if not self.db.shared:
                     self._families[fam] = n_family + 1  # later reports of this batch see it
@@ -273,6 +318,90 @@ class QueueStore:
 
     def submit(self, report: FailureReport) -> SubmitAck:
         return self.submit_many([report])[0]
+
+    # -- the regression bank ------------------------------------------------------------------
+    def _bank_insert(self, db, o: BankOutcome, episode_id: str | None = None, case: bool = True) -> tuple[int, int]:
+        """Insert an outcome and, with ``case``, its case when new; (cases, outcomes) added."""
+        cases = 0
+        if episode_id is not None:  # every flagged episode of the case: any of them may be answered
+            db.execute("INSERT INTO bank_episodes (episode_id, family, seed) VALUES (?, ?, ?) "
+                       "ON CONFLICT (episode_id) DO NOTHING", (episode_id, o.family, o.seed))
+        if case:
+            cur = db.execute("INSERT INTO bank_cases (family, seed, seed_set, source, first_seen, reason, episode_id) "
+                             "VALUES (?, ?, ?, ?, ?, ?, ?) ON CONFLICT (family, seed) DO NOTHING",
+                             (o.family, o.seed, seed_set_of(o.seed), o.source.value, o.at, o.reason, episode_id))
+            cases = max(cur.rowcount, 0)
+        cur = db.execute("INSERT INTO bank_outcomes (family, seed, version, success, driving_score, reason, source, at) "
+                         "VALUES (?, ?, ?, ?, ?, ?, ?, ?) ON CONFLICT (family, seed, version) DO NOTHING",
+                         (o.family, o.seed, o.version, int(o.success), o.driving_score, o.reason, o.source.value, o.at))
+        return cases, max(cur.rowcount, 0)
+
+    def bank_record(self, outcomes: list[BankOutcome], families: Collection[str] | None = None) -> BankAck:
+        """Record versions' outcomes on (family, seed) episodes, in one transaction: idempotent by
+        (family, seed, version); a failed outcome enters its case when the bank lacks it, a passed
+        one is kept only where the bank has the case (what a version passed elsewhere is no case).
+        With ``families``, an outcome of another family is refused, naming it, and nothing is written."""
+        if families is not None:
+            unknown = sorted({o.family for o in outcomes} - set(families))
+            if unknown:
+                raise BadInputError(f"bank: unknown scenario family {', '.join(map(repr, unknown))}; known: "
+                                    f"{', '.join(families)}")
+        now = time.time()
+        added = [0, 0]
+        with self._lock, self._tx("queue:bank") as db:
+            for o in outcomes:
+                o = o if o.at else o.model_copy(update={"at": now})
+                if not o.success:
+                    c, n = self._bank_insert(db, o)
+                else:
+                    known = db.execute("SELECT 1 FROM bank_cases WHERE family=? AND seed=?", (o.family, o.seed)).fetchone()
+                    c, n = self._bank_insert(db, o, case=False) if known else (0, 0)
+                added[0] += c
+                added[1] += n
+        return BankAck(cases_added=added[0], outcomes_added=added[1])
+
+    def _bank_rows(self, where: str, args: tuple, limit: int) -> list[BankCase]:
+        rows = self._q("SELECT family, seed, seed_set, source, first_seen, reason, episode_id, "
+                       "EXISTS (SELECT 1 FROM bank_episodes e JOIN items ON items.id = e.episode_id "
+                       "WHERE e.family = bank_cases.family AND e.seed = bank_cases.seed "
+                       "AND items.state IN ('answered', 'consumed')) FROM bank_cases" + where
+                       + " ORDER BY family, seed LIMIT ?", (*args, int(limit)))
+        outcomes: dict[tuple[str, int], tuple[list[str], list[str]]] = {}
+        for fam, seed, version, success in self._q(
+                "SELECT family, seed, version, success FROM bank_outcomes" + where + " ORDER BY at, version", args):
+            outcomes.setdefault((fam, int(seed)), ([], []))[0 if not success else 1].append(version)
+        out = []
+        for fam, seed, seed_set, source, first_seen, reason, episode_id, answered in rows:
+            failed, passed = outcomes.get((fam, int(seed)), ([], []))
+            try:
+                out.append(BankCase(family=fam, seed=int(seed), seed_set=seed_set, source=source,
+                                    first_seen=float(first_seen), reason=reason, episode_id=episode_id,
+                                    answered=bool(answered), failed_by=failed, passed_by=passed))
+            except (pydantic.ValidationError, TypeError, ValueError) as exc:
+                raise IntegrityError(f"{self.where}: bank case {fam}/{seed} is corrupt ({exc}); expected a row "
+                                     "written by corevla", self.where) from None
+        return out
+
+    def bank_cases(self, family: str | None = None, limit: int = 1000) -> list[BankCase]:
+        """The bank's cases (of ``family``), with the versions that failed and passed each."""
+        return self._bank_rows(" WHERE family=?" if family else "", (family,) if family else (), limit)
+
+    def bank_case(self, family: str, seed: int) -> BankCase:
+        found = self._bank_rows(" WHERE family=? AND seed=?", (family, int(seed)), 1)
+        if not found:
+            raise NotFoundError("bank case", f"{family}/{seed}",
+                                message=f"no bank case {family}/{seed}; `corevla bank ls` lists them")
+        return found[0]
+
+    def bank_stats(self) -> BankStats:
+        by: dict[str, dict[str, int]] = {}
+        for case in self._bank_rows("", (), 10**9):
+            row = by.setdefault(case.family, {"cases": 0, "answered": 0})
+            row["cases"] += 1
+            row["answered"] += int(case.answered)
+            row[case.source.value] = row.get(case.source.value, 0) + 1
+        outcomes = int(self._q("SELECT COUNT(*) FROM bank_outcomes")[0][0])
+        return BankStats(cases=sum(r["cases"] for r in by.values()), outcomes=outcomes, by_family=by)
 
     # -- claim / lease ---------------------------------------------------------------------
     def claim(self, worker_id: str, kind: WorkerKind, takeover_before_s: float | None = None) -> Claim | None:

@@ -22,6 +22,10 @@ op             request                                 result
 ``stats``      ``StatsRequest {window_s}``             ``QueueStats``
 ``ls``         ``LsRequest {state, limit}``            ``[QueueItem]``
 ``show``       ``ShowRequest {id}``                    ``QueueItem`` with history, report and record
+``bank_*``     ``bank_record {outcomes}``,             the regression bank (:mod:`corevla.bank`):
+               ``bank_cases {family, limit}``,         ``BankAck``, ``[BankCase]``, ``BankCase``,
+               ``bank_case {family, seed}``, ``{}``    ``BankStats``; an outcome of a family the
+                                                       service does not know is refused
 ``ping``       ``{}``                                  ``{"pong", "path", "id"}``: the database and this replica
 =============  ======================================  ==============================================
 """
@@ -35,6 +39,7 @@ from typing import Any, Callable
 
 import zenoh
 
+from corevla.bank import BankCaseRequest, BankCasesRequest, BankRecordRequest
 from corevla.rpc import Empty, RpcServer, op
 from corevla.takeover import (
     AnsweredRequest,
@@ -67,7 +72,7 @@ class QueueService:
     """
 
     def __init__(self, store: QueueStore, session: zenoh.Session, keys: Keys, *, sweep_s: float = 1.0,
-                 workers: int = 16, ident: str = "queue-0") -> None:
+                 workers: int = 16, ident: str = "queue-0", families: list[str] | None = None) -> None:
         self.store = store
         self._pending: list = []
         self._pending_lock = threading.Lock()
@@ -88,6 +93,10 @@ class QueueService:
             "stats": op(StatsRequest, lambda r: store.stats(r.window_s)),
             "ls": op(LsRequest, lambda r: store.ls(r.state, r.limit)),
             "show": op(ShowRequest, lambda r: store.show(r.id)),
+            "bank_record": op(BankRecordRequest, lambda r: store.bank_record(r.outcomes, families)),
+            "bank_cases": op(BankCasesRequest, lambda r: store.bank_cases(r.family, r.limit)),
+            "bank_case": op(BankCaseRequest, lambda r: store.bank_case(r.family, r.seed)),
+            "bank_stats": op(Empty, lambda r: store.bank_stats()),
         }
         self.rpc = RpcServer(session, keys.queue, ops, workers=workers, name="queue", ident=ident)
         self.heartbeat = Heartbeat(session, keys, "queue", ident)
@@ -135,9 +144,10 @@ class QueueService:
 
 
 def serve(store: QueueStore, session: zenoh.Session, keys: Keys, *, stop: threading.Event,
-          on_ready: Callable[[QueueService], None] | None = None, ident: str = "queue-0") -> None:
+          on_ready: Callable[[QueueService], None] | None = None, ident: str = "queue-0",
+          families: list[str] | None = None) -> None:
     """Run the service until ``stop`` is set, beating a heartbeat with the queue's depth."""
-    svc = QueueService(store, session, keys, ident=ident)
+    svc = QueueService(store, session, keys, ident=ident, families=families)
     if on_ready:
         on_ready(svc)
     try:

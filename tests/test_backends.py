@@ -66,12 +66,12 @@ def test_db_migrate_and_status(pg_schema, cli, tmp_path):
         res = cli("db", "status", *sets)
         assert res.returncode == 2 and "version 0" in squash(res.stdout) and "corevla db migrate" in squash(res.stdout)
         dry = cli("db", "migrate", "--dry-run", *sets)
-        assert dry.returncode == 0 and "would apply 1" in squash(dry.stdout)
+        assert dry.returncode == 0 and "would apply 1 items, events, meta, 2 regression bank" in squash(dry.stdout)
         assert cli("db", "status", *sets).returncode == 2  # a dry run applied nothing
         res = cli("db", "migrate", "--json", *sets)
         assert res.returncode == 0, res.stderr
         doc = json.loads(res.stdout)
-        assert [(d["store"], d["before"], d["after"]) for d in doc] == [("queue", 0, 1), ("registry", 0, 1)]
+        assert [(d["store"], d["before"], d["after"]) for d in doc] == [("queue", 0, 2), ("registry", 0, 1)]
         again = cli("db", "migrate", *sets)
         assert again.returncode == 0 and squash(again.stdout).count("up to date") == 2
         assert cli("db", "status", *sets).returncode == 0
@@ -91,7 +91,7 @@ def test_a_store_on_an_unmigrated_or_tampered_schema_is_refused(pg_schema):
 
     with pytest.raises(NotFoundError, match="run `corevla db migrate`"):
         PostgresDatabase(pg_schema.url, pg_schema.name, SCHEMA)
-    assert migrate(pg_schema.url, pg_schema.name, SCHEMA).applied == ["1 items, events, meta"]
+    assert migrate(pg_schema.url, pg_schema.name, SCHEMA).applied == ["1 items, events, meta", "2 regression bank"]
     db = PostgresDatabase(pg_schema.url, pg_schema.name, SCHEMA)
     with db.tx() as tx:  # another corevla changed an applied step
         tx.execute("UPDATE corevla_migrations SET checksum='0000' WHERE version=1")

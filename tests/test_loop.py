@@ -203,6 +203,14 @@ def test_the_serial_loop_runs_the_same_rounds_in_one_process_and_resumes(bootstr
             for r in (r1, r2):
                 assert {q.show(i).consumed_round for i in r.takeovers} == {store.resolve(r.candidate).round}
                 assert {q.show(i).state for i in r.takeovers} == {ItemState.CONSUMED}
+        # every answered takeover is a case of the regression bank, and so is every episode a gate saw fail
+        cases = {(c.family, c.seed): c for c in q.bank_cases()}
+        for r in (r1, r2):
+            assert set(r.bank) == {"cases_added", "outcomes_added"}
+            for i in r.takeovers:
+                key = q.show(i).report.replay_key
+                assert cases[(key.family, key.seed)].answered
+        assert sum(r.bank["cases_added"] for r in (r1, r2)) == sum(c.source.value == "gate" for c in cases.values())
     rounds = Counter()
     for f in sorted((wd / "runs").glob("*/episodes.jsonl")):
         for line in f.read_text().splitlines():

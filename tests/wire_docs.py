@@ -86,6 +86,10 @@ REQUESTS: dict[str, dict[str, dict[str, Any]]] = {
         "reject": {"lease_id": "lease-1", "reason": "bad report"}, "answer": {"record": takeover_record()},
         "answered": {"limit": 10, "after": None}, "consume": {"ids": ["a", "b"], "round": 2},
         "stats": {"window_s": 60.0}, "ls": {"state": "pending", "limit": 5}, "show": {"id": "a"},
+        "bank_record": {"outcomes": [{"family": "cut-in", "seed": 7, "version": "policy@v2", "success": False,
+                                      "driving_score": 0.4, "reason": "collision", "source": "gate", "at": 1.7e9}]},
+        "bank_cases": {"family": "cut-in", "limit": 10}, "bank_case": {"family": "cut-in", "seed": 7},
+        "bank_stats": {},
     },
     "registry": {
         "ping": {}, "resolve": {"ref": "@champion"}, "versions": {"name": "policy"}, "lineage": {"ref": "v2"},
