@@ -90,6 +90,29 @@ def bench(ref: Annotated[str, typer.Argument(metavar="REF", help="idm, constant,
     out.print(table)
 
 
+@contextlib.contextmanager
+def _bank_if_any(cfg, connect, wanted: bool, say) -> Iterator:
+    """The queue that holds the regression bank: the workdir's, or the service's with --connect;
+    None when not ``wanted`` or when the workdir has no queue (said once)."""
+    from corevla.errors import NotFoundError
+    from orchestrator.wiring import open_queue
+
+    if not wanted:
+        yield None
+        return
+    try:
+        ctx = open_queue(cfg, connect, create=False)
+        queue = ctx.__enter__()
+    except NotFoundError:
+        say("no regression bank: the workdir has no takeover queue (--no-bank says so quietly)")
+        yield None
+        return
+    try:
+        yield queue
+    finally:
+        ctx.__exit__(None, None, None)
+
+
 @handle_errors
 def gate(candidate: Annotated[str, typer.Option(help="The candidate: a registry reference (v7), a checkpoint folder or a built-in.")],
          baseline: Annotated[str, typer.Option(help="What it must be no worse than.")] = "@champion",
@@ -98,6 +121,7 @@ def gate(candidate: Annotated[str, typer.Option(help="The candidate: a registry 
          junit: Annotated[Optional[Path], typer.Option(help="Write JUnit XML here: one test case per family × metric.")] = None,
          promote: Annotated[bool, typer.Option("--promote", help="On PROMOTE, move champion to the candidate (through the promotion path).")] = False,
          root: Annotated[str, typer.Option(help="What the candidate must also be within gate.root_margin of, on the nominal families: 'lineage' (the first champion of the baseline's lineage, when the baseline is a registry version), 'none', or a reference.")] = "lineage",
+         bank: Annotated[bool, typer.Option("--bank/--no-bank", help="Drive the candidate on the regression bank's cases first (the workdir's queue, or the queue service with --connect), and record what both policies did there; without a queue there is no bank.")] = True,
          seed_offset: Annotated[int, typer.Option(min=0, help="Start this far into each family's seed set (0: its first seeds). Gates that decide one after another should not reuse seeds: the loop moves on by the budget every round.")] = 0,
          connect: ConnectOpt = None, config: ConfigOpt = None, set_: SetOpt = None, workdir: WorkdirOpt = None,
          as_json: JsonOpt = False) -> None:
@@ -130,8 +154,11 @@ def gate(candidate: Annotated[str, typer.Option(help="The candidate: a registry 
             raise BadInputError(f"--promote: the candidate {cand.label} is not a registry version")
         say(f"gate {cand.label} against {base.label}: {len(suite.families) or 'every'} family(ies), "
             f"{suite.gate.look_seeds} seeds per look up to {suite.gate.max_seeds}, alpha {suite.gate.alpha:g}")
-        with progress_bars(as_json, err) as progress:
-            res = run_gate(cfg, cand, base, suite, say=say, progress=progress, seed_offset=seed_offset, root=first)
+        with _bank_if_any(cfg, connect, bank, say) as queue, progress_bars(as_json, err) as progress:
+            res = run_gate(cfg, cand, base, suite, say=say, progress=progress, seed_offset=seed_offset, root=first,
+                           bank=queue)
+            if queue is not None:
+                queue.bank_record(res.outcomes)
         write_reports(res, report, junit)
         if reg is not None:
             record_verdict(res, reg, cand, base, promote=promote, expect=expect)

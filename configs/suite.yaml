@@ -18,5 +18,8 @@ gate:
   pool_long_tail: false
   pooled_alpha_share: 0.5
   root_margin: 0.1
+  bank_cases: 200
+  bank_margin: 0.1
+  bank_alpha_share: 0.25
   nominal_floor: 0.0
   floor_seeds: 300

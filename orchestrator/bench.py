@@ -58,6 +58,9 @@ class GateSettings(_Frozen):
     pooled_alpha_share: float = Field(0.5, ge=0, lt=1, description="rejection side: the share of each look's alpha given in advance to the pooled cells' own inferiority tests (the rest goes to every family × metric); used only where the suite has pooled cells")
     pool_long_tail: bool = Field(False, description="promotion side: the long-tail families may also be shown non-inferior together, as one pooled cell per metric (each still rejects on its own)")
     root_margin: float | None = Field(0.10, ge=0, lt=1, description="promotion side: the candidate must also be shown within this of the first champion of the baseline's lineage (its root), on the nominal families pooled, success and driving score, so that losses cannot add up over promotions; null: no such check")
+    bank_cases: int = Field(200, ge=0, description="the regression bank: the candidate drives at most this many of the bank's cases per family (the most recent), before the random seeds; 0: no bank")
+    bank_margin: float = Field(0.10, ge=0, lt=1, description="the regression bank: a family rejects when the candidate is shown to fail more than this share of the cases the baseline passes (the fixes its lineage made)")
+    bank_alpha_share: float = Field(0.25, gt=0, lt=1, description="the regression bank: the share of the rejection side's alpha its tests get, once, before the random seeds spend the rest (only where the bank has cases)")
     nominal_floor: float = Field(0.0, ge=0, lt=1, description="promotion side: the candidate's success on the nominal families, pooled, must also be shown at least this (an exact binomial test at alpha, once, on floor_seeds seeds of each nominal family, driven when every other claim of the promotion holds); 0: no floor")
     floor_seeds: int = Field(300, ge=1, description="the nominal floor's seeds per nominal family (the candidate only; the gate's own nominal episodes count among them)")
 

@@ -333,7 +333,7 @@ class Controller:
         report.mkdir(parents=True, exist_ok=True)
         self.say(f"round {r.number}: gate {cand.label} against {base.label} on {', '.join(suite.families)}")
         res = run_gate(self.cfg, cand, base, suite, say=self.say, seed_offset=round_seed_offset(r.number, suite),
-                       root=lineage_root(base, self.registry),
+                       root=lineage_root(base, self.registry), bank=self.queue,
                        progress=lambda label, d, t: self._status(r, gate=f"{label}: {d}/{t} episodes", done=d,
                                                                   total=t))
         write_reports(res, report, None)

@@ -86,13 +86,14 @@ import time
 from dataclasses import asdict, dataclass, field
 from typing import Any, Callable
 
-from corevla.bank import BankOutcome, BankSource
+from corevla.bank import Bank, BankOutcome, BankSource
 from corevla.config import CorevlaConfig
 from corevla.episode.evaluate import EpisodePool
 from corevla.errors import BadInputError, ExitCode
 from corevla.registry_api import CHAMPION, GateAnnotation, GateVerdict, Registry
 from corevla.scenarios.suite import FamilyKind, ScenarioSuite
 from orchestrator.bench import ResolvedPolicy, Suite, resolve_policy
+from orchestrator.gate_bank import BankCell, bank_cells, bank_plan
 from orchestrator.stats import (SPENDING, bootstrap_mean, bounded_mean_p, floor_failures_allowed, floor_p, holm,
                                 mde_mean, mde_success, paired_success_p, wilson)
 
@@ -215,6 +216,7 @@ class GateResult:
     drift: list[Cell] = field(default_factory=list)  # the candidate against the lineage's root, nominal pooled
     root: str | None = None  # the root those cells compare with
     outcomes: list[BankOutcome] = field(default_factory=list, repr=False)  # for the regression bank
+    bank: list[BankCell] = field(default_factory=list)  # the bank's cases, per family
 
     @property
     def exit_code(self) -> int:
@@ -227,7 +229,7 @@ class GateResult:
                 "pooled": [asdict(c) for c in self.pooled],
                 "superiority": asdict(self.superiority), "looks": self.looks,
                 "floor": asdict(self.floor) if self.floor else None, "seeds": self.seeds,
-                "root": self.root, "drift": [asdict(c) for c in self.drift],
+                "root": self.root, "drift": [asdict(c) for c in self.drift], "bank": [asdict(c) for c in self.bank],
                 "suite": self.suite.model_dump(mode="json"), "report": self.report, "promoted": self.promoted}
 
 
@@ -281,7 +283,7 @@ def _update_superiority(sup: Superiority, pairs: list[tuple[dict, dict]], alpha:
 
 
 def decide_look(cells: list[Cell], pooled: list[Cell], sup: Superiority, increment: float, look: int,
-                pooled_share: float = 0.0, drift: list[Cell] = ()) -> None:
+                pooled_share: float = 0.0, drift: list[Cell] = (), reject_scale: float = 1.0) -> None:
     """One look's decisions, in place, from the cells' current p-values.
 
     Rejection side (a union of tests: any one inferior cell rejects), at the look's increment,
@@ -291,8 +293,9 @@ def decide_look(cells: list[Cell], pooled: list[Cell], sup: Superiority, increme
     intersection-union test). A family's cell is non-inferior on its own test, or ``via`` a pooled
     cell shown non-inferior at this look or before; a cell non-inferior only ``via`` a pooled cell
     is still tested for inferiority at every look, and rejects alone. The ``drift`` cells (the
-    candidate against the lineage's root) are promotion-side claims only, at the increment. A
-    decision on a cell's own test, once made, stands."""
+    candidate against the lineage's root) are promotion-side claims only, at the increment. The
+    rejection side spends ``reject_scale`` of each increment (the regression bank took the rest of
+    its alpha up front). A decision on a cell's own test, once made, stands."""
     for c in drift:
         if not c.settled:
             c.level = increment
@@ -304,8 +307,9 @@ def decide_look(cells: list[Cell], pooled: list[Cell], sup: Superiority, increme
     if not sup.decided:
         sup.level = increment
     share = pooled_share if pooled else 0.0
-    fam_inferior = holm([_p_inferior(c) for c in cells], increment * (1.0 - share))
-    pool_inferior = holm([_p_inferior(c) for c in pooled], increment * share) if pooled else []
+    reject = increment * reject_scale  # the rejection side's part of the increment (the bank took the rest)
+    fam_inferior = holm([_p_inferior(c) for c in cells], reject * (1.0 - share))
+    pool_inferior = holm([_p_inferior(c) for c in pooled], reject * share) if pooled else []
     for c, yes_inf in zip(pooled, pool_inferior):
         if c.decision == "open" and yes_inf:
             c.decision, c.look = "inferior", look
@@ -456,7 +460,8 @@ def drive_floor(floor: Floor, pool: EpisodePool, scenarios: ScenarioSuite, suite
 
 def run_gate(cfg: CorevlaConfig, candidate: ResolvedPolicy, baseline: ResolvedPolicy, suite: Suite, *,
              say: Say | None = None, progress: Callable[[str, int, int], None] | None = None,
-             seed_offset: int = 0, baseline_seed_offset: int = 0, root: ResolvedPolicy | None = None) -> GateResult:
+             seed_offset: int = 0, baseline_seed_offset: int = 0, root: ResolvedPolicy | None = None,
+             bank: Bank | None = None) -> GateResult:
     """Drive the gate to a verdict (see the module docstring).
 
     Args:
@@ -465,6 +470,10 @@ def run_gate(cfg: CorevlaConfig, candidate: ResolvedPolicy, baseline: ResolvedPo
             ``gate.root_margin`` set, the candidate must also be shown within that margin of it on
             the nominal families, pooled, so that losses cannot add up over promotions. It drives
             the nominal seeds beside the pairs unless it is the baseline itself.
+        bank: the regression bank (the queue, its store or its client): the candidate drives the
+            bank's cases of the suite's families first, and a family whose fixes it forgets
+            rejects (:mod:`orchestrator.gate_bank`); its share of alpha is taken off the rejection
+            side's before the random seeds spend theirs.
         seed_offset: start this far into each family's seed set (0: its first seeds).
         baseline_seed_offset: drive the baseline on seeds this far along the seed set from the
             candidate's (the pairing is then broken: for measuring the gate's error rates with a
@@ -499,9 +508,26 @@ def run_gate(cfg: CorevlaConfig, candidate: ResolvedPolicy, baseline: ResolvedPo
     looks_n = math.ceil(g.max_seeds / g.look_seeds)
     spent = 0.0
     verdict = None
+    plan = bank_plan(bank, families, baseline.label, g.bank_cases) if bank is not None and g.bank_cases else {}
+    reject_scale = 1.0 - g.bank_alpha_share if plan else 1.0
+    banked: list[BankCell] = []
     with EpisodePool(policies, processes=cfg.learner.processes, extra_families=cfg.scenarios.extra,
                      detectors=cfg.detectors.model_dump(mode="json")) as pool:
-        for k in range(1, looks_n + 1):
+        if plan:  # the bank first: a candidate that forgets its lineage's fixes stops here
+            tasks = [("candidate", f, c.seed) for f, (cases, _) in plan.items() for c in cases]
+            tasks += [("baseline", f, s) for f, (_, unknown) in plan.items() for s in unknown]
+            say(f"bank: {len(tasks)} episodes on {sum(len(c) for c, _ in plan.values())} case(s) of "
+                f"{', '.join(plan)}")
+            rows = pool.run(tasks, progress=(lambda d, t: progress("bank", d, t)) if progress else None)
+            seen += [(labels[who], row) for (who, _, _), row in zip(tasks, rows)]
+            banked = bank_cells(plan, {t: row for t, row in zip(tasks, rows)}, baseline.label, g.bank_margin,
+                                g.alpha * g.bank_alpha_share)
+            looks.append({"look": 0, "seeds": 0, "families": list(plan), "episodes": len(tasks), "alpha_spent": 0.0,
+                          "alpha_increment": g.alpha * g.bank_alpha_share, "decided": 0, "superior": False,
+                          "bank": True})
+            if any(c.decision == "forgets" for c in banked):
+                verdict = GateVerdict.REJECT
+        for k in range(1, looks_n + 1 if verdict is None else 1):
             drift_open = not all(c.settled for c in drift)
             # the pairs drive while a family's own cells or the superiority claim need them; the root
             # drives the nominal families while the drift claim is open (through the pairs, when
@@ -546,7 +572,7 @@ def run_gate(cfg: CorevlaConfig, candidate: ResolvedPolicy, baseline: ResolvedPo
                                  blocks=[root_pairs[f] for f in nominal])
             if not sup.decided:
                 _update_superiority(sup, [p for f in targets for p in pairs[f]], g.alpha, g.bootstrap)
-            decide_look(cells, pooled, sup, increment, k, g.pooled_alpha_share, drift)
+            decide_look(cells, pooled, sup, increment, k, g.pooled_alpha_share, drift, reject_scale)
             looks.append({"look": k, "seeds": hi, "families": open_families, "episodes": len(tasks),
                           "alpha_spent": spent, "alpha_increment": increment,
                           "decided": sum(c.decision != "open" for c in cells), "superior": sup.decided})
@@ -557,8 +583,8 @@ def run_gate(cfg: CorevlaConfig, candidate: ResolvedPolicy, baseline: ResolvedPo
                 and sup.decided):
             driven = {(c["family"], c["seed"]): c for f in floor.families for c, _ in pairs[f]}
             drive_floor(floor, pool, scenarios, suite, driven, seed_offset=seed_offset, say=say, progress=progress)
-    if looks:  # what each rejection test could see, at the last look's first Holm step
-        last = looks[-1]["alpha_increment"]
+    if any(not x.get("bank") for x in looks):  # what each rejection test could see, at the last look's first Holm step
+        last = looks[-1]["alpha_increment"] * reject_scale
         share = g.pooled_alpha_share if pooled else 0.0
         for c in cells:
             detectable(c, pairs[c.family], last * (1 - share) / len(cells))
@@ -593,6 +619,7 @@ def run_gate(cfg: CorevlaConfig, candidate: ResolvedPolicy, baseline: ResolvedPo
             reasons += [f"not shown within {c.margin:g} of the lineage's root {root.label} (gate.root_margin): "
                         f"{c.describe()}" for c in drifted]
     else:
+        reasons += [f"forgets fixes its lineage made: {c.describe()}" for c in banked if c.decision == "forgets"]
         reasons += [f"worse than the margin: {c.describe()}" for c in cells if c.decision == "inferior"]
         reasons += [f"worse than the margin, {' + '.join(c.members)} together: {c.describe()}" for c in pooled
                     if c.decision == "inferior"]
@@ -602,7 +629,8 @@ def run_gate(cfg: CorevlaConfig, candidate: ResolvedPolicy, baseline: ResolvedPo
     return GateResult(verdict=verdict, candidate=candidate.label, baseline=baseline.label, suite=suite, cells=cells,
                       superiority=sup, pooled=pooled, looks=looks, episodes=episodes, wall_s=time.perf_counter() - t0,
                       reasons=reasons, floor=floor, seeds=used, drift=drift,
-                      root=root.label if drift else None, outcomes=bank_outcomes(seen, BankSource.GATE))
+                      root=root.label if drift else None, outcomes=bank_outcomes(seen, BankSource.GATE),
+                      bank=banked)
 
 
 def record_verdict(res: GateResult, registry: Registry, candidate: ResolvedPolicy, baseline: ResolvedPolicy, *,

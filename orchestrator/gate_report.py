@@ -29,7 +29,7 @@ def render_markdown(res: GateResult) -> str:
              f"its p-value is at most that look's share of alpha (level; the rejection side's Holm procedure "
              f"divides it further among the open cells), so a cell whose interval clears the margin may stay "
              f"open. Looks: " + ", ".join(f"{x['look']} (seeds < {x['seeds']}, level {x['alpha_increment']:.4f})"
-                                         for x in res.looks) + ". "
+                                         for x in res.looks if not x.get("bank")) + ". "
              "Detects (80%): the smallest loss the cell's rejection test would have seen with 80% power on "
              "the pairs it had, at the last look's first Holm step (its level in brackets): what "
              "\"non-inferior\" could not rule out.", "",
@@ -50,6 +50,16 @@ def render_markdown(res: GateResult) -> str:
                   f"{s.high:+.3f}] over {s.n} pairs, p {s.p:.4f} (level {s.level:.4f}): "
                   f"{'shown' if s.decided else 'not shown'}"
                   + (f" at look {s.look}" if s.look else "") + "."]
+    if res.bank:
+        lines += ["", f"Regression bank (once, before the random seeds, at alpha × bank_alpha_share = "
+                      f"{g.alpha * g.bank_alpha_share:.4f}; H0: the candidate fails at most {g.bank_margin:g} of the cases "
+                      f"the baseline passes):", "",
+                  "| family | cases the baseline passes | forgotten | p | decision | cases the baseline fails | fixed |",
+                  "|---|---|---|---|---|---|---|"]
+        for b in res.bank:
+            forgot = ", ".join(str(x) for x in b.forgot[:8]) + (" …" if len(b.forgot) > 8 else "")
+            lines.append(f"| {b.family} | {b.kept} | {len(b.forgot)}{f' ({forgot})' if forgot else ''} | {b.p:.4f} | "
+                         f"{b.decision} | {b.fixes} | {len(b.fixed)} |")
     if res.drift:
         lines += ["", f"Drift: the candidate against the first champion of the baseline's lineage ({res.root}), on the "
                       f"nominal families pooled, within gate.root_margin {g.root_margin:g}: "
@@ -94,6 +104,13 @@ def render_junit(res: GateResult) -> bytes:
         elif c.decision == "open":
             ET.SubElement(case, "skipped", message=f"not decided when the gate stopped (look {len(res.looks)}): "
                                                    f"{c.describe()}")
+    if res.bank:
+        suite = ET.SubElement(root, "testsuite", name="corevla-gate-bank", tests=str(len(res.bank)),
+                              failures=str(sum(b.decision == "forgets" for b in res.bank)))
+        for b in res.bank:
+            case = ET.SubElement(suite, "testcase", classname=f"gate.{b.family}", name="bank")
+            if b.decision == "forgets":
+                ET.SubElement(case, "failure", type="forgetting", message=f"forgets fixes: {b.describe()}")
     floor_failed = res.floor is not None and res.floor.tested and not res.floor.shown
     drifted = [c for c in res.drift if c.decision != "non-inferior"]
     promo = ET.SubElement(root, "testsuite", name="corevla-gate-promotion",

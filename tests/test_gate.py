@@ -562,3 +562,40 @@ def test_the_target_families_come_from_the_candidates_takeovers(tmp_path):
     assert target_families(cand, only, scenarios) == ["highway-dense"]
     told = Suite.model_validate({"families": ["highway-dense", "cut-in"], "gate": {"targets": ["highway-dense"]}})
     assert target_families(cand, told, scenarios) == ["highway-dense"]
+
+
+def test_a_candidate_that_forgets_its_lineages_fixes_is_rejected_on_the_bank(cli, champion, tmp_path):
+    """A first gate of the perturbed v2 against v1 puts every episode v2 failed into the bank, with
+    v1's outcome on it. A second gate, on fresh seeds, drives v2 on those cases first: it fails the
+    ones v1 passes again (it has forgotten the fixes), so the gate rejects on the bank alone, naming
+    the family and the cases, before any random seed."""
+    import shutil
+
+    from takeover.queue_store import QueueStore
+
+    wd = tmp_path / "wd"
+    shutil.copytree(Path(champion["workdir"]) / "registry", wd / "registry")
+    QueueStore(wd / "queue" / "queue.db").close()  # a workdir with a queue: the gate keeps its bank there
+    first = _gate(cli, wd, "--candidate", champion["v2"], "--baseline", champion["v1"], "--json", doc=ONE_LOOK_SUITE)
+    assert first.returncode == ExitCode.FAILED, first.stderr
+    assert json.loads(first.stdout)["bank"] == []  # the bank was empty
+    with QueueStore(wd / "queue" / "queue.db") as q:
+        cases = q.bank_cases("highway-dense")
+    kept = [c.seed for c in cases if champion["v1"] in c.passed_by]
+    assert cases and all(champion["v2"] in c.failed_by for c in cases) and kept
+    again = _gate(cli, wd, "--candidate", champion["v2"], "--baseline", champion["v1"], "--json", "--seed-offset", "10",
+                  "--report", tmp_path / "rep", "--junit", tmp_path / "gate.xml", doc=ONE_LOOK_SUITE)
+    assert again.returncode == ExitCode.FAILED, again.stderr
+    doc = json.loads(again.stdout)
+    (cell,) = doc["bank"]
+    assert cell["family"] == "highway-dense" and cell["decision"] == "forgets" and cell["kept"] == len(kept)
+    assert sorted(cell["forgot"]) == sorted(kept) and cell["p"] <= 0.05 * 0.25
+    assert doc["episodes"] == len(cases) and [x["look"] for x in doc["looks"]] == [0]  # the bank alone decided
+    reason = next(r for r in doc["reasons"] if r.startswith("forgets fixes"))
+    assert "highway-dense bank" in reason and str(kept[0]) in reason
+    assert "Regression bank" in (tmp_path / "rep" / "gate.md").read_text()
+    case = ET.parse(tmp_path / "gate.xml").getroot().find("testsuite[@name='corevla-gate-bank']/testcase")
+    assert case.get("classname") == "gate.highway-dense" and case.find("failure") is not None
+    quiet = _gate(cli, wd, "--candidate", champion["v2"], "--baseline", champion["v1"], "--json", "--no-bank",
+                  doc=ONE_LOOK_SUITE)
+    assert json.loads(quiet.stdout)["bank"] == []

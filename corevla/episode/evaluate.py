@@ -13,6 +13,7 @@ Example:
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import logging
 import multiprocessing as mp
@@ -38,6 +39,12 @@ class PolicyRef:
     version: str = ""
     spec: dict | None = None
     weights: bytes | None = None
+    faster: tuple[float, float] | None = None  # (probability, gap [m]): made worse on purpose (ForcedFaster;
+    # the policy it builds says so in its version)
+
+    def made_faster(self, probability: float, gap_m: float = 25.0) -> PolicyRef:
+        """This policy made worse on purpose (:class:`corevla.policy.perturbed.ForcedFaster`)."""
+        return dataclasses.replace(self, faster=(float(probability), float(gap_m)))
 
     @classmethod
     def builtin(cls, name: str) -> PolicyRef:
@@ -56,6 +63,10 @@ class PolicyRef:
 
     def build(self):
         """The policy object (in the calling process)."""
+        if self.faster is not None:
+            from corevla.policy.perturbed import ForcedFaster
+
+            return ForcedFaster(dataclasses.replace(self, faster=None).build(), *self.faster)
         from corevla.policy.builtin import NetworkPolicy, make_policy
 
         if self.name != "network":
