@@ -518,3 +518,24 @@ def test_the_long_tail_profile_is_the_configuration_its_study_measured(tmp_path)
     assert profile == measured
     assert profile != load_config(None, [], tmp_path)
     assert doc["args"]["seeds"] == [0, 1, 2] and "dpo-pool-long-tail" in doc["methods"]
+
+
+def test_the_sensitivity_calibration_quick_run(tmp_path):
+    """The calibration stage on idm as the champion, 3 report seeds of each nominal family: every
+    candidate drives the champion's episodes, and a candidate forced to FASTER at every close call
+    is measured against it, pair by pair."""
+    import subprocess
+
+    out = tmp_path / "out"
+    r = subprocess.run([sys.executable, str(Path(efficacy.__file__).with_name("sensitivity.py")), "calibrate",
+                        "--champion", "idm", "--seeds", "3", "--probabilities", "0,1", "--gap", "150", "--jobs", "1",
+                        "--out", str(out)], capture_output=True, text=True, timeout=600)
+    assert r.returncode == 0, r.stderr[-3000:]
+    doc = json.loads((out / "sensitivity-calibration.json").read_text())
+    pol = doc["policies"]
+    assert set(pol) == {"champion", "p=0", "p=1"} and all(p["episodes"] == 6 for p in pol.values())
+    assert pol["p=0"]["successes"] == pol["champion"]["successes"] and pol["p=0"]["discordant"] == {"lost": 0, "won": 0}
+    assert pol["p=1"]["version"] == "idm+faster(1,150m)"
+    assert pol["p=1"]["regression"] == pytest.approx(
+        (pol["p=1"]["discordant"]["lost"] - pol["p=1"]["discordant"]["won"]) / 6)
+    assert "| p=1 (`idm+faster(1,150m)`)" in (out / "sensitivity-calibration.md").read_text()
