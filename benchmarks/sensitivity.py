@@ -25,6 +25,11 @@ import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+# the packages, before benchmarks/learner.py, registry.py and takeover.py can shadow them
+import learner.pretrain  # noqa: E402,F401
+import registry.store  # noqa: E402,F401
+import takeover.queue_store  # noqa: E402,F401
+
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from efficacy import _machine  # noqa: E402

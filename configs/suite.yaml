@@ -10,6 +10,7 @@ gate:
   margins:
     success: 0.1
     driving_score: 0.1
+  reject_margins: null
   look_seeds: 20
   max_seeds: 60
   targets: []

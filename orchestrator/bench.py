@@ -50,6 +50,7 @@ class GateSettings(_Frozen):
     alpha: float = Field(0.05, gt=0, lt=0.5, description="error rate of each decision: promoting a worse candidate, rejecting one that is not worse")
     spending: Literal["pocock", "obrien-fleming"] = Field("pocock", description="how alpha is spent over the looks: pocock (more early: clear cases stop sooner) or obrien-fleming (more at the end)")
     margins: Margins = Margins()
+    reject_margins: Margins | None = Field(None, description="rejection side: how much worse than the baseline a candidate must be shown to be to reject it (0: shown worse at all); null: the margins")
     look_seeds: int = Field(20, ge=1, description="seeds per family added at each look of the sequential gate")
     max_seeds: int = Field(60, ge=1, description="the gate's budget: seeds per family at most")
     targets: list[str] = Field(default_factory=list, description="families the candidate must improve (empty: those its takeovers came from, else all)")

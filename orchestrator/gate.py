@@ -109,7 +109,7 @@ class Cell:
 
     family: str
     metric: str
-    margin: float
+    margin: float  # the promotion side's: non-inferior when shown better than −margin
     decision: str = "open"  # non-inferior | inferior | open
     look: int | None = None  # the look that decided it
     n: int = 0  # pairs
@@ -125,6 +125,11 @@ class Cell:
     mde_level: float = math.nan  # the level that power is at: the last look's first Holm step
     via: str | None = None  # non-inferior through a pooled cell (its name), not on its own pairs
     members: list[str] = field(default_factory=list)  # a pooled cell: the families it pools
+    reject_margin: float | None = None  # the rejection side's: inferior when shown worse than −this (None: margin)
+
+    @property
+    def reject_at(self) -> float:
+        return self.margin if self.reject_margin is None else self.reject_margin
 
     @property
     def name(self) -> str:
@@ -140,7 +145,8 @@ class Cell:
     def describe(self) -> str:
         mde = "" if math.isnan(self.mde) else f"; detects {_mde_text(self.mde)} at 80% power"
         return (f"{self.family} {self.metric}: Δ {self.delta:+.3f} [{self.low:+.3f}, {self.high:+.3f}] over {self.n} "
-                f"pairs (candidate {self.candidate:.3f}, baseline {self.baseline:.3f}; margin {self.margin:g}; "
+                f"pairs (candidate {self.candidate:.3f}, baseline {self.baseline:.3f}; margin {self.margin:g}"
+                f"{'' if self.reject_margin is None else f', rejected past {self.reject_margin:g}'}; "
                 f"p non-inferior {self.p_noninferior:.4f}, p inferior {self.p_inferior:.4f}, level {self.level:.4f}"
                 f"{mde})")
 
@@ -255,13 +261,13 @@ def _update_cell(cell: Cell, pairs: list[tuple[dict, dict]], alpha: float, resam
         wins = sum(a > b for a, b in zip(cand, base))
         losses = sum(a < b for a, b in zip(cand, base))
         cell.p_noninferior = paired_success_p(wins, losses, cell.n, cell.margin, alternative="greater")
-        cell.p_inferior = paired_success_p(wins, losses, cell.n, cell.margin, alternative="less")
+        cell.p_inferior = paired_success_p(wins, losses, cell.n, cell.reject_at, alternative="less")
     else:  # scores in [0, 1]: their paired differences lie in [−1, 1]
         group = 1
         if blocks is not None:
             diffs, group = _interleaved(blocks, cell.metric), len(blocks)
         cell.p_noninferior = bounded_mean_p(diffs, -cell.margin, alternative="greater", group=group)
-        cell.p_inferior = bounded_mean_p(diffs, -cell.margin, alternative="less", group=group)
+        cell.p_inferior = bounded_mean_p(diffs, -cell.reject_at, alternative="less", group=group)
 
 
 def _interleaved(blocks: list[list[tuple[dict, dict]]], metric: str, side: int | None = None) -> list[float]:
@@ -348,19 +354,19 @@ def detectable(c: Cell, pairs: list[tuple[dict, dict]], level: float,
         return
     if c.metric == "success":
         wins = sum(_metric(a, "success") > _metric(b, "success") for a, b in pairs)
-        c.mde = mde_success(len(pairs), wins / len(pairs), c.margin, level)
+        c.mde = mde_success(len(pairs), wins / len(pairs), c.reject_at, level)
         return
     if blocks is not None:  # the pooled test bets on the families' pairs interleaved
         cand, base = _interleaved(blocks, c.metric, 0), _interleaved(blocks, c.metric, 1)
     else:
         cand, base = [_metric(a, c.metric) for a, _ in pairs], [_metric(b, c.metric) for _, b in pairs]
     failed = [_metric(r, c.metric) for pair in pairs for r in pair if not r["success"]]
-    c.mde = mde_mean(cand, base, c.margin, level, fail_score=sum(failed) / len(failed) if failed else None,
+    c.mde = mde_mean(cand, base, c.reject_at, level, fail_score=sum(failed) / len(failed) if failed else None,
                      draws=200)
 
 
 def pooled_cells(families: list[str], scenarios: ScenarioSuite, margins: Any, enabled: bool,
-                 long_tail: bool = False) -> list[Cell]:
+                 long_tail: bool = False, reject: Any = None) -> list[Cell]:
     """The promotion side's pooled cells (one per metric): the nominal families' when ``enabled``,
     the long-tail families' when ``long_tail``, each where the suite has two or more of them."""
     nominal = [f for f in families if scenarios.get(f).kind is FamilyKind.NOMINAL]
@@ -368,7 +374,8 @@ def pooled_cells(families: list[str], scenarios: ScenarioSuite, margins: Any, en
     out = []
     for name, members, on in (("nominal", nominal, enabled), ("long-tail", tail, long_tail)):
         if on and len(members) >= 2:
-            out += [Cell(name, m, getattr(margins, m), members=members) for m in METRICS]
+            out += [Cell(name, m, getattr(margins, m), members=members,
+                         reject_margin=getattr(reject, m) if reject is not None else None) for m in METRICS]
     return out
 
 
@@ -485,8 +492,10 @@ def run_gate(cfg: CorevlaConfig, candidate: ResolvedPolicy, baseline: ResolvedPo
     g = suite.gate
     families = suite.family_names(scenarios)
     targets = target_families(candidate, suite, scenarios)
-    cells = [Cell(f, m, getattr(g.margins, m)) for f in families for m in METRICS]
-    pooled = pooled_cells(families, scenarios, g.margins, g.pool_nominal, g.pool_long_tail)
+    rm = g.reject_margins
+    cells = [Cell(f, m, getattr(g.margins, m), reject_margin=getattr(rm, m) if rm is not None else None)
+             for f in families for m in METRICS]
+    pooled = pooled_cells(families, scenarios, g.margins, g.pool_nominal, g.pool_long_tail, rm)
     sup = Superiority(families=targets)
     nominal = [f for f in families if scenarios.get(f).kind is FamilyKind.NOMINAL]
     floor = Floor(g.nominal_floor, nominal, g.floor_seeds) if g.nominal_floor > 0 else None

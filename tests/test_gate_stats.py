@@ -237,3 +237,22 @@ def test_the_pooled_driving_score_test_holds_its_size_when_families_differ():
     assert bounded_mean_p([0.0] * 80, -0.1, alternative="greater", group=2) < 0.002
     assert bounded_mean_p([0.0] * 81, -0.1, alternative="greater", group=2) == bounded_mean_p(
         [0.0] * 80, -0.1, alternative="greater", group=2)  # past the last whole round: left out
+
+
+def test_the_rejection_side_may_have_margins_of_its_own():
+    """With ``gate.reject_margins`` at 0 a candidate is rejected once shown worse at all: 8 losses
+    and no win in 100 pairs is inferior past 0, not past the 0.10 promotion margin; the promotion
+    side keeps its margin. The report line says where it rejects."""
+    from orchestrator.bench import load_suite
+    from orchestrator.gate import Cell, Superiority, _update_cell, decide_look
+
+    suite = load_suite(None, ScenarioSuite.default(), ["gate.reject_margins={success: 0.0, driving_score: 0.0}"])
+    assert suite.gate.reject_margins.success == 0.0 and suite.gate.margins.success == 0.10
+    pairs = [LOST] * 8 + [TIE] * 92
+    strict, loose = Cell("merge-ramp", "success", 0.10, reject_margin=0.0), Cell("merge-ramp", "success", 0.10)
+    for c in (strict, loose):
+        _update_cell(c, pairs, ALPHA, 200)
+        decide_look([c], [], Superiority(families=[]), ALPHA, 1)
+    assert strict.decision == "inferior" and strict.p_inferior < 0.01
+    assert loose.decision == "open" and loose.p_inferior > 0.5
+    assert "rejected past 0" in strict.describe() and "rejected past" not in loose.describe()
