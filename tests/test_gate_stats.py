@@ -101,7 +101,7 @@ def test_the_driving_score_test_keeps_its_size_on_tied_differences_at_every_look
 def test_the_driving_score_test_has_the_power_a_valid_test_can_have():
     """n tied pairs are as likely as (1 − margin)^n under a null that loses the whole score now and
     then, so no valid test has p below that; the betting test comes close, and sees a clear loss."""
-    assert bounded_mean_p([0.0] * 60, -0.1, alternative="greater") == pytest.approx(0.0035, abs=1e-4)
+    assert bounded_mean_p([0.0] * 60, -0.1, alternative="greater") == pytest.approx(0.0034, abs=1e-4)
     assert 0.9 ** 40 < bounded_mean_p([0.0] * 40, -0.1, alternative="greater") < 2 * 0.9 ** 40
     worse = [-0.5, -0.4, -0.6, -0.45] * 5
     assert bounded_mean_p(worse, -0.1, alternative="less") < 0.01
