@@ -73,8 +73,14 @@ def calibrate(args, say) -> dict:
         rows[label] = evaluate(ref, tasks, processes=args.jobs)
         say(f"{label}: {sum(r['success'] for r in rows[label])}/{len(tasks)} in {time.perf_counter() - t0:.0f} s")
     base = rows["champion"]
+    # the champion's close calls: flagged by a detector (a near miss) or a minimum time to collision under 2 s
+    risky = [bool(b["flagged"]) or not b["success"] or (b["metrics"].get("min_ttc") is not None
+                                                          and b["metrics"]["min_ttc"] < 2.0) for b in base]
     out = {"machine": _machine(), "seeds": args.seeds, "families": families, "gap_m": args.gap,
-           "champion": args.champion, "policies": {}}
+           "champion": args.champion, "risky": sum(risky), "policies": {},
+           "outcomes": {"seeds": [[f, s] for f, s in tasks],
+                        **{label: "".join("1" if r["success"] else "0" for r in rs) for label, rs in rows.items()},
+                        "risky": "".join("1" if x else "0" for x in risky)}}
     for label, rs in rows.items():
         k = sum(r["success"] for r in rs)
         lo, hi = wilson(k, len(rs))
@@ -85,7 +91,9 @@ def calibrate(args, say) -> dict:
             "low": lo, "high": hi, "regression": d, "regression_low": dlo, "regression_high": dhi,
             "by_family": {f: sum(r["success"] for r in rs if r["family"] == f) for f in families},
             "discordant": {"lost": sum(b["success"] and not r["success"] for b, r in zip(base, rs)),
-                           "won": sum(r["success"] and not b["success"] for b, r in zip(base, rs))}}
+                           "won": sum(r["success"] and not b["success"] for b, r in zip(base, rs))},
+            # where the new failures land: on the champion's close calls (a stratum known from its census) or not
+            "lost_on_risky": sum(b["success"] and not r["success"] and k for b, r, k in zip(base, rs, risky))}
     return out
 
 
@@ -96,14 +104,18 @@ def render(doc: dict) -> str:
              f"on {doc['machine']}: {doc['seeds']} report seeds of each nominal family "
              f"({', '.join(doc['families'])}), the same episodes for every policy. A candidate is the champion "
              f"({doc['champion']}) forced to FASTER with probability p when a vehicle is within {doc['gap_m']:g} m ahead in its lane. "
-             "The regression is v1's success minus the candidate's, with its paired 95% bootstrap interval.", "",
-             "| policy | success | by family | regression [95%] | pairs lost / won |", "|---|---|---|---|---|"]
+             "The regression is the champion's success minus the candidate's, with its paired 95% bootstrap interval. "
+             f"The champion's close calls (flagged, failed, or a minimum time to collision under 2 s): "
+             f"{doc['risky']} of {len(doc['outcomes']['seeds'])} episodes; the last column says how many of each "
+             "candidate's newly lost pairs fall on them.", "",
+             "| policy | success | by family | regression [95%] | pairs lost / won | lost on close calls |",
+             "|---|---|---|---|---|---|"]
     for label, p in doc["policies"].items():
         fam = ", ".join(f"{k} {v}" for k, v in p["by_family"].items())
         lines.append(f"| {label} (`{p['version']}`) | {p['successes']}/{p['episodes']} {p['rate']:.1%} "
                      f"[{p['low']:.1%}, {p['high']:.1%}] | {fam} | {p['regression']:+.3f} "
                      f"[{p['regression_low']:+.3f}, {p['regression_high']:+.3f}] | "
-                     f"{p['discordant']['lost']} / {p['discordant']['won']} |")
+                     f"{p['discordant']['lost']} / {p['discordant']['won']} | {p['lost_on_risky']} |")
     return "\n".join(lines) + "\n"
 
 

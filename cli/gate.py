@@ -60,6 +60,7 @@ def _ci(d: dict, fmt: str = "{:.2f}") -> str:
 def bench(ref: Annotated[str, typer.Argument(metavar="REF", help="idm, constant, random, a checkpoint folder, or a registry reference (@champion, v3).")],
           suite_path: SuiteOpt = None, families: FamilyOpt = None,
           seeds: Annotated[Optional[int], typer.Option(help="Seeds per family (default: the suite's).")] = None,
+          bank: Annotated[bool, typer.Option("--bank/--no-bank", help="Record the episodes it fails in the regression bank (the workdir's queue, or the queue service with --connect), when there is one.")] = True,
           connect: ConnectOpt = None, config: ConfigOpt = None, set_: SetOpt = None, workdir: WorkdirOpt = None,
           as_json: JsonOpt = False) -> None:
     """Drive a policy on the suite's episodes and score them as Bench2Drive does: success, route completion,
@@ -75,6 +76,12 @@ def bench(ref: Annotated[str, typer.Argument(metavar="REF", help="idm, constant,
                     f"{suite.seed_set} seeds, {cfg.learner.processes} processes")
     with progress_bars(as_json, err) as progress:
         res = run_bench(cfg, policy, suite, progress=(lambda d, t: progress("episodes", d, t)) if progress else None)
+    with _bank_if_any(cfg, connect, bank, lambda m: None) as queue:  # what it failed becomes a bank case
+        if queue is not None:
+            from corevla.bank import BankSource
+            from orchestrator.gate import bank_outcomes
+
+            queue.bank_record(bank_outcomes([(policy.label, r) for r in res.rows], BankSource.BENCH))
     if as_json:
         emit_json(res.to_json())
         return

@@ -170,3 +170,25 @@ def test_the_bank_over_zenoh_and_on_the_command_line(tmp_path, failure, cli):
     assert r.returncode != 0 and "no bank case cut-in/99" in r.stderr
     r = cli("bank", "ls", "--family", "nowhere", "--workdir", wd)
     assert r.returncode == 2 and "unknown scenario family 'nowhere'" in " ".join(r.stderr.split())
+
+
+def test_a_benchmark_puts_what_it_fails_in_the_bank(tmp_path, cli):
+    """``corevla bench`` on a workdir with a queue: every episode the policy failed is a bank case
+    (source bench); with ``--no-bank`` the same run leaves the bank as it was."""
+    import json
+
+    QueueStore(tmp_path / "queue" / "queue.db").close()
+    args = ("bench", "idm", "--family", "cut-in", "--seeds", "4", "--json", "--workdir", tmp_path,
+            "--set", "learner.processes=1")
+    quiet = cli(*args, "--no-bank", timeout=300)
+    assert quiet.returncode == 0, quiet.stderr
+    with QueueStore(tmp_path / "queue" / "queue.db") as q:
+        assert q.bank_cases() == []
+    r = cli(*args, timeout=300)
+    assert r.returncode == 0, r.stderr
+    failed = 4 - json.loads(r.stdout)["table"]["cut-in"]["successes"]
+    assert failed >= 1  # idm, the demonstrator, is cut off in most cut-in episodes
+    with QueueStore(tmp_path / "queue" / "queue.db") as q:
+        cases = q.bank_cases("cut-in")
+    assert len(cases) == failed and all(c.source is BankSource.BENCH and c.failed_by == ["idm"] for c in cases)
+    assert all(c.seed_set == "gate" for c in cases)
