@@ -562,9 +562,9 @@ def run_gate(cfg: CorevlaConfig, candidate: ResolvedPolicy, baseline: ResolvedPo
             for (who, f, _), row in zip(tasks, rows):  # each candidate row comes first, then who it is paired with
                 seen.append((labels[who], row))
                 if who == "candidate":
-                    driven = row
+                    cand_row = row
                 else:
-                    (pairs if who == "baseline" else root_pairs)[f].append((driven, row))
+                    (pairs if who == "baseline" else root_pairs)[f].append((cand_row, row))
             t = hi / g.max_seeds
             increment = SPENDING[g.spending](t, g.alpha) - spent
             spent += increment
