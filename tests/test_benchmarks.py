@@ -539,3 +539,14 @@ def test_the_sensitivity_calibration_quick_run(tmp_path):
     assert pol["p=1"]["regression"] == pytest.approx(
         (pol["p=1"]["discordant"]["lost"] - pol["p=1"]["discordant"]["won"]) / 6)
     assert "| p=1 (`idm+faster(1,150m)`)" in (out / "sensitivity-calibration.md").read_text()
+
+
+def test_the_committed_sensitivity_calibration_is_what_its_json_makes():
+    import sensitivity
+
+    doc = json.loads((RESULTS / "sensitivity-calibration.json").read_text())
+    assert (RESULTS / "sensitivity-calibration.md").read_text() == sensitivity.render(doc)
+    pol = doc["policies"]
+    for label, p in pol.items():  # the regression is the discordant pairs, pair by pair, over the same seeds
+        assert p["regression"] == pytest.approx((p["discordant"]["lost"] - p["discordant"]["won"]) / p["episodes"])
+        assert p["successes"] == doc["outcomes"][label].count("1")
