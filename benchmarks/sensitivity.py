@@ -9,11 +9,12 @@ seeds of each nominal family (the report set, so the gate seeds stay fresh for t
 champion and every candidate drive the same episodes; the regression is the champion's pooled
 success minus the candidate's, with its paired 95% interval (bootstrap over seeds).
 
-Writes ``sensitivity-calibration.json`` and ``.md`` under ``--out``.
+Writes ``--name``.json and .md (default ``sensitivity-calibration``) under ``--out``.
 
 Usage:
     python benchmarks/sensitivity.py calibrate [--probabilities 0.02,0.05,0.1,0.2] [--gap 60]
         [--seeds 1000] [--work DIR] [--champion v1|idm] [--jobs 2] [--out benchmarks/results]
+        [--name sensitivity-calibration]
 """
 
 from __future__ import annotations
@@ -129,14 +130,15 @@ def main() -> None:
     ap.add_argument("--champion", default="v1", help="v1 (the default pre-stage) or a built-in policy (idm: a quick run)")
     ap.add_argument("--jobs", type=int, default=2)
     ap.add_argument("--out", type=Path, default=RESULTS)
+    ap.add_argument("--name", default="sensitivity-calibration", help="the results' file name (without .json / .md)")
     args = ap.parse_args()
     say = lambda m: print(m, flush=True)  # noqa: E731
     doc = calibrate(args, say)
     if args.champion != "v1":
         doc["note"] = f"a quick run with {args.champion} as the champion"
     args.out.mkdir(parents=True, exist_ok=True)
-    (args.out / "sensitivity-calibration.json").write_text(json.dumps(doc, indent=1))
-    (args.out / "sensitivity-calibration.md").write_text(render(doc))
+    (args.out / f"{args.name}.json").write_text(json.dumps(doc, indent=1))
+    (args.out / f"{args.name}.md").write_text(render(doc))
     say(render(doc))
 
 

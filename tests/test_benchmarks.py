@@ -541,11 +541,12 @@ def test_the_sensitivity_calibration_quick_run(tmp_path):
     assert "| p=1 (`idm+faster(1,150m)`)" in (out / "sensitivity-calibration.md").read_text()
 
 
-def test_the_committed_sensitivity_calibration_is_what_its_json_makes():
+@pytest.mark.parametrize("name", ["sensitivity-calibration", "sensitivity-calibration-bracket"])
+def test_the_committed_sensitivity_calibration_is_what_its_json_makes(name):
     import sensitivity
 
-    doc = json.loads((RESULTS / "sensitivity-calibration.json").read_text())
-    assert (RESULTS / "sensitivity-calibration.md").read_text() == sensitivity.render(doc)
+    doc = json.loads((RESULTS / f"{name}.json").read_text())
+    assert (RESULTS / f"{name}.md").read_text() == sensitivity.render(doc)
     pol = doc["policies"]
     for label, p in pol.items():  # the regression is the discordant pairs, pair by pair, over the same seeds
         assert p["regression"] == pytest.approx((p["discordant"]["lost"] - p["discordant"]["won"]) / p["episodes"])
