@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import sys
 import time
 from pathlib import Path
@@ -98,6 +99,211 @@ def calibrate(args, say) -> dict:
     return out
 
 
+def table(args, say) -> dict:
+    """Every policy's episode on the first ``--seeds`` gate seeds of each nominal family: the
+    population the gates of the next stage sample (a gate of this benchmark looks its episodes up
+    here instead of driving them again: an episode is a function of policy and seed, and the gate
+    stage checks that on a sample by driving it)."""
+    from corevla.episode.evaluate import PolicyRef, evaluate
+    from corevla.scenarios.suite import FamilyKind, ScenarioSuite
+
+    suite = ScenarioSuite.default()
+    families = [f.name for f in suite.by_kind(FamilyKind.NOMINAL)]
+    tasks = [(f, int(s)) for f in families for s in list(suite.get(f).seeds.gate)[:args.seeds]]
+    champ = champion_ref(args.work, say) if args.champion == "v1" else PolicyRef.builtin(args.champion)
+    refs = {"champion": champ, **{f"p={p:g}": champ.made_faster(p, args.gap) for p in args.probabilities}}
+    doc = {"machine": _machine(), "seeds": args.seeds, "families": families, "gap_m": args.gap,
+           "champion": args.champion, "tasks": [[f, s] for f, s in tasks], "policies": {}}
+    for label, ref in refs.items():
+        t0 = time.perf_counter()
+        rows = evaluate(ref, tasks, processes=args.jobs)
+        wall = time.perf_counter() - t0
+        doc["policies"][label] = {
+            "version": ref.build().version, "seconds": wall,
+            "success": "".join("1" if r["success"] else "0" for r in rows),
+            "flagged": "".join("1" if r["flagged"] else "0" for r in rows),
+            "driving_score": [round(float(r["metrics"]["driving_score"]), 4) for r in rows],
+            "min_ttc": [None if r["metrics"].get("min_ttc") is None else round(float(r["metrics"]["min_ttc"]), 3)
+                        for r in rows],
+            "failure_reason": [r["failure_reason"] for r in rows],
+            "steps": [r["steps"] for r in rows], "digest": [r["digest"] for r in rows]}
+        say(f"{label}: {sum(r['success'] for r in rows)}/{len(tasks)} in {wall:.0f} s")
+        (args.work / "table.partial.json").write_text(json.dumps(doc))
+    return doc
+
+
+class TablePool:
+    """An episode pool that looks each (policy, family, seed) episode up in the table instead of
+    driving it again: ``names`` maps the gate's policy names (candidate, baseline, root) to the
+    table's labels. Counts what it was asked for."""
+
+    def __init__(self, doc: dict, names: dict[str, str]) -> None:
+        self.names, self.asked = names, 0
+        self.index = {(f, int(s)): i for i, (f, s) in enumerate(doc["tasks"])}
+        self.doc = doc
+
+    def row(self, label: str, family: str, seed: int) -> dict:
+        p, i = self.doc["policies"][label], self.index[family, int(seed)]
+        return {"family": family, "seed": int(seed), "success": p["success"][i] == "1",
+                "failure_reason": p["failure_reason"][i], "steps": p["steps"][i], "digest": p["digest"][i],
+                "flagged": p["flagged"][i] == "1",
+                "metrics": {"driving_score": p["driving_score"][i], "min_ttc": p["min_ttc"][i]}}
+
+    def run(self, tasks, progress=None) -> list[dict]:
+        self.asked += len(tasks)
+        return [self.row(self.names[who], f, s) for who, f, s in tasks]
+
+
+def _suite(design: str, budget: int, looks: int, margin: float, reject: float):
+    """The benchmark's suite: the nominal families alone, paired (``plain``: ``budget`` seeds per
+    family) or by census (``census``: ``budget`` draws per family from the 1000-seed census)."""
+    from orchestrator.bench import Suite
+
+    gate = {"alpha": 0.05, "margins": {"success": margin, "driving_score": margin},
+            "reject_margins": {"success": reject, "driving_score": reject}, "pool_nominal": False,
+            "root_margin": None, "bank_cases": 0}
+    if design == "plain":
+        gate.update(look_seeds=math.ceil(budget / looks), max_seeds=budget)
+    else:
+        gate.update(look_seeds=1, max_seeds=looks, census={"seeds": 1000, "sample_seeds": budget})
+    return Suite.model_validate({"name": f"sensitivity-{design}", "seed_set": "gate",
+                                 "families": ["highway-dense", "merge-ramp"], "gate": gate})
+
+
+def gates(args, say) -> dict:
+    """20 gates (``--gates``) of each candidate against the champion per design and budget, on the
+    table's episodes; fresh seeds per gate (plain: the gate's seed offset moves by its budget;
+    census: a fresh draw order)."""
+    from corevla.config import load_config
+    from corevla.episode.evaluate import PolicyRef
+    from orchestrator.bench import ResolvedPolicy
+    from orchestrator.gate import run_gate
+
+    doc = json.loads((args.work / "table.json").read_text())
+    fams = doc["families"]
+    champ = doc["policies"]["champion"]
+    n = len(doc["tasks"])
+    truth = {label: {"regression": (champ["success"].count("1") - p["success"].count("1")) / n,
+                     "score_regression": (sum(champ["driving_score"]) - sum(p["driving_score"])) / n,
+                     "seconds_per_episode": p["seconds"] / n}
+             for label, p in doc["policies"].items()}
+    out = {"machine": _machine(), "table": {k: v for k, v in doc.items() if k not in ("tasks", "policies")},
+           "truth": truth, "gates": args.gates, "margin": args.margin, "reject_margin": args.reject, "runs": []}
+    cfg = load_config(None, [], args.work / "gates")
+    fake = lambda label: ResolvedPolicy(PolicyRef.builtin("idm"), label)  # noqa: E731  (never driven: looked up)
+    for design, budgets in (("census", args.census_budgets), ("plain", args.plain_budgets)):
+        for budget in budgets:
+            suite = _suite(design, budget, args.looks, args.margin, args.reject)
+            for label in doc["policies"]:
+                verdicts, episodes, walls = [], [], []
+                for i in range(args.gates):
+                    pool = TablePool(doc, {"candidate": label, "baseline": "champion"})
+                    offset = i * budget if design == "plain" else i
+                    t0 = time.perf_counter()
+                    # the table's labels stand for the policies; the census cache is keyed by the
+                    # (fake) ref, so each gate starts from an empty cache folder of its own
+                    gcfg = cfg.with_workdir(args.work / "gates" / f"{design}-{budget}-{label}-{i}")
+                    res = run_gate(gcfg, fake(label), fake("champion"), suite, seed_offset=offset, pool=pool)
+                    compute = time.perf_counter() - t0
+                    census_eps = sum(x["episodes"] for x in res.looks if x.get("census"))
+                    driven = res.episodes - census_eps
+                    verdicts.append(res.verdict.value)
+                    episodes.append(driven)
+                    # what a driven gate would take: its episodes at the table's measured pace, plus this gate's compute
+                    walls.append(driven * truth[label]["seconds_per_episode"] + compute)
+                row = {"design": design, "budget": budget, "candidate": label, "version": doc["policies"][label]["version"],
+                       "regression": truth[label]["regression"], "rejected": verdicts.count("reject"),
+                       "promoted": verdicts.count("promote"), "inconclusive": verdicts.count("inconclusive"),
+                       "episodes_mean": sum(episodes) / len(episodes), "seconds_mean": sum(walls) / len(walls)}
+                out["runs"].append(row)
+                say(f"{design} {budget}: {label} ({truth[label]['regression']:+.3f}): rejected {row['rejected']}/"
+                    f"{args.gates}, {row['episodes_mean']:.0f} episodes, {row['seconds_mean']:.0f} s")
+    return out
+
+
+def importance(args, say) -> dict:
+    """Importance sampling of the nominal failure rate and of the paired regression, against the
+    plain estimate on 5,000 episodes per policy (the table's gate seeds, the report seeds and the
+    first collection seeds). The proposal: the cross-entropy fit of the declared parameters of the
+    seeds where the champion failed in the table, mixed with the nominal (``--epsilon``); its
+    draws take fresh collection seeds for the rest of the episode's randomness."""
+    import numpy as np
+
+    from corevla.episode.evaluate import evaluate
+    from corevla.scenarios.params import draw
+    from corevla.scenarios.proposal import Mixture, fit_cem
+    from corevla.scenarios.suite import FamilyKind, ScenarioSuite
+    from orchestrator.sampling import effective_sample_size, weighted_mean
+
+    doc = json.loads((args.work / "table.json").read_text())
+    label = f"p={args.probability:g}"
+    if label not in doc["policies"]:
+        raise SystemExit(f"{label} is not in the table (it has {', '.join(doc['policies'])})")
+    suite = ScenarioSuite.default()
+    fams = [f.name for f in suite.by_kind(FamilyKind.NOMINAL)]
+    champ = champion_ref(args.work, say)
+    cand = champ.made_faster(args.probability, doc["gap_m"])
+    out = {"machine": _machine(), "candidate": label, "epsilon": args.epsilon, "draws": args.draws, "families": {}}
+    fail = lambda rows: np.array([0.0 if r["success"] else 1.0 for r in rows])  # noqa: E731
+    for f in fams:
+        fam = suite.get(f)
+        env = fam.env_type()
+        params = fam.parameters()
+        idx = [i for i, (g, _) in enumerate(doc["tasks"]) if g == f]
+        gate_seeds = [doc["tasks"][i][1] for i in idx]
+        # plain: the table's episodes and 3,000 more seeds' (report, then the first collection seeds)
+        more = [(f, int(x)) for x in list(fam.seeds.report)[:1000]] + [(f, int(x)) for x in
+                                                                       list(fam.seeds.collection)[:args.plain_more]]
+        t0 = time.perf_counter()
+        base_more, cand_more = evaluate(champ, more, processes=args.jobs), evaluate(cand, more, processes=args.jobs)
+        plain_s = time.perf_counter() - t0
+        base_fail = np.concatenate([[0.0 if doc["policies"]["champion"]["success"][i] == "1" else 1.0 for i in idx],
+                                    fail(base_more)])
+        cand_fail = np.concatenate([[0.0 if doc["policies"][label]["success"][i] == "1" else 1.0 for i in idx],
+                                    fail(cand_more)])
+        # the proposal: where the champion failed among the table's seeds
+        failed = [draw(params, fam._rng(s)) for s, i in zip(gate_seeds, idx)
+                  if doc["policies"]["champion"]["success"][i] == "0"]
+        q = Mixture(tuple(params), fit_cem(params, failed), epsilon=args.epsilon)
+        seeds = list(fam.seeds.collection)[args.plain_more:args.plain_more + args.draws]
+        rng = np.random.default_rng(7)
+        values = [q.draw(rng) for _ in seeds]
+        weights = np.array([q.weight(v) for v in values])
+        tasks = [(f, int(x), env.scenario_from(v)) for x, v in zip(seeds, values)]
+        t0 = time.perf_counter()
+        base_is, cand_is = evaluate(champ, tasks, processes=args.jobs), evaluate(cand, tasks, processes=args.jobs)
+        is_s = time.perf_counter() - t0
+        bf, cf = fail(base_is), fail(cand_is)
+
+        def est(y, w=None):
+            if w is None:
+                y = np.asarray(y, float)
+                se = float(y.std(ddof=1) / math.sqrt(len(y)))
+                return {"estimate": float(y.mean()), "se": se, "n": len(y)}
+            e, se, _, _ = weighted_mean(y, w)
+            return {"estimate": e, "se": se, "n": len(y), "ess": effective_sample_size(w)}
+
+        fam_doc = {
+            "proposal": q.proposal.to_json(), "fitted_on": len(failed), "weights": {
+                "min": float(weights.min()), "max": float(weights.max()), "mean": float(weights.mean()),
+                "ess": effective_sample_size(weights)},
+            "plain": {"failure": est(base_fail), "regression": est(cand_fail - base_fail), "seconds": plain_s},
+            "importance": {"failure": est(bf, weights), "regression": est(cf - bf, weights), "seconds": is_s,
+                           "draw_failure_rate": float(bf.mean())}}
+        for k in ("failure", "regression"):
+            a, b = fam_doc["importance"][k], fam_doc["plain"][k]
+            a["z_vs_plain"] = (a["estimate"] - b["estimate"]) / math.sqrt(a["se"] ** 2 + b["se"] ** 2)
+            # plain episodes that would give the importance estimate's standard error
+            a["plain_equivalent"] = (b["se"] ** 2 * b["n"]) / a["se"] ** 2 if a["se"] > 0 else math.inf
+        out["families"][f] = fam_doc
+        say(f"{f}: plain failure {fam_doc['plain']['failure']['estimate']:.4f} ± {fam_doc['plain']['failure']['se']:.4f} "
+            f"(n {len(base_fail)}), importance {fam_doc['importance']['failure']['estimate']:.4f} ± "
+            f"{fam_doc['importance']['failure']['se']:.4f} (n {len(bf)}, ESS {fam_doc['weights']['ess']:.0f}, "
+            f"draws failing {bf.mean():.3f}); regression plain {fam_doc['plain']['regression']['estimate']:+.4f}, "
+            f"importance {fam_doc['importance']['regression']['estimate']:+.4f}")
+    return out
+
+
 def render(doc: dict) -> str:
     lines = ["# The gate's sensitivity: calibrated nominal regressions", "",
              f"Measured with `python benchmarks/sensitivity.py calibrate --seeds {doc['seeds']} --gap {doc['gap_m']:g} "
@@ -122,7 +328,18 @@ def render(doc: dict) -> str:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("stage", choices=["calibrate"])
+    ap.add_argument("stage", choices=["calibrate", "table", "gates", "importance"])
+    ap.add_argument("--probability", type=float, default=0.33, help="importance: the candidate of the table to estimate")
+    ap.add_argument("--epsilon", type=float, default=0.3, help="importance: the nominal's share of the defensive mixture")
+    ap.add_argument("--draws", type=int, default=500, help="importance: draws of the proposal per family")
+    ap.add_argument("--plain-more", type=int, default=500,
+                    help="importance: collection seeds per family driven beside the table's and the report's")
+    ap.add_argument("--gates", type=int, default=20, help="gates per design, budget and candidate")
+    ap.add_argument("--margin", type=float, default=0.02, help="the gates' non-inferiority margin")
+    ap.add_argument("--reject", type=float, default=0.0, help="the gates' rejection margin")
+    ap.add_argument("--looks", type=int, default=3)
+    ap.add_argument("--census-budgets", type=lambda s: [int(x) for x in s.split(",")], default=[100, 200, 400])
+    ap.add_argument("--plain-budgets", type=lambda s: [int(x) for x in s.split(",")], default=[200, 500, 1000])
     ap.add_argument("--probabilities", type=lambda s: [float(x) for x in s.split(",")], default=[0.02, 0.05, 0.1, 0.2])
     ap.add_argument("--gap", type=float, default=60.0, help="a vehicle this close ahead [m] lets the coin force FASTER")
     ap.add_argument("--seeds", type=int, default=1000, help="report seeds per nominal family")
@@ -133,6 +350,18 @@ def main() -> None:
     ap.add_argument("--name", default="sensitivity-calibration", help="the results' file name (without .json / .md)")
     args = ap.parse_args()
     say = lambda m: print(m, flush=True)  # noqa: E731
+    if args.stage in ("gates", "importance"):
+        doc = gates(args, say) if args.stage == "gates" else importance(args, say)
+        args.out.mkdir(parents=True, exist_ok=True)
+        (args.out / f"{args.name}.json").write_text(json.dumps(doc, indent=1))
+        say(f"wrote {args.out / (args.name + '.json')}")
+        return
+    if args.stage == "table":
+        args.work.mkdir(parents=True, exist_ok=True)
+        doc = table(args, say)
+        (args.work / "table.json").write_text(json.dumps(doc))
+        say(f"wrote {args.work / 'table.json'}")
+        return
     doc = calibrate(args, say)
     if args.champion != "v1":
         doc["note"] = f"a quick run with {args.champion} as the champion"

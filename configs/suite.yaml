@@ -11,6 +11,8 @@ gate:
     success: 0.1
     driving_score: 0.1
   reject_margins: null
+  nominal_margins: null
+  nominal_reject_margins: null
   look_seeds: 20
   max_seeds: 60
   targets: []
@@ -23,4 +25,8 @@ gate:
   bank_margin: 0.1
   bank_alpha_share: 0.25
   nominal_floor: 0.0
+  census:
+    seeds: 0
+    sample_seeds: 200
+    score_below: 1.0
   floor_seeds: 300

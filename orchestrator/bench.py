@@ -46,11 +46,22 @@ class Margins(_Frozen):
     driving_score: float = Field(0.10, ge=0, lt=1, description="driving-score points (scores are in [0, 1])")
 
 
+class CensusSettings(_Frozen):
+    """The census design of the nominal families (orchestrator.gate_census): the baseline driven
+    once on every census seed, the candidate on the seeds it failed and on a sample of the rest."""
+
+    seeds: int = Field(0, ge=0, description="census seeds per nominal family: the population the census cells judge (the first of the seed set; the baseline's and the root's episodes on them are cached by content hash under <workdir>/census); 0: no census, nominal families are paired like the others")
+    sample_seeds: int = Field(200, ge=1, description="the candidate's draws per nominal family from the seeds every reference passed cleanly, over the looks (with replacement; a fresh order each round)")
+    score_below: float = Field(1.0, ge=0, le=1, description="a census seed where a reference scored below this (or failed, or was flagged) is enumerated: the candidate drives it at the first look")
+
+
 class GateSettings(_Frozen):
     alpha: float = Field(0.05, gt=0, lt=0.5, description="error rate of each decision: promoting a worse candidate, rejecting one that is not worse")
     spending: Literal["pocock", "obrien-fleming"] = Field("pocock", description="how alpha is spent over the looks: pocock (more early: clear cases stop sooner) or obrien-fleming (more at the end)")
     margins: Margins = Margins()
     reject_margins: Margins | None = Field(None, description="rejection side: how much worse than the baseline a candidate must be shown to be to reject it (0: shown worse at all); null: the margins")
+    nominal_margins: Margins | None = Field(None, description="the margins of the nominal families (where a policy drives well and a point is a lot); null: margins")
+    nominal_reject_margins: Margins | None = Field(None, description="the rejection margins of the nominal families; null: nominal_margins when set, else reject_margins")
     look_seeds: int = Field(20, ge=1, description="seeds per family added at each look of the sequential gate")
     max_seeds: int = Field(60, ge=1, description="the gate's budget: seeds per family at most")
     targets: list[str] = Field(default_factory=list, description="families the candidate must improve (empty: those its takeovers came from, else all)")
@@ -63,7 +74,16 @@ class GateSettings(_Frozen):
     bank_margin: float = Field(0.10, ge=0, lt=1, description="the regression bank: a family rejects when the candidate is shown to fail more than this share of the cases the baseline passes (the fixes its lineage made)")
     bank_alpha_share: float = Field(0.25, gt=0, lt=1, description="the regression bank: the share of the rejection side's alpha its tests get, once, before the random seeds spend the rest (only where the bank has cases)")
     nominal_floor: float = Field(0.0, ge=0, lt=1, description="promotion side: the candidate's success on the nominal families, pooled, must also be shown at least this (an exact binomial test at alpha, once, on floor_seeds seeds of each nominal family, driven when every other claim of the promotion holds); 0: no floor")
+    census: CensusSettings = CensusSettings()
     floor_seeds: int = Field(300, ge=1, description="the nominal floor's seeds per nominal family (the candidate only; the gate's own nominal episodes count among them)")
+
+    def margins_of(self, nominal: bool) -> tuple[Margins, Margins | None]:
+        """(promotion margins, rejection margins, None for the same) of a nominal or long-tail family."""
+        if nominal and self.nominal_margins is not None:
+            return self.nominal_margins, self.nominal_reject_margins
+        if nominal and self.nominal_reject_margins is not None:
+            return self.margins, self.nominal_reject_margins
+        return self.margins, self.reject_margins
 
 
 class Suite(_Frozen):

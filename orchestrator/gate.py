@@ -81,6 +81,7 @@ superior on the target families and, with a floor, shown at it; **inconclusive**
 
 from __future__ import annotations
 
+import contextlib
 import math
 import time
 from dataclasses import asdict, dataclass, field
@@ -93,6 +94,7 @@ from corevla.errors import BadInputError, ExitCode
 from corevla.registry_api import CHAMPION, GateAnnotation, GateVerdict, Registry
 from corevla.scenarios.suite import FamilyKind, ScenarioSuite
 from orchestrator.bench import ResolvedPolicy, Suite, resolve_policy
+from orchestrator import gate_census
 from orchestrator.gate_bank import BankCell, bank_cells, bank_plan
 from orchestrator.stats import (SPENDING, bootstrap_mean, bounded_mean_p, floor_failures_allowed, floor_p, holm,
                                 mde_mean, mde_success, paired_success_p, wilson)
@@ -126,6 +128,7 @@ class Cell:
     via: str | None = None  # non-inferior through a pooled cell (its name), not on its own pairs
     members: list[str] = field(default_factory=list)  # a pooled cell: the families it pools
     reject_margin: float | None = None  # the rejection side's: inferior when shown worse than −this (None: margin)
+    census: str | None = None  # a census cell (orchestrator.gate_census): the family whose census it judges
 
     @property
     def reject_at(self) -> float:
@@ -133,6 +136,8 @@ class Cell:
 
     @property
     def name(self) -> str:
+        if self.census is not None and self.census != self.family:  # a drift cell of one family's census
+            return f"{self.family}/{self.census}/{self.metric}"
         return f"{self.family}/{self.metric}"
 
     @property
@@ -144,8 +149,9 @@ class Cell:
 
     def describe(self) -> str:
         mde = "" if math.isnan(self.mde) else f"; detects {_mde_text(self.mde)} at 80% power"
-        return (f"{self.family} {self.metric}: Δ {self.delta:+.3f} [{self.low:+.3f}, {self.high:+.3f}] over {self.n} "
-                f"pairs (candidate {self.candidate:.3f}, baseline {self.baseline:.3f}; margin {self.margin:g}"
+        what = "pairs" if self.census is None else "census episodes"
+        return (f"{self.name.replace('/', ' ')}: Δ {self.delta:+.3f} [{self.low:+.3f}, {self.high:+.3f}] over {self.n} "
+                f"{what} (candidate {self.candidate:.3f}, baseline {self.baseline:.3f}; margin {self.margin:g}"
                 f"{'' if self.reject_margin is None else f', rejected past {self.reject_margin:g}'}; "
                 f"p non-inferior {self.p_noninferior:.4f}, p inferior {self.p_inferior:.4f}, level {self.level:.4f}"
                 f"{mde})")
@@ -223,6 +229,7 @@ class GateResult:
     root: str | None = None  # the root those cells compare with
     outcomes: list[BankOutcome] = field(default_factory=list, repr=False)  # for the regression bank
     bank: list[BankCell] = field(default_factory=list)  # the bank's cases, per family
+    census: dict[str, Any] = field(default_factory=dict)  # the census design, per family: strata and draws
 
     @property
     def exit_code(self) -> int:
@@ -236,6 +243,7 @@ class GateResult:
                 "superiority": asdict(self.superiority), "looks": self.looks,
                 "floor": asdict(self.floor) if self.floor else None, "seeds": self.seeds,
                 "root": self.root, "drift": [asdict(c) for c in self.drift], "bank": [asdict(c) for c in self.bank],
+                "census": self.census,
                 "suite": self.suite.model_dump(mode="json"), "report": self.report, "promoted": self.promoted}
 
 
@@ -365,8 +373,8 @@ def detectable(c: Cell, pairs: list[tuple[dict, dict]], level: float,
                      draws=200)
 
 
-def pooled_cells(families: list[str], scenarios: ScenarioSuite, margins: Any, enabled: bool,
-                 long_tail: bool = False, reject: Any = None) -> list[Cell]:
+def pooled_cells(families: list[str], scenarios: ScenarioSuite, g: Any, enabled: bool,
+                 long_tail: bool = False) -> list[Cell]:
     """The promotion side's pooled cells (one per metric): the nominal families' when ``enabled``,
     the long-tail families' when ``long_tail``, each where the suite has two or more of them."""
     nominal = [f for f in families if scenarios.get(f).kind is FamilyKind.NOMINAL]
@@ -374,6 +382,7 @@ def pooled_cells(families: list[str], scenarios: ScenarioSuite, margins: Any, en
     out = []
     for name, members, on in (("nominal", nominal, enabled), ("long-tail", tail, long_tail)):
         if on and len(members) >= 2:
+            margins, reject = g.margins_of(name == "nominal")
             out += [Cell(name, m, getattr(margins, m), members=members,
                          reject_margin=getattr(reject, m) if reject is not None else None) for m in METRICS]
     return out
@@ -468,7 +477,7 @@ def drive_floor(floor: Floor, pool: EpisodePool, scenarios: ScenarioSuite, suite
 def run_gate(cfg: CorevlaConfig, candidate: ResolvedPolicy, baseline: ResolvedPolicy, suite: Suite, *,
              say: Say | None = None, progress: Callable[[str, int, int], None] | None = None,
              seed_offset: int = 0, baseline_seed_offset: int = 0, root: ResolvedPolicy | None = None,
-             bank: Bank | None = None) -> GateResult:
+             bank: Bank | None = None, pool: Any = None) -> GateResult:
     """Drive the gate to a verdict (see the module docstring).
 
     Args:
@@ -484,7 +493,12 @@ def run_gate(cfg: CorevlaConfig, candidate: ResolvedPolicy, baseline: ResolvedPo
         seed_offset: start this far into each family's seed set (0: its first seeds).
         baseline_seed_offset: drive the baseline on seeds this far along the seed set from the
             candidate's (the pairing is then broken: for measuring the gate's error rates with a
-            policy against itself on independent episodes, never for a real decision).
+            policy against itself on independent episodes, never for a real decision; no census).
+        pool: drive the episodes here (anything with :class:`EpisodePool`'s ``run``, holding the
+            policies named candidate, baseline and root) instead of in a pool of this gate's own.
+
+    With ``gate.census.seeds`` set, the nominal families are judged by census cells
+    (:mod:`orchestrator.gate_census`) instead of pairs.
     """
     say = say or (lambda m: None)
     scenarios = ScenarioSuite.default(cfg.scenarios.extra)
@@ -492,24 +506,35 @@ def run_gate(cfg: CorevlaConfig, candidate: ResolvedPolicy, baseline: ResolvedPo
     g = suite.gate
     families = suite.family_names(scenarios)
     targets = target_families(candidate, suite, scenarios)
-    rm = g.reject_margins
-    cells = [Cell(f, m, getattr(g.margins, m), reject_margin=getattr(rm, m) if rm is not None else None)
-             for f in families for m in METRICS]
-    pooled = pooled_cells(families, scenarios, g.margins, g.pool_nominal, g.pool_long_tail, rm)
-    sup = Superiority(families=targets)
+    cells = []
+    for f in families:
+        mg, rm = g.margins_of(scenarios.get(f).kind is FamilyKind.NOMINAL)
+        cells += [Cell(f, m, getattr(mg, m), reject_margin=getattr(rm, m) if rm is not None else None) for m in METRICS]
     nominal = [f for f in families if scenarios.get(f).kind is FamilyKind.NOMINAL]
+    censused = nominal if g.census.seeds and baseline_seed_offset == 0 else []
+    for c in cells:
+        c.census = c.family if c.family in censused else None
+    pooled = pooled_cells([f for f in families if f not in censused], scenarios, g, g.pool_nominal, g.pool_long_tail)
+    sup = Superiority(families=targets)
+    # superiority on a censused target family: its census success cell against margin 0 (better on
+    # at least one of them, Bonferroni), when no paired target family is left to pool
+    sup_paired = [f for f in targets if f not in censused]
+    sup_cells = [] if sup_paired else [Cell(f, "success", 0.0, census=f) for f in targets if f in censused]
     floor = Floor(g.nominal_floor, nominal, g.floor_seeds) if g.nominal_floor > 0 else None
     pairs: dict[str, list[tuple[dict, dict]]] = {f: [] for f in families}
-    drift = [Cell("root", m, g.root_margin, members=nominal) for m in METRICS] if (
-        root is not None and g.root_margin is not None and nominal) else []
-    if drift and candidate.ref == root.ref:
-        drift = []  # the candidate is the root itself: nothing drifted
-    drives_root = bool(drift) and root.ref != baseline.ref
-    if drives_root:
+    rest = [f for f in nominal if f not in censused]  # the nominal families the root is paired on
+    checks_root = root is not None and g.root_margin is not None and bool(nominal) and candidate.ref != root.ref
+    drift = [Cell("root", m, g.root_margin, members=rest) for m in METRICS] if checks_root and rest else []
+    drift += [Cell("root", m, g.root_margin, members=[f], census=f) for f in censused for m in METRICS] if (
+        checks_root) else []
+    drives_root = any(c.census is None for c in drift) and root.ref != baseline.ref
+    root_census = any(c.census is not None for c in drift) and root.ref != baseline.ref
+    if drives_root or root_census:
         check_comparable(candidate, root, scenarios)
     # (candidate, root) pairs: the baseline's own rows when the root is the baseline
-    root_pairs: dict[str, list[tuple[dict, dict]]] = {f: [] if drives_root else pairs[f] for f in nominal}
-    policies = {"candidate": candidate.ref, "baseline": baseline.ref, **({"root": root.ref} if drives_root else {})}
+    root_pairs: dict[str, list[tuple[dict, dict]]] = {f: [] if drives_root else pairs[f] for f in rest}
+    policies = {"candidate": candidate.ref, "baseline": baseline.ref,
+                **({"root": root.ref} if drives_root or root_census else {})}
     labels = {"candidate": candidate.label, "baseline": baseline.label, "root": root.label if root else ""}
     seen: list[tuple[str, dict]] = []  # (version, row) of every episode the pairs drove: for the bank
     looks: list[dict] = []
@@ -520,8 +545,16 @@ def run_gate(cfg: CorevlaConfig, candidate: ResolvedPolicy, baseline: ResolvedPo
     plan = bank_plan(bank, families, baseline.label, g.bank_cases) if bank is not None and g.bank_cases else {}
     reject_scale = 1.0 - g.bank_alpha_share if plan else 1.0
     banked: list[BankCell] = []
-    with EpisodePool(policies, processes=cfg.learner.processes, extra_families=cfg.scenarios.extra,
-                     detectors=cfg.detectors.model_dump(mode="json")) as pool:
+    strata: dict[str, gate_census.Strata] = {}
+    censuses: dict[str, dict[str, gate_census.Census]] = {}
+    cand_census: dict[str, dict[int, dict]] = {f: {} for f in censused}
+    per_look = math.ceil(g.census.sample_seeds / looks_n)
+    draws = 0
+    own = pool is None
+    if own:
+        pool = EpisodePool(policies, processes=cfg.learner.processes, extra_families=cfg.scenarios.extra,
+                           detectors=cfg.detectors.model_dump(mode="json"))
+    with (pool if own else contextlib.nullcontext(pool)):
         if plan:  # the bank first: a candidate that forgets its lineage's fixes stops here
             tasks = [("candidate", f, c.seed) for f, (cases, _) in plan.items() for c in cases]
             tasks += [("baseline", f, s) for f, (_, unknown) in plan.items() for s in unknown]
@@ -536,20 +569,38 @@ def run_gate(cfg: CorevlaConfig, candidate: ResolvedPolicy, baseline: ResolvedPo
                           "bank": True})
             if any(c.decision == "forgets" for c in banked):
                 verdict = GateVerdict.REJECT
+        if censused and verdict is None:  # the references' censuses (cached by content hash) and the strata
+            refs = {"baseline": baseline.ref, **({"root": root.ref} if root_census else {})}
+            seeds_of = {f: [int(x) for x in list(scenarios.get(f).seeds.of(suite.seed_set))[:g.census.seeds]]
+                        for f in censused}
+            censuses, strata, rows, n = gate_census.prepare(
+                pool, censused, seeds_of, refs, gate_census.CensusCache(cfg.run.workdir / "census"),
+                cfg.detectors.model_dump(mode="json"), score_below=g.census.score_below,
+                sample_seeds=g.census.sample_seeds, offset=seed_offset, extra=cfg.scenarios.extra, say=say,
+                progress=progress)
+            seen += [(labels[who], row) for who, row in rows]
+            if n:
+                looks.append({"look": 0, "seeds": 0, "families": censused, "episodes": n, "alpha_spent": 0.0,
+                              "alpha_increment": 0.0, "decided": 0, "superior": False, "census": True})
+            for f in censused:  # the drift cells judge the root's census (the baseline's, when it is the root)
+                censuses[f].setdefault("root", censuses[f]["baseline"])
         for k in range(1, looks_n + 1 if verdict is None else 1):
-            drift_open = not all(c.settled for c in drift)
+            drift_open = not all(c.settled for c in drift if c.census is None)
             # the pairs drive while a family's own cells or the superiority claim need them; the root
             # drives the nominal families while the drift claim is open (through the pairs, when
             # the root is the baseline)
-            paired = [f for f in families if any(not c.settled for c in cells if c.family == f)
-                      or (not sup.decided and f in targets) or (drift_open and not drives_root and f in nominal)]
-            rooted = [f for f in nominal if drift_open and drives_root]
-            open_families = [f for f in families if f in paired or f in rooted]
+            paired = [f for f in families if f not in censused and (
+                any(not c.settled for c in cells if c.family == f) or (not sup.decided and f in sup_paired)
+                or (drift_open and not drives_root and f in rest))]
+            rooted = [f for f in rest if drift_open and drives_root]
+            censusing = [f for f in censused if any(not c.settled for c in (*cells, *drift) if c.census == f)
+                         or (not sup.decided and any(c.census == f for c in sup_cells))]
+            open_families = [f for f in families if f in paired or f in rooted or f in censusing]
             if not open_families:
                 break
             lo, hi = (k - 1) * g.look_seeds, min(k * g.look_seeds, g.max_seeds)
             tasks = []
-            for f in open_families:
+            for f in (f for f in open_families if f in paired or f in rooted):
                 seeds = list(scenarios.get(f).seeds.of(suite.seed_set))
                 for i in range(seed_offset + lo, seed_offset + hi):
                     tasks.append(("candidate", f, int(seeds[i % len(seeds)])))
@@ -557,9 +608,18 @@ def run_gate(cfg: CorevlaConfig, candidate: ResolvedPolicy, baseline: ResolvedPo
                         tasks.append(("baseline", f, int(seeds[(i + baseline_seed_offset) % len(seeds)])))
                     if f in rooted:
                         tasks.append(("root", f, int(seeds[i % len(seeds)])))
-            say(f"look {k}/{looks_n}: seeds {lo}–{hi - 1} of {len(open_families)} family(ies), {len(tasks)} episodes")
+            draws = min(k * per_look, g.census.sample_seeds)
+            census_idx = [(f, i) for f in censusing
+                          for i in gate_census.look_indexes(strata[f], k, per_look, draws, cand_census[f])]
+            paired_n = len(tasks)
+            tasks += [("candidate", f, strata[f].seeds[i]) for f, i in census_idx]
+            say(f"look {k}/{looks_n}: seeds {lo}–{hi - 1} of {len(open_families)} family(ies), {len(tasks)} episodes"
+                + (f" ({len(census_idx)} census)" if census_idx else ""))
             rows = pool.run(tasks, progress=(lambda d, t, k=k: progress(f"look {k}", d, t)) if progress else None)
-            for (who, f, _), row in zip(tasks, rows):  # each candidate row comes first, then who it is paired with
+            for (f, i), row in zip(census_idx, rows[paired_n:]):
+                cand_census[f][i] = row
+                seen.append((labels["candidate"], row))
+            for (who, f, _), row in zip(tasks[:paired_n], rows[:paired_n]):  # each candidate row comes first, then who it is paired with
                 seen.append((labels[who], row))
                 if who == "candidate":
                     cand_row = row
@@ -568,19 +628,28 @@ def run_gate(cfg: CorevlaConfig, candidate: ResolvedPolicy, baseline: ResolvedPo
             t = hi / g.max_seeds
             increment = SPENDING[g.spending](t, g.alpha) - spent
             spent += increment
+            for c in (*cells, *drift, *sup_cells):
+                if c.census is not None and not c.settled:
+                    who = "root" if c.family == "root" else "baseline"
+                    gate_census.update_census_cell(c, strata[c.census], censuses[c.census][who], cand_census[c.census],
+                                                   draws, g.alpha)
+            if sup_cells and not sup.decided:
+                best = min(sup_cells, key=lambda c: c.p_noninferior)
+                sup.n, sup.delta, sup.low, sup.high = best.n, best.delta, best.low, best.high
+                sup.p = min(1.0, len(sup_cells) * best.p_noninferior)
             for c in cells:
-                if not c.settled:
+                if not c.settled and c.census is None:
                     _update_cell(c, pairs[c.family], g.alpha, g.bootstrap)
             for c in pooled:
                 if not c.settled:
                     _update_cell(c, [p for f in c.members for p in pairs[f]], g.alpha, g.bootstrap,
                                  blocks=[pairs[f] for f in c.members])
             for c in drift:
-                if not c.settled:
-                    _update_cell(c, [p for f in nominal for p in root_pairs[f]], g.alpha, g.bootstrap,
-                                 blocks=[root_pairs[f] for f in nominal])
-            if not sup.decided:
-                _update_superiority(sup, [p for f in targets for p in pairs[f]], g.alpha, g.bootstrap)
+                if not c.settled and c.census is None:
+                    _update_cell(c, [p for f in rest for p in root_pairs[f]], g.alpha, g.bootstrap,
+                                 blocks=[root_pairs[f] for f in rest])
+            if not sup.decided and sup_paired:
+                _update_superiority(sup, [p for f in sup_paired for p in pairs[f]], g.alpha, g.bootstrap)
             decide_look(cells, pooled, sup, increment, k, g.pooled_alpha_share, drift, reject_scale)
             looks.append({"look": k, "seeds": hi, "families": open_families, "episodes": len(tasks),
                           "alpha_spent": spent, "alpha_increment": increment,
@@ -592,11 +661,16 @@ def run_gate(cfg: CorevlaConfig, candidate: ResolvedPolicy, baseline: ResolvedPo
                 and sup.decided):
             driven = {(c["family"], c["seed"]): c for f in floor.families for c, _ in pairs[f]}
             drive_floor(floor, pool, scenarios, suite, driven, seed_offset=seed_offset, say=say, progress=progress)
-    if any(not x.get("bank") for x in looks):  # what each rejection test could see, at the last look's first Holm step
+    if any(x["look"] >= 1 for x in looks):  # what each rejection test could see, at the last look's first Holm step
         last = looks[-1]["alpha_increment"] * reject_scale
         share = g.pooled_alpha_share if pooled else 0.0
         for c in cells:
-            detectable(c, pairs[c.family], last * (1 - share) / len(cells))
+            if c.census is not None:
+                c.mde_level = last * (1 - share) / len(cells)
+                c.mde = gate_census.census_mde(c, strata[c.census], censuses[c.census]["baseline"],
+                                               cand_census[c.census], draws, c.mde_level)
+            else:
+                detectable(c, pairs[c.family], last * (1 - share) / len(cells))
         for c in pooled:
             detectable(c, [p for f in c.members for p in pairs[f]], last * share / len(pooled),
                        blocks=[pairs[f] for f in c.members])
@@ -639,7 +713,7 @@ def run_gate(cfg: CorevlaConfig, candidate: ResolvedPolicy, baseline: ResolvedPo
                       superiority=sup, pooled=pooled, looks=looks, episodes=episodes, wall_s=time.perf_counter() - t0,
                       reasons=reasons, floor=floor, seeds=used, drift=drift,
                       root=root.label if drift else None, outcomes=bank_outcomes(seen, BankSource.GATE),
-                      bank=banked)
+                      bank=banked, census={f: gate_census.describe(strata[f], draws) for f in strata})
 
 
 def record_verdict(res: GateResult, registry: Registry, candidate: ResolvedPolicy, baseline: ResolvedPolicy, *,

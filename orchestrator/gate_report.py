@@ -29,18 +29,21 @@ def render_markdown(res: GateResult) -> str:
              f"its p-value is at most that look's share of alpha (level; the rejection side's Holm procedure "
              f"divides it further among the open cells), so a cell whose interval clears the margin may stay "
              f"open. Looks: " + ", ".join(f"{x['look']} (seeds < {x['seeds']}, level {x['alpha_increment']:.4f})"
-                                         for x in res.looks if not x.get("bank")) + ". "
+                                         for x in res.looks if x["look"] >= 1) + ". "
              "Detects (80%): the smallest loss the cell's rejection test would have seen with 80% power on "
              "the pairs it had, at the last look's first Holm step (its level in brackets): what "
              "\"non-inferior\" could not rule out.", "",
              *([_seeds_line(res.seeds), ""] if res.seeds else []),
+             *([_census_line(res), ""] if res.census else []),
              "| family | metric | pairs | candidate | baseline | Δ [interval] | p non-inferior | p inferior | level "
              "| decision | look | detects (80%) |",
              "|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for c in res.cells + res.pooled + res.drift:
         family = f"{c.family} ({' + '.join(c.members)}, pooled)" if c.members else c.family
         if c in res.drift:
-            family = f"against the root {res.root} ({' + '.join(c.members)}, pooled)"
+            family = f"against the root {res.root} ({' + '.join(c.members)}, {'census' if c.census else 'pooled'})"
+        elif c.census is not None:
+            family = f"{c.family} (census)"
         decision = f"{c.decision} via {c.via}" if c.via else c.decision
         lines.append(f"| {family} | {c.metric} | {c.n} | {c.candidate:.3f} | {c.baseline:.3f} | "
                      f"{c.delta:+.3f} [{c.low:+.3f}, {c.high:+.3f}] | {c.p_noninferior:.4f} | {c.p_inferior:.4f} | "
@@ -72,6 +75,16 @@ def render_markdown(res: GateResult) -> str:
                   f"test, once, at alpha {g.alpha:g}; {f.episodes} episodes driven for it alone)."
                   + (f" Failed: {', '.join(f.failed)}." if f.failed else "")]
     return "\n".join(lines) + "\n"
+
+
+def _census_line(res: GateResult) -> str:
+    g = res.suite.gate.census
+    fams = "; ".join(f"{f}: {d['seeds']} seeds, {d['enumerated']} enumerated, {d['draws']} draws "
+                     f"({d['distinct_draws']} distinct) of the {d['sampled']} sampled" for f, d in res.census.items())
+    return (f"Census (orchestrator.gate_census): the baseline's episodes on the first {g.seeds} seeds of each nominal "
+            f"family are known (cached by content hash); the candidate drives every seed a reference failed, was "
+            f"flagged on or scored below {g.score_below:g} on, and draws from the rest ({fams}). The census cells "
+            f"judge that population; their count is the candidate's episodes.")
 
 
 def _seeds_line(seeds: dict[str, Any]) -> str:

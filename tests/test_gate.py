@@ -178,10 +178,10 @@ def test_pooled_nominal_cells_let_a_near_ceiling_family_pass_but_never_hide_an_i
 
     scenarios = ScenarioSuite.default()
     families = ["highway-dense", "merge-ramp", "cut-in"]
-    assert [c.name for c in pooled_cells(families, scenarios, Suite().gate.margins, True)] == [
+    assert [c.name for c in pooled_cells(families, scenarios, Suite().gate, True)] == [
         "nominal/success", "nominal/driving_score"]
-    assert pooled_cells(families, scenarios, Suite().gate.margins, False) == []
-    assert pooled_cells(["highway-dense", "cut-in"], scenarios, Suite().gate.margins, True) == []
+    assert pooled_cells(families, scenarios, Suite().gate, False) == []
+    assert pooled_cells(["highway-dense", "cut-in"], scenarios, Suite().gate, True) == []
 
     def row(ok: bool, score: float) -> dict:
         return {"success": ok, "metrics": {"driving_score": score}}
@@ -190,7 +190,7 @@ def test_pooled_nominal_cells_let_a_near_ceiling_family_pass_but_never_hide_an_i
         pairs = {"highway-dense": [(row(True, 0.9), row(True, 0.9))] * 40, "merge-ramp": merge_ramp,
                  "cut-in": [(row(True, 0.8), row(False, 0.3))] * 30 + [(row(False, 0.3), row(False, 0.3))] * 10}
         cells = [Cell(f, m, 0.10) for f in families for m in ("success", "driving_score")]
-        pooled = pooled_cells(families, scenarios, Suite().gate.margins, pool)
+        pooled = pooled_cells(families, scenarios, Suite().gate, pool)
         sup = Superiority(families=["cut-in"])
         for c in cells:
             _update_cell(c, pairs[c.family], 0.05, 400)
@@ -268,9 +268,9 @@ def test_pooled_long_tail_cells_let_ties_on_one_family_pass_when_the_long_tail_a
     families = ["highway-dense", "merge-ramp", "stalled-reveal", "cut-in"]
     pooled_on = load_suite(None, scenarios, ["gate.pool_long_tail=true"]).gate
     assert pooled_on.pool_long_tail and not Suite().gate.pool_long_tail
-    names = [c.name for c in pooled_cells(families, scenarios, pooled_on.margins, True, True)]
+    names = [c.name for c in pooled_cells(families, scenarios, pooled_on, True, True)]
     assert names == ["nominal/success", "nominal/driving_score", "long-tail/success", "long-tail/driving_score"]
-    assert [c.members for c in pooled_cells(families, scenarios, pooled_on.margins, False, True)][0] == [
+    assert [c.members for c in pooled_cells(families, scenarios, pooled_on, False, True)][0] == [
         "stalled-reveal", "cut-in"]
 
     def row(ok: bool) -> dict:
@@ -289,7 +289,7 @@ def test_pooled_long_tail_cells_let_ties_on_one_family_pass_when_the_long_tail_a
                  "stalled-reveal": stalled,
                  "cut-in": [(row(True), row(False))] * 20 + [(row(True), row(True))] * 10 + [(row(False), row(False))] * 10}
         cells = [Cell(f, m, 0.10) for f in families for m in ("success", "driving_score")]
-        pooled = pooled_cells(families, scenarios, pooled_on.margins, True, True)
+        pooled = pooled_cells(families, scenarios, pooled_on, True, True)
         sup = Superiority(families=["stalled-reveal", "cut-in"])
         for c in cells:
             _update_cell(c, pairs[c.family], 0.05, 400)

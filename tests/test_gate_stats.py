@@ -130,7 +130,7 @@ def _looks(batches: list[dict[str, list]], families: list[str], share: float = 0
 
     scenarios = ScenarioSuite.default()
     cells = [Cell(f, m, 0.10) for f in families for m in ("success", "driving_score")]
-    pooled = pooled_cells(families, scenarios, Suite().gate.margins, True)
+    pooled = pooled_cells(families, scenarios, Suite().gate, True)
     sup = Superiority(families=families)
     pairs: dict[str, list] = {f: [] for f in families}
     spent, out = 0.0, []

@@ -193,12 +193,15 @@ def run_pool(fn: Callable, tasks: Sequence, *, policy: PolicyRef | None, process
 
 
 # -- evaluation -------------------------------------------------------------------------------
-def _episode(task: tuple[str, int]) -> dict:
+def _episode(task: tuple) -> dict:
+    """(family, seed), or (family, seed, config overrides): a seed's instance with some of its
+    drawn parameters replaced (an importance-sampling draw)."""
     from corevla.episode.rollout import run_episode
 
-    family, seed = task
+    family, seed, *rest = task
     w = worker_state()
-    res = run_episode(w["suite"].get(family), int(seed), w["policy"], w["detectors"])
+    res = run_episode(w["suite"].get(family), int(seed), w["policy"], w["detectors"],
+                      config_overrides=rest[0] if rest else None)
     return {"family": family, "seed": int(seed), "success": bool(res.success),
             "failure_reason": res.failure_reason.value if res.failure_reason else None,
             "steps": int(res.steps), "digest": res.digest, "flagged": res.failure_report is not None,
