@@ -108,10 +108,11 @@ def table(args, say) -> dict:
     from corevla.scenarios.suite import FamilyKind, ScenarioSuite
 
     suite = ScenarioSuite.default()
-    families = [f.name for f in suite.by_kind(FamilyKind.NOMINAL)]
+    families = args.families or [f.name for f in suite.by_kind(FamilyKind.NOMINAL)]
     tasks = [(f, int(s)) for f in families for s in list(suite.get(f).seeds.gate)[:args.seeds]]
     champ = champion_ref(args.work, say) if args.champion == "v1" else PolicyRef.builtin(args.champion)
-    refs = {"champion": champ, **{f"p={p:g}": champ.made_faster(p, args.gap) for p in args.probabilities}}
+    refs = {"champion": champ, **{f"p={p:g}": champ.made_faster(p, args.gap) for p in args.probabilities},
+            **{name: PolicyRef.builtin(name) for name in args.builtins}}
     doc = {"machine": _machine(), "seeds": args.seeds, "families": families, "gap_m": args.gap,
            "champion": args.champion, "tasks": [[f, s] for f, s in tasks], "policies": {}}
     for label, ref in refs.items():
@@ -128,8 +129,35 @@ def table(args, say) -> dict:
             "failure_reason": [r["failure_reason"] for r in rows],
             "steps": [r["steps"] for r in rows], "digest": [r["digest"] for r in rows]}
         say(f"{label}: {sum(r['success'] for r in rows)}/{len(tasks)} in {wall:.0f} s")
-        (args.work / "table.partial.json").write_text(json.dumps(doc))
+        (args.work / f"{args.table}.partial").write_text(json.dumps(doc))
     return doc
+
+
+def _load_tables(work: Path, names: str) -> dict:
+    """The tables named (comma-separated files in ``work``), merged: the same tasks' policies side by
+    side, other tasks' rows appended (a policy missing from a table has no row there)."""
+    docs = [json.loads((work / n).read_text()) for n in names.split(",")]
+    out = docs[0]
+    for d in docs[1:]:
+        if d["tasks"] == out["tasks"]:
+            out["policies"].update(d["policies"])
+            continue
+        n0, n1 = len(out["tasks"]), len(d["tasks"])
+        for label, p in out["policies"].items():
+            q = d["policies"].get(label)
+            for key in ("success", "flagged"):
+                p[key] += q[key] if q else "?" * n1
+            for key in ("driving_score", "min_ttc", "failure_reason", "steps", "digest"):
+                p[key] += q[key] if q else [None] * n1
+        for label, q in d["policies"].items():
+            if label not in out["policies"]:
+                out["policies"][label] = {**{k: v for k, v in q.items() if not isinstance(v, (list, str)) or k == "version"},
+                                          **{k: "?" * n0 + q[k] for k in ("success", "flagged")},
+                                          **{k: [None] * n0 + q[k] for k in ("driving_score", "min_ttc", "failure_reason",
+                                                                               "steps", "digest")}}
+        out["tasks"] += d["tasks"]
+        out["families"] += [f for f in d["families"] if f not in out["families"]]
+    return out
 
 
 class TablePool:
@@ -149,75 +177,181 @@ class TablePool:
                 "flagged": p["flagged"][i] == "1",
                 "metrics": {"driving_score": p["driving_score"][i], "min_ttc": p["min_ttc"][i]}}
 
+    def label(self, who: str, family: str) -> str:
+        name = self.names[who]
+        return name if isinstance(name, str) else name.get(family, name["*"])
+
     def run(self, tasks, progress=None) -> list[dict]:
         self.asked += len(tasks)
-        return [self.row(self.names[who], f, s) for who, f, s in tasks]
+        return [self.row(self.label(who, f), f, s) for who, f, s in tasks]
 
 
-def _suite(design: str, budget: int, looks: int, margin: float, reject: float):
+def _suite(design: str, budget: int, looks: int, margin: float, reject: float, *, families=None, targets=(),
+           tail_margin: float = 0.05, tail_seeds: int = 200, bank_cases: int = 0, census_seeds: int = 1000):
     """The benchmark's suite: the nominal families alone, paired (``plain``: ``budget`` seeds per
     family) or by census (``census``: ``budget`` draws per family from the 1000-seed census)."""
     from orchestrator.bench import Suite
 
-    gate = {"alpha": 0.05, "margins": {"success": margin, "driving_score": margin},
-            "reject_margins": {"success": reject, "driving_score": reject}, "pool_nominal": False,
-            "root_margin": None, "bank_cases": 0}
+    gate = {"alpha": 0.05, "margins": {"success": tail_margin, "driving_score": tail_margin},
+            "nominal_margins": {"success": margin, "driving_score": margin},
+            "nominal_reject_margins": {"success": reject, "driving_score": margin}, "pool_nominal": False,
+            "root_margin": None, "bank_cases": bank_cases, "targets": list(targets)}
     if design == "plain":
-        gate.update(look_seeds=math.ceil(budget / looks), max_seeds=budget)
-    else:
-        gate.update(look_seeds=1, max_seeds=looks, census={"seeds": 1000, "sample_seeds": budget})
+        gate.update(look_seeds=math.ceil(budget / looks), max_seeds=budget, census={"seeds": 0})
+    else:  # the paired families (long tail) keep their own budget; the census draws spread over the same looks
+        gate.update(look_seeds=math.ceil(tail_seeds / looks), max_seeds=tail_seeds,
+                    census={"seeds": census_seeds, "sample_seeds": budget})
     return Suite.model_validate({"name": f"sensitivity-{design}", "seed_set": "gate",
-                                 "families": ["highway-dense", "merge-ramp"], "gate": gate})
+                                 "families": families or ["highway-dense", "merge-ramp"], "gate": gate})
+
+
+def _truth(doc: dict, families: list[str]) -> dict:
+    """Each policy's regression against the champion on the table's episodes of ``families``
+    (success and driving score, pooled), and its measured seconds per episode."""
+    champ = doc["policies"]["champion"]
+    idx = [i for i, (f, _) in enumerate(doc["tasks"]) if f in families]
+    out = {}
+    for label, p in doc["policies"].items():
+        if any(p["success"][i] == "?" for i in idx):
+            continue
+        by = {f: [i for i in idx if doc["tasks"][i][0] == f] for f in families}
+        out[label] = {"regression": sum((champ["success"][i] == "1") - (p["success"][i] == "1") for i in idx) / len(idx),
+                      "by_family": {f: sum((champ["success"][i] == "1") - (p["success"][i] == "1") for i in ix) / len(ix)
+                                    for f, ix in by.items()},
+                      "score_regression": sum(champ["driving_score"][i] - p["driving_score"][i] for i in idx) / len(idx),
+                      "seconds_per_episode": p["seconds"] / sum(x != "?" for x in p["success"])}
+    return out
 
 
 def gates(args, say) -> dict:
-    """20 gates (``--gates``) of each candidate against the champion per design and budget, on the
+    """``--gates`` gates of each candidate against the champion per design and budget, on the
     table's episodes; fresh seeds per gate (plain: the gate's seed offset moves by its budget;
-    census: a fresh draw order)."""
+    census: a fresh draw order). Three kinds: the calibrated nominal regressions (and the champion
+    against itself); with a long-tail family in the tables and ``--better`` (a built-in policy of
+    the tables), a candidate that drives as the champion on the nominal families and as that
+    policy on the long-tail one; with ``--ancestor``, a bank of that policy's failures the
+    champion fixed, and a candidate that forgets them."""
+    import tempfile
+
+    from corevla.bank import BankOutcome, BankSource
     from corevla.config import load_config
     from corevla.episode.evaluate import PolicyRef
     from orchestrator.bench import ResolvedPolicy
     from orchestrator.gate import run_gate
+    from takeover.queue_store import QueueStore
 
-    doc = json.loads((args.work / "table.json").read_text())
-    fams = doc["families"]
-    champ = doc["policies"]["champion"]
-    n = len(doc["tasks"])
-    truth = {label: {"regression": (champ["success"].count("1") - p["success"].count("1")) / n,
-                     "score_regression": (sum(champ["driving_score"]) - sum(p["driving_score"])) / n,
-                     "seconds_per_episode": p["seconds"] / n}
-             for label, p in doc["policies"].items()}
+    doc = _load_tables(args.work, args.table)
+    nominal = ["highway-dense", "merge-ramp"]
+    tail = [f for f in doc["families"] if f not in nominal]
+    truth = _truth(doc, nominal)
     out = {"machine": _machine(), "table": {k: v for k, v in doc.items() if k not in ("tasks", "policies")},
-           "truth": truth, "gates": args.gates, "margin": args.margin, "reject_margin": args.reject, "runs": []}
+           "truth": truth, "gates": args.gates, "margin": args.margin, "reject_margin": args.reject,
+           "tail_margin": args.tail_margin, "looks": args.looks, "runs": []}
     cfg = load_config(None, [], args.work / "gates")
     fake = lambda label: ResolvedPolicy(PolicyRef.builtin("idm"), label)  # noqa: E731  (never driven: looked up)
+    pace = {label: p["seconds"] / sum(x != "?" for x in p["success"]) for label, p in doc["policies"].items()}
+
+    args.out.mkdir(parents=True, exist_ok=True)
+    partial = args.out / f"{args.name}.json.partial"
+
+    def run(kind: str, design: str, budget: int, suite, names: dict, label: str, bank=None, **extra) -> dict:
+        verdicts, episodes, walls, named = [], [], [], []
+        for i in range(args.gates):
+            pool = TablePool(doc, names)
+            offset = i * budget if design == "plain" else i
+            t0 = time.perf_counter()
+            # the table's labels stand for the policies; the census cache is keyed by the (fake)
+            # ref, so each gate starts from a cache folder of its own
+            gcfg = cfg.with_workdir(args.work / "gates" / f"{kind}-{design}-{budget}-{label}-{i}")
+            res = run_gate(gcfg, fake(label), fake("champion"), suite, seed_offset=offset, pool=pool, bank=bank)
+            compute = time.perf_counter() - t0
+            census_eps = sum(x["episodes"] for x in res.looks if x.get("census"))
+            driven = res.episodes - census_eps
+            verdicts.append(res.verdict.value)
+            episodes.append(driven)
+            cand = names["candidate"]
+            per = pace[cand] if isinstance(cand, str) else max(pace[v] for v in cand.values())
+            # what a driven gate takes: its episodes at the table's measured pace, plus this gate's own compute
+            walls.append(driven * per + compute)
+            named += [r for r in res.reasons if r.startswith("forgets")][:1]
+        row = {"kind": kind, "design": design, "budget": budget, "candidate": label, "rejected": verdicts.count("reject"),
+               "promoted": verdicts.count("promote"), "inconclusive": verdicts.count("inconclusive"),
+               "episodes_mean": sum(episodes) / len(episodes), "seconds_mean": sum(walls) / len(walls), **extra}
+        if named:
+            row["reason"] = named[0]
+        out["runs"].append(row)
+        partial.write_text(json.dumps(out, indent=1))  # what is done so far survives a crash of a later run
+        say(f"{kind} {design} {budget}: {label}: rejected {row['rejected']}, promoted {row['promoted']} of "
+            f"{args.gates}, {row['episodes_mean']:.0f} episodes, {row['seconds_mean']:.0f} s")
+        return row
+
     for design, budgets in (("census", args.census_budgets), ("plain", args.plain_budgets)):
         for budget in budgets:
-            suite = _suite(design, budget, args.looks, args.margin, args.reject)
-            for label in doc["policies"]:
-                verdicts, episodes, walls = [], [], []
-                for i in range(args.gates):
-                    pool = TablePool(doc, {"candidate": label, "baseline": "champion"})
-                    offset = i * budget if design == "plain" else i
-                    t0 = time.perf_counter()
-                    # the table's labels stand for the policies; the census cache is keyed by the
-                    # (fake) ref, so each gate starts from an empty cache folder of its own
-                    gcfg = cfg.with_workdir(args.work / "gates" / f"{design}-{budget}-{label}-{i}")
-                    res = run_gate(gcfg, fake(label), fake("champion"), suite, seed_offset=offset, pool=pool)
-                    compute = time.perf_counter() - t0
-                    census_eps = sum(x["episodes"] for x in res.looks if x.get("census"))
-                    driven = res.episodes - census_eps
-                    verdicts.append(res.verdict.value)
-                    episodes.append(driven)
-                    # what a driven gate would take: its episodes at the table's measured pace, plus this gate's compute
-                    walls.append(driven * truth[label]["seconds_per_episode"] + compute)
-                row = {"design": design, "budget": budget, "candidate": label, "version": doc["policies"][label]["version"],
-                       "regression": truth[label]["regression"], "rejected": verdicts.count("reject"),
-                       "promoted": verdicts.count("promote"), "inconclusive": verdicts.count("inconclusive"),
-                       "episodes_mean": sum(episodes) / len(episodes), "seconds_mean": sum(walls) / len(walls)}
-                out["runs"].append(row)
-                say(f"{design} {budget}: {label} ({truth[label]['regression']:+.3f}): rejected {row['rejected']}/"
-                    f"{args.gates}, {row['episodes_mean']:.0f} episodes, {row['seconds_mean']:.0f} s")
+            suite = _suite(design, budget, args.looks, args.margin, args.reject, census_seeds=doc["seeds"])
+            for label in truth:
+                if label in args.builtins_skip:
+                    continue
+                run("regression", design, budget, suite, {"candidate": label, "baseline": "champion"}, label,
+                    regression=truth[label]["regression"])
+    if args.drive:  # the same gate driven for real: its wall time, and the table's verdict and digests
+        refs = {"champion": champion_ref(args.work, say)}
+        label = args.drive
+        prob = float(label.split("=")[1])
+        cand_ref = refs["champion"].made_faster(prob, doc["gap_m"])
+        for design, budget in (("census", args.census_budgets[-1]), ("plain", args.plain_budgets[0])):
+            suite = _suite(design, budget, args.looks, args.margin, args.reject, census_seeds=doc["seeds"])
+            gcfg = cfg.with_workdir(args.work / "gates" / f"drive-{design}-{budget}")
+            looked = run_gate(gcfg, fake(label), fake("champion"), suite, seed_offset=0,
+                              pool=TablePool(doc, {"candidate": label, "baseline": "champion"}))
+            t0 = time.perf_counter()
+            real = run_gate(gcfg.with_workdir(args.work / "gates" / f"drive-real-{design}-{budget}"),
+                            ResolvedPolicy(cand_ref, label), ResolvedPolicy(refs["champion"], "champion"), suite,
+                            seed_offset=0)
+            wall = time.perf_counter() - t0
+            same = ([c.decision for c in real.cells] == [c.decision for c in looked.cells]
+                    and real.verdict == looked.verdict and real.episodes == looked.episodes)
+            out.setdefault("driven", []).append({
+                "design": design, "budget": budget, "candidate": label, "verdict": real.verdict.value,
+                "episodes": real.episodes, "census_episodes": sum(x["episodes"] for x in real.looks if x.get("census")),
+                "wall_s": wall, "same_as_table": same})
+            say(f"driven {design} {budget}: {label}: {real.verdict.value}, {real.episodes} episodes in {wall:.0f} s "
+                f"(the table's gate: {looked.verdict.value}, {looked.episodes}; same: {same})")
+    if tail and args.better:
+        fam = tail[0]
+        both = _truth(doc, [fam])
+        out["better"] = {"family": fam, "policy": args.better, "champion_success": 1 - sum(
+            doc["policies"]["champion"]["success"][i] == "0" for i, (f, _) in enumerate(doc["tasks"]) if f == fam) / sum(
+            f == fam for f, _ in doc["tasks"]), "gain": -both[args.better]["regression"]}
+        names = {"candidate": {fam: args.better, "*": "champion"}, "baseline": "champion"}
+        for design, budget in (("census", args.census_budgets[-1]), ("plain", args.plain_budgets[0])):
+            suite = _suite(design, budget, args.looks, args.margin, args.reject, census_seeds=doc["seeds"], families=[*nominal, fam], targets=[fam],
+                           tail_margin=args.tail_margin, tail_seeds=args.tail_seeds)
+            run("better", design, budget, suite, names, f"champion+{args.better}@{fam}")
+    if args.ancestor:
+        with tempfile.TemporaryDirectory() as tmp:
+            store = QueueStore(Path(tmp) / "queue.db")
+            try:
+                champ, old = doc["policies"]["champion"], doc["policies"][args.ancestor]
+                outcomes = []
+                for i, (f, seed) in enumerate(doc["tasks"]):
+                    if f in nominal and old["success"][i] == "0":  # the ancestor failed it: a bank case
+                        outcomes += [BankOutcome(family=f, seed=seed, version=args.ancestor, success=False,
+                                                 source=BankSource.GATE, reason=old["failure_reason"][i]),
+                                     BankOutcome(family=f, seed=seed, version="champion", source=BankSource.GATE,
+                                                 success=champ["success"][i] == "1")]
+                store.bank_record(outcomes)
+                stats = store.bank_stats()
+                out["bank"] = {"ancestor": args.ancestor, "cases": len(outcomes) // 2,
+                               "fixed_by_champion": sum(o.success for o in outcomes if o.version == "champion"),
+                               "stats": stats.model_dump(mode="json") if hasattr(stats, "model_dump") else str(stats)}
+                for label in ("champion", args.forgets):
+                    suite = _suite("census", args.census_budgets[0], args.looks, args.margin, args.reject,
+                                   bank_cases=200, census_seeds=doc["seeds"])
+                    run("forgets", "census+bank", args.census_budgets[0], suite,
+                        {"candidate": label, "baseline": "champion"}, label, bank=store,
+                        regression=truth[label]["regression"])
+            finally:
+                store.close()
     return out
 
 
@@ -235,7 +369,7 @@ def importance(args, say) -> dict:
     from corevla.scenarios.suite import FamilyKind, ScenarioSuite
     from orchestrator.sampling import effective_sample_size, weighted_mean
 
-    doc = json.loads((args.work / "table.json").read_text())
+    doc = _load_tables(args.work, args.table)
     label = f"p={args.probability:g}"
     if label not in doc["policies"]:
         raise SystemExit(f"{label} is not in the table (it has {', '.join(doc['policies'])})")
@@ -252,7 +386,7 @@ def importance(args, say) -> dict:
         idx = [i for i, (g, _) in enumerate(doc["tasks"]) if g == f]
         gate_seeds = [doc["tasks"][i][1] for i in idx]
         # plain: the table's episodes and 3,000 more seeds' (report, then the first collection seeds)
-        more = [(f, int(x)) for x in list(fam.seeds.report)[:1000]] + [(f, int(x)) for x in
+        more = [(f, int(x)) for x in list(fam.seeds.report)[:args.plain_report]] + [(f, int(x)) for x in
                                                                        list(fam.seeds.collection)[:args.plain_more]]
         t0 = time.perf_counter()
         base_more, cand_more = evaluate(champ, more, processes=args.jobs), evaluate(cand, more, processes=args.jobs)
@@ -304,6 +438,63 @@ def importance(args, say) -> dict:
     return out
 
 
+def _public_args(argv: list[str]) -> str:
+    """The command's arguments without where this machine keeps its files (--work, --out)."""
+    out, skip = [], False
+    for a in argv:
+        if skip:
+            skip = False
+            continue
+        if a in ("--work", "--out"):
+            skip = True
+            continue
+        if a.startswith(("--work=", "--out=")):
+            continue
+        out.append(a)
+    return " ".join(out)
+
+
+def render_gates(doc: dict, command: str) -> str:
+    """The gates stage's report: detection, promotion, episodes and seconds per design and budget."""
+    t = doc["truth"]
+    lines = ["# The gate's sensitivity: gates on calibrated regressions", "",
+             f"Measured with `{command}` on {doc['machine']}. Each row is {doc['gates']} gates of the candidate against "
+             f"the champion (`policy@v1`, the default pre-stage) on the nominal families, {doc['looks']} look(s), alpha 0.05 "
+             f"per side, nominal margin {doc['margin']:g} (success and driving score) and success rejection margin "
+             f"{doc['reject_margin']:g} (rejected: shown worse than that; driving score: at the margin), fresh seeds each gate. Every episode is the table's (`sensitivity.py table`: each "
+             f"policy on the first 1000 gate seeds of each family, driven once); the census design judges that "
+             f"population, the plain design samples it in pairs. Episodes: the gate's own (plain: both policies; "
+             f"census: the candidate's, the champion's census of 2000 episodes being driven once per champion and "
+             f"cached). Seconds: those episodes at the table's measured pace plus the gate's own computing.", "",
+             "Regressions on the population (champion's success minus the candidate's, in points; per family):", ""]
+    for label, x in t.items():
+        fam = ", ".join(f"{f} {100 * v:+.1f}" for f, v in x["by_family"].items())
+        lines.append(f"- `{label}`: {100 * x['regression']:+.2f} pooled ({fam})")
+    lines += ["", "| kind | design | budget (per family) | candidate | rejected | promoted | inconclusive | episodes | seconds |",
+              "|---|---|---|---|---|---|---|---|---|"]
+    for r in doc["runs"]:
+        lines.append(f"| {r['kind']} | {r['design']} | {r['budget']} | `{r['candidate']}` | {r['rejected']}/{doc['gates']} | "
+                     f"{r['promoted']}/{doc['gates']} | {r['inconclusive']}/{doc['gates']} | {r['episodes_mean']:.0f} | "
+                     f"{r['seconds_mean']:.0f} |")
+    for d in doc.get("driven", []):
+        lines += ["", f"Driven for real ({d['design']}, budget {d['budget']}, `{d['candidate']}`, the first gate): "
+                      f"{d['verdict']}, {d['episodes']} episodes ({d['census_episodes']} of them the champion's census, "
+                      f"cached for later gates) in {d['wall_s']:.0f} s; the same decisions, verdict and episode count "
+                      f"as the table's gate: {'yes' if d['same_as_table'] else 'NO'}."]
+    if doc.get("better"):
+        b = doc["better"]
+        lines += ["", f"Better: the candidate drives as the champion on the nominal families and as `{b['policy']}` on "
+                      f"{b['family']} (champion {b['champion_success']:.1%} there, the candidate {b['gain']:+.1%}); "
+                      f"{b['family']} is its target, margin {doc['tail_margin']:g}."]
+    if doc.get("bank"):
+        b = doc["bank"]
+        lines += ["", f"Bank: {b['cases']} cases where `{b['ancestor']}` failed, {b['fixed_by_champion']} of them fixed by "
+                      f"the champion; the bank cells test the candidate on them first (at most 200 per family)."]
+        lines += [f"- `{r['candidate']}`: {r.get('reason', 'no bank rejection')}" for r in doc["runs"]
+                  if r["kind"] == "forgets"]
+    return "\n".join(lines) + "\n"
+
+
 def render(doc: dict) -> str:
     lines = ["# The gate's sensitivity: calibrated nominal regressions", "",
              f"Measured with `python benchmarks/sensitivity.py calibrate --seeds {doc['seeds']} --gap {doc['gap_m']:g} "
@@ -332,15 +523,26 @@ def main() -> None:
     ap.add_argument("--probability", type=float, default=0.33, help="importance: the candidate of the table to estimate")
     ap.add_argument("--epsilon", type=float, default=0.3, help="importance: the nominal's share of the defensive mixture")
     ap.add_argument("--draws", type=int, default=500, help="importance: draws of the proposal per family")
+    ap.add_argument("--plain-report", type=int, default=1000, help="importance: report seeds per family driven beside the table's")
     ap.add_argument("--plain-more", type=int, default=500,
                     help="importance: collection seeds per family driven beside the table's and the report's")
+    ap.add_argument("--families", type=lambda s: s.split(","), default=[], help="table: these families (default: the nominal ones)")
+    ap.add_argument("--builtins", type=lambda s: [x for x in s.split(",") if x], default=[], help="table: built-in policies beside the champion")
+    ap.add_argument("--table", default="table.json", help="the table's file in --work (gates, importance: several, comma-separated)")
     ap.add_argument("--gates", type=int, default=20, help="gates per design, budget and candidate")
     ap.add_argument("--margin", type=float, default=0.02, help="the gates' non-inferiority margin")
     ap.add_argument("--reject", type=float, default=0.0, help="the gates' rejection margin")
     ap.add_argument("--looks", type=int, default=3)
+    ap.add_argument("--tail-margin", type=float, default=0.05, help="gates: the long-tail families' margin")
+    ap.add_argument("--tail-seeds", type=int, default=200, help="gates: the long-tail family's paired seeds (census design)")
+    ap.add_argument("--better", default="", help="gates: a built-in policy of the tables better than the champion on their long-tail family")
+    ap.add_argument("--ancestor", default="", help="gates: the table's policy whose failures the bank holds (the champion fixed some)")
+    ap.add_argument("--forgets", default="", help="gates: the table's policy that forgets the champion's fixes")
+    ap.add_argument("--drive", default="", help="gates: also drive this candidate's first gate of each design for real (wall time; the table's verdict)")
+    ap.add_argument("--builtins-skip", type=lambda s: s.split(","), default=["idm"], help="gates: table labels that are not candidates")
     ap.add_argument("--census-budgets", type=lambda s: [int(x) for x in s.split(",")], default=[100, 200, 400])
     ap.add_argument("--plain-budgets", type=lambda s: [int(x) for x in s.split(",")], default=[200, 500, 1000])
-    ap.add_argument("--probabilities", type=lambda s: [float(x) for x in s.split(",")], default=[0.02, 0.05, 0.1, 0.2])
+    ap.add_argument("--probabilities", type=lambda s: [float(x) for x in s.split(",") if x], default=[0.02, 0.05, 0.1, 0.2])
     ap.add_argument("--gap", type=float, default=60.0, help="a vehicle this close ahead [m] lets the coin force FASTER")
     ap.add_argument("--seeds", type=int, default=1000, help="report seeds per nominal family")
     ap.add_argument("--work", type=Path, default=Path("corevla-sensitivity"), help="cache folder of the pre-stage")
@@ -354,13 +556,18 @@ def main() -> None:
         doc = gates(args, say) if args.stage == "gates" else importance(args, say)
         args.out.mkdir(parents=True, exist_ok=True)
         (args.out / f"{args.name}.json").write_text(json.dumps(doc, indent=1))
+        if args.stage == "gates":
+            doc["command"] = "python benchmarks/sensitivity.py " + _public_args(sys.argv[1:])
+            (args.out / f"{args.name}.json").write_text(json.dumps(doc, indent=1))
+            (args.out / f"{args.name}.md").write_text(render_gates(doc, doc["command"]))
+        (args.out / f"{args.name}.json.partial").unlink(missing_ok=True)
         say(f"wrote {args.out / (args.name + '.json')}")
         return
     if args.stage == "table":
         args.work.mkdir(parents=True, exist_ok=True)
         doc = table(args, say)
-        (args.work / "table.json").write_text(json.dumps(doc))
-        say(f"wrote {args.work / 'table.json'}")
+        (args.work / args.table).write_text(json.dumps(doc))
+        say(f"wrote {args.work / args.table}")
         return
     doc = calibrate(args, say)
     if args.champion != "v1":

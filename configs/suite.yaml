@@ -8,11 +8,15 @@ gate:
   alpha: 0.05
   spending: pocock
   margins:
-    success: 0.1
-    driving_score: 0.1
+    success: 0.05
+    driving_score: 0.05
   reject_margins: null
-  nominal_margins: null
-  nominal_reject_margins: null
+  nominal_margins:
+    success: 0.02
+    driving_score: 0.02
+  nominal_reject_margins:
+    success: 0.0
+    driving_score: 0.02
   look_seeds: 20
   max_seeds: 60
   targets: []
@@ -26,7 +30,7 @@ gate:
   bank_alpha_share: 0.25
   nominal_floor: 0.0
   census:
-    seeds: 0
-    sample_seeds: 200
+    seeds: 1000
+    sample_seeds: 500
     score_below: 1.0
   floor_seeds: 300

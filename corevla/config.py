@@ -297,6 +297,7 @@ class LoopSection(_Frozen):
     gate_pool_long_tail: bool = Field(False, description="the round's gate: the long-tail families may be shown non-inferior together (gate.pool_long_tail)")
     gate_nominal_floor: float = Field(0.0, ge=0, lt=1, description="the round's gate: the candidate's nominal success must also be shown at least this, absolute (gate.nominal_floor; 0: no floor)")
     gate_floor_seeds: int = Field(300, ge=1, description="the round's gate: seeds per nominal family the floor drives (gate.floor_seeds; 300 on two nominal families show 0.99 with none failed, at alpha 0.05)")
+    gate_census_seeds: int = Field(1000, ge=0, description="the round's gate: census seeds per nominal family (gate.census.seeds: the champion driven once on them, cached in <workdir>/census; 0: the nominal families paired like the others)")
     gate_max_seeds: int = Field(40, ge=1, description="the round's gate: seeds per family at most (with looks of 20, 40 lets a candidate that succeeds on every nominal seed, as the champion does, be shown non-inferior at the 0.10 margin; 30 could not)")
     hang_s: float = Field(300.0, gt=0, description="[s] a role whose progress heartbeat is this late is restarted")
     restart_max_s: float = Field(30.0, gt=0, description="[s] the longest wait before restarting a crashed role (backoff from 1 s)")

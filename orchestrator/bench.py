@@ -42,16 +42,16 @@ class _Frozen(BaseModel):
 class Margins(_Frozen):
     """Non-inferiority margins: how much worse than the baseline a candidate may be, absolute."""
 
-    success: float = Field(0.10, ge=0, lt=1, description="success-rate points (0.10: ten points)")
-    driving_score: float = Field(0.10, ge=0, lt=1, description="driving-score points (scores are in [0, 1])")
+    success: float = Field(0.05, ge=0, lt=1, description="success-rate points (0.05: five points)")
+    driving_score: float = Field(0.05, ge=0, lt=1, description="driving-score points (scores are in [0, 1])")
 
 
 class CensusSettings(_Frozen):
     """The census design of the nominal families (orchestrator.gate_census): the baseline driven
     once on every census seed, the candidate on the seeds it failed and on a sample of the rest."""
 
-    seeds: int = Field(0, ge=0, description="census seeds per nominal family: the population the census cells judge (the first of the seed set; the baseline's and the root's episodes on them are cached by content hash under <workdir>/census); 0: no census, nominal families are paired like the others")
-    sample_seeds: int = Field(200, ge=1, description="the candidate's draws per nominal family from the seeds every reference passed cleanly, over the looks (with replacement; a fresh order each round)")
+    seeds: int = Field(1000, ge=0, description="census seeds per nominal family: the population the census cells judge (the first of the seed set; the baseline's and the root's episodes on them are cached by content hash under <workdir>/census); 0: no census, nominal families are paired like the others")
+    sample_seeds: int = Field(500, ge=1, description="the candidate's draws per nominal family from the seeds every reference passed cleanly, over the looks (with replacement; a fresh order each round)")
     score_below: float = Field(1.0, ge=0, le=1, description="a census seed where a reference scored below this (or failed, or was flagged) is enumerated: the candidate drives it at the first look")
 
 
@@ -60,8 +60,8 @@ class GateSettings(_Frozen):
     spending: Literal["pocock", "obrien-fleming"] = Field("pocock", description="how alpha is spent over the looks: pocock (more early: clear cases stop sooner) or obrien-fleming (more at the end)")
     margins: Margins = Margins()
     reject_margins: Margins | None = Field(None, description="rejection side: how much worse than the baseline a candidate must be shown to be to reject it (0: shown worse at all); null: the margins")
-    nominal_margins: Margins | None = Field(None, description="the margins of the nominal families (where a policy drives well and a point is a lot); null: margins")
-    nominal_reject_margins: Margins | None = Field(None, description="the rejection margins of the nominal families; null: nominal_margins when set, else reject_margins")
+    nominal_margins: Margins | None = Field(Margins(success=0.02, driving_score=0.02), description="the margins of the nominal families (where a policy drives well and a point is a lot); null: margins")
+    nominal_reject_margins: Margins | None = Field(Margins(success=0.0, driving_score=0.02), description="the rejection margins of the nominal families (success 0: a candidate shown worse at all on a nominal family is rejected); null: nominal_margins when set, else reject_margins")
     look_seeds: int = Field(20, ge=1, description="seeds per family added at each look of the sequential gate")
     max_seeds: int = Field(60, ge=1, description="the gate's budget: seeds per family at most")
     targets: list[str] = Field(default_factory=list, description="families the candidate must improve (empty: those its takeovers came from, else all)")

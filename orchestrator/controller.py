@@ -320,7 +320,8 @@ class Controller:
                                                  f"gate.max_seeds={lc.gate_max_seeds}",
                                                  f"gate.pool_long_tail={str(lc.gate_pool_long_tail).lower()}",
                                                  f"gate.nominal_floor={lc.gate_nominal_floor}",
-                                                 f"gate.floor_seeds={lc.gate_floor_seeds}"])
+                                                 f"gate.floor_seeds={lc.gate_floor_seeds}",
+                                                 f"gate.census.seeds={lc.gate_census_seeds}"])
 
     def gate(self, r: RoundState) -> None:
         from orchestrator.bench import resolve_policy

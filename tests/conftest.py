@@ -14,6 +14,12 @@ from pathlib import Path
 import pytest
 
 from corevla.scenarios.suite import ScenarioSuite, deep_merge
+from orchestrator.bench import Suite
+
+#: The gate's settings of the paired design at ten-point margins everywhere, as before the
+#: census and the per-kind margins: for the tests of the paired cells' own logic.
+TEN_POINTS = Suite.model_validate({"gate": {"margins": {"success": 0.1, "driving_score": 0.1}, "nominal_margins": None,
+                                            "nominal_reject_margins": None, "census": {"seeds": 0}}}).gate
 
 if "PYTEST_XDIST_WORKER" in os.environ:
     # One torch thread a process: the workers (one a core) and the processes they start share the

@@ -551,3 +551,46 @@ def test_the_committed_sensitivity_calibration_is_what_its_json_makes(name):
     for label, p in pol.items():  # the regression is the discordant pairs, pair by pair, over the same seeds
         assert p["regression"] == pytest.approx((p["discordant"]["lost"] - p["discordant"]["won"]) / p["episodes"])
         assert p["successes"] == doc["outcomes"][label].count("1")
+
+
+def test_the_sensitivity_gates_quick_run(tmp_path):
+    """The table and gates stages on idm as the champion, 30 gate seeds of each nominal family: a
+    candidate forced to FASTER at every close call is rejected by both designs, the champion
+    against itself never is, and a bank of that candidate's failures catches it forgetting the
+    champion's fixes. Each gate looks its episodes up in the table, and asks for no more
+    episodes than its budget allows."""
+    import subprocess
+
+    script = str(Path(efficacy.__file__).with_name("sensitivity.py"))
+    work, out = tmp_path / "work", tmp_path / "out"
+    r = subprocess.run([sys.executable, script, "table", "--champion", "idm", "--seeds", "30", "--probabilities", "1",
+                        "--gap", "150", "--jobs", "1", "--work", str(work)], capture_output=True, text=True, timeout=600)
+    assert r.returncode == 0, r.stderr[-3000:]
+    table = json.loads((work / "table.json").read_text())
+    assert len(table["tasks"]) == 60 and set(table["policies"]) == {"champion", "p=1"}
+    r = subprocess.run([sys.executable, script, "gates", "--work", str(work), "--out", str(out), "--gates", "2",
+                        "--looks", "1", "--census-budgets", "20", "--plain-budgets", "10", "--ancestor", "p=1",
+                        "--forgets", "p=1", "--name", "g"], capture_output=True, text=True, timeout=600)
+    assert r.returncode == 0, r.stderr[-3000:]
+    doc = json.loads((out / "g.json").read_text())
+    runs = {(x["kind"], x["design"], x["candidate"]): x for x in doc["runs"]}
+    lost = table["policies"]["champion"]["success"].count("1") - table["policies"]["p=1"]["success"].count("1")
+    assert doc["truth"]["p=1"]["regression"] == pytest.approx(lost / 60) and lost > 3
+    for design in ("census", "plain"):
+        assert runs["regression", design, "champion"]["rejected"] == 0
+        assert runs["regression", design, "p=1"]["rejected"] == 2
+    assert runs["regression", "plain", "champion"]["episodes_mean"] == 2 * 2 * 10  # both policies, 10 pairs a family
+    forgot = runs["forgets", "census+bank", "p=1"]
+    assert forgot["rejected"] == 2 and forgot["reason"].startswith("forgets fixes")
+    assert runs["forgets", "census+bank", "champion"]["rejected"] == 0
+    assert (out / "g.md").read_text().startswith("# The gate's sensitivity: gates")
+
+
+def test_the_committed_sensitivity_gates_are_what_their_json_makes():
+    import sensitivity
+
+    doc = json.loads((RESULTS / "sensitivity-gates.json").read_text())
+    assert (RESULTS / "sensitivity-gates.md").read_text() == sensitivity.render_gates(doc, doc["command"])
+    assert "--work" not in doc["command"] and "--out" not in doc["command"]
+    for run in doc["runs"]:
+        assert run["rejected"] + run["promoted"] + run["inconclusive"] == doc["gates"]

@@ -26,7 +26,7 @@ from orchestrator.bench import Suite, dump_suite, load_suite
 from orchestrator.stats import (bootstrap_mean, floor_failures_allowed, floor_min_episodes, floor_p, holm,
                                 obf_spending, wilson)
 from registry.store import RegistryStore
-from tests.conftest import REPO, squash
+from tests.conftest import TEN_POINTS, REPO, squash
 
 SMALL = ["learner.dagger_rounds=1", "learner.dagger_episodes=4", "learner.pretrain_epochs=4", "learner.eval_seeds=0"]
 FAST = ["--set", "learner.processes=2"]
@@ -178,10 +178,10 @@ def test_pooled_nominal_cells_let_a_near_ceiling_family_pass_but_never_hide_an_i
 
     scenarios = ScenarioSuite.default()
     families = ["highway-dense", "merge-ramp", "cut-in"]
-    assert [c.name for c in pooled_cells(families, scenarios, Suite().gate, True)] == [
+    assert [c.name for c in pooled_cells(families, scenarios, TEN_POINTS, True)] == [
         "nominal/success", "nominal/driving_score"]
-    assert pooled_cells(families, scenarios, Suite().gate, False) == []
-    assert pooled_cells(["highway-dense", "cut-in"], scenarios, Suite().gate, True) == []
+    assert pooled_cells(families, scenarios, TEN_POINTS, False) == []
+    assert pooled_cells(["highway-dense", "cut-in"], scenarios, TEN_POINTS, True) == []
 
     def row(ok: bool, score: float) -> dict:
         return {"success": ok, "metrics": {"driving_score": score}}
@@ -190,7 +190,7 @@ def test_pooled_nominal_cells_let_a_near_ceiling_family_pass_but_never_hide_an_i
         pairs = {"highway-dense": [(row(True, 0.9), row(True, 0.9))] * 40, "merge-ramp": merge_ramp,
                  "cut-in": [(row(True, 0.8), row(False, 0.3))] * 30 + [(row(False, 0.3), row(False, 0.3))] * 10}
         cells = [Cell(f, m, 0.10) for f in families for m in ("success", "driving_score")]
-        pooled = pooled_cells(families, scenarios, Suite().gate, pool)
+        pooled = pooled_cells(families, scenarios, TEN_POINTS, pool)
         sup = Superiority(families=["cut-in"])
         for c in cells:
             _update_cell(c, pairs[c.family], 0.05, 400)
@@ -266,7 +266,7 @@ def test_pooled_long_tail_cells_let_ties_on_one_family_pass_when_the_long_tail_a
 
     scenarios = ScenarioSuite.default()
     families = ["highway-dense", "merge-ramp", "stalled-reveal", "cut-in"]
-    pooled_on = load_suite(None, scenarios, ["gate.pool_long_tail=true"]).gate
+    pooled_on = TEN_POINTS.model_copy(update={"pool_long_tail": True})
     assert pooled_on.pool_long_tail and not Suite().gate.pool_long_tail
     names = [c.name for c in pooled_cells(families, scenarios, pooled_on, True, True)]
     assert names == ["nominal/success", "nominal/driving_score", "long-tail/success", "long-tail/driving_score"]
@@ -367,12 +367,15 @@ def champion(tmp_path_factory):
     return {"workdir": wd, "v1": rec.label, "v2": v2.label}
 
 
-SMALL_SUITE = {"families": ["highway-dense"], "gate": {"look_seeds": 10, "max_seeds": 30}}
-ONE_LOOK_SUITE = {"families": ["highway-dense"], "gate": {"look_seeds": 10, "max_seeds": 10}}
+# the paired design (no census) at the ten-point margins these tests were measured with
+PAIRED = {"census": {"seeds": 0}, "nominal_margins": None, "nominal_reject_margins": None,
+          "margins": {"success": 0.1, "driving_score": 0.1}}
+SMALL_SUITE = {"families": ["highway-dense"], "gate": {"look_seeds": 10, "max_seeds": 30, **PAIRED}}
+ONE_LOOK_SUITE = {"families": ["highway-dense"], "gate": {"look_seeds": 10, "max_seeds": 10, **PAIRED}}
 
 
 FLOOR_SUITE = {"families": ["highway-dense"], "gate": {"look_seeds": 10, "max_seeds": 30, "nominal_floor": 0.99,
-                                                      "floor_seeds": 300}}
+                                                      "floor_seeds": 300, **PAIRED}}
 SUITE_FILES = {id(SMALL_SUITE): "small-suite.yaml", id(ONE_LOOK_SUITE): "one-look-suite.yaml",
                id(FLOOR_SUITE): "floor-suite.yaml"}
 
@@ -493,7 +496,7 @@ def test_the_nominal_floor_is_driven_once_the_rest_of_the_promotion_holds(cli, t
     floor of 0.9 then needs 29 episodes with none failed, and idm passes its first 30 seeds there."""
     suite = tmp_path / "suite.yaml"
     suite.write_text(yaml.safe_dump({"families": ["highway-dense"], "gate": {
-        "look_seeds": 10, "max_seeds": 10, "nominal_floor": 0.9, "floor_seeds": 30}}))
+        "look_seeds": 10, "max_seeds": 10, "nominal_floor": 0.9, "floor_seeds": 30, **PAIRED}}))
     r = cli("gate", "--candidate", "idm", "--baseline", "random", "--suite", suite, "--json", "--workdir", tmp_path,
             "--junit", tmp_path / "gate.xml", *FAST, timeout=600)
     assert r.returncode == ExitCode.OK, r.stderr + r.stdout

@@ -12,6 +12,7 @@ import pytest
 
 from corevla.scenarios import ScenarioSuite
 from orchestrator.bench import Suite
+from tests.conftest import TEN_POINTS
 from orchestrator.stats import (_outcomes, bounded_mean_p, multinomial_mass, paired_success_p, pocock_spending,
                                 tango_z)
 
@@ -130,7 +131,7 @@ def _looks(batches: list[dict[str, list]], families: list[str], share: float = 0
 
     scenarios = ScenarioSuite.default()
     cells = [Cell(f, m, 0.10) for f in families for m in ("success", "driving_score")]
-    pooled = pooled_cells(families, scenarios, Suite().gate, True)
+    pooled = pooled_cells(families, scenarios, TEN_POINTS, True)
     sup = Superiority(families=families)
     pairs: dict[str, list] = {f: [] for f in families}
     spent, out = 0.0, []
@@ -247,7 +248,7 @@ def test_the_rejection_side_may_have_margins_of_its_own():
     from orchestrator.gate import Cell, Superiority, _update_cell, decide_look
 
     suite = load_suite(None, ScenarioSuite.default(), ["gate.reject_margins={success: 0.0, driving_score: 0.0}"])
-    assert suite.gate.reject_margins.success == 0.0 and suite.gate.margins.success == 0.10
+    assert suite.gate.reject_margins.success == 0.0 and suite.gate.margins.success == 0.05
     pairs = [LOST] * 8 + [TIE] * 92
     strict, loose = Cell("merge-ramp", "success", 0.10, reject_margin=0.0), Cell("merge-ramp", "success", 0.10)
     for c in (strict, loose):
