@@ -495,6 +495,32 @@ def render_gates(doc: dict, command: str) -> str:
     return "\n".join(lines) + "\n"
 
 
+def render_importance(doc: dict) -> str:
+    """The importance stage's report: each family's plain and importance-sampled estimates."""
+    lines = ["# The gate's sensitivity: importance sampling of the nominal failure rate", "",
+             f"Measured with `{doc.get('command', 'python benchmarks/sensitivity.py importance')}` on {doc['machine']}. "
+             f"Plain: the champion (`policy@v1`) and the candidate (`{doc['candidate']}`) on the table's 1,000 gate seeds, "
+             f"the 1,000 report seeds and the first collection seeds of each nominal family. Importance: "
+             f"{doc['draws']} draws a family of the defensive mixture (the nominal's share ε = {doc['epsilon']:g}) of the "
+             "cross-entropy fit of the declared parameters of the seeds where the champion failed in the table, each "
+             "on a fresh collection seed, weighted by p/q. z: the two estimates' difference over its standard error. "
+             "Plain-equivalent: the plain episodes that would give the importance estimate's standard error.", "",
+             "| family | quantity | plain (n) | importance (n, ESS) | z | plain-equivalent episodes |",
+             "|---|---|---|---|---|---|"]
+    for f, d in doc["families"].items():
+        for k, name in (("failure", "champion's failure rate"), ("regression", "candidate − champion failures")):
+            a, b = d["importance"][k], d["plain"][k]
+            lines.append(f"| {f} | {name} | {b['estimate']:.4f} ± {b['se']:.4f} ({b['n']}) | {a['estimate']:.4f} ± "
+                         f"{a['se']:.4f} ({a['n']}, {a['ess']:.0f}) | {a['z_vs_plain']:+.2f} | {a['plain_equivalent']:.0f} |")
+    lines.append("")
+    for f, d in doc["families"].items():
+        w = d["weights"]
+        lines.append(f"- {f}: fitted on {d['fitted_on']} failures; weights {w['min']:.2f}–{w['max']:.2f} (mean "
+                     f"{w['mean']:.3f}); the champion failed {d['importance']['draw_failure_rate']:.1%} of the proposal's "
+                     f"draws against {d['plain']['failure']['estimate']:.1%} of plain ones.")
+    return "\n".join(lines) + "\n"
+
+
 def render(doc: dict) -> str:
     lines = ["# The gate's sensitivity: calibrated nominal regressions", "",
              f"Measured with `python benchmarks/sensitivity.py calibrate --seeds {doc['seeds']} --gap {doc['gap_m']:g} "
@@ -556,10 +582,10 @@ def main() -> None:
         doc = gates(args, say) if args.stage == "gates" else importance(args, say)
         args.out.mkdir(parents=True, exist_ok=True)
         (args.out / f"{args.name}.json").write_text(json.dumps(doc, indent=1))
-        if args.stage == "gates":
-            doc["command"] = "python benchmarks/sensitivity.py " + _public_args(sys.argv[1:])
-            (args.out / f"{args.name}.json").write_text(json.dumps(doc, indent=1))
-            (args.out / f"{args.name}.md").write_text(render_gates(doc, doc["command"]))
+        doc["command"] = "python benchmarks/sensitivity.py " + _public_args(sys.argv[1:])
+        (args.out / f"{args.name}.json").write_text(json.dumps(doc, indent=1))
+        (args.out / f"{args.name}.md").write_text(
+            render_gates(doc, doc["command"]) if args.stage == "gates" else render_importance(doc))
         (args.out / f"{args.name}.json.partial").unlink(missing_ok=True)
         say(f"wrote {args.out / (args.name + '.json')}")
         return

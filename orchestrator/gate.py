@@ -67,6 +67,14 @@ Drift (``gate.root_margin``). With a root (the first champion of the baseline's 
 promotion side also claims the candidate within ``root_margin`` of it on the nominal families
 pooled: one more claim of the intersection-union test, so losses cannot add up over promotions.
 
+Census (``gate.census.seeds``, on by default). The nominal families are judged against the
+baseline's known episodes on a census of their first seeds instead of in pairs
+(:mod:`orchestrator.gate_census`): the candidate drives the seeds a reference failed and a
+sample of the rest, and the cells' tests take the known part of the difference as a constant.
+They are cells like the others (spending, Holm, the intersection-union argument); the pooled
+nominal cells are not used with them. The nominal families have their own margins
+(``gate.nominal_margins``, ``gate.nominal_reject_margins``).
+
 Seeds. ``seed_offset`` moves the gate along each family's seed set; the loop gives round n the
 offset (n − 1) × budget (:func:`round_seed_offset`), so no decision reuses an earlier one's
 episodes. Each cell reports the smallest regression its rejection test would have seen with 80%

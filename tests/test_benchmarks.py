@@ -594,3 +594,12 @@ def test_the_committed_sensitivity_gates_are_what_their_json_makes():
     assert "--work" not in doc["command"] and "--out" not in doc["command"]
     for run in doc["runs"]:
         assert run["rejected"] + run["promoted"] + run["inconclusive"] == doc["gates"]
+
+
+def test_the_committed_importance_sampling_report_is_what_its_json_makes():
+    import sensitivity
+
+    doc = json.loads((RESULTS / "sensitivity-importance.json").read_text())
+    assert (RESULTS / "sensitivity-importance.md").read_text() == sensitivity.render_importance(doc)
+    for fam in doc["families"].values():  # the likelihood ratios average one: the mixture's density is what it draws
+        assert abs(fam["weights"]["mean"] - 1.0) < 0.05 and fam["weights"]["max"] <= 1 / doc["epsilon"] + 1e-9
