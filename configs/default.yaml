@@ -1,4 +1,4 @@
-# The embedded default: what `corevla run` uses without --config. Every key is documented in README.md (Configuration).
+# The embedded default: what `corevla run` uses without --config. Every key is documented in docs/configuration.md.
 run:
   name: default
   workdir: corevla-work

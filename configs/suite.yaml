@@ -1,5 +1,5 @@
 # The default suite of `corevla bench` and `corevla gate` (the defaults of orchestrator.bench.Suite;
-# a test keeps the two equal). Every key is documented in README.md (Benchmark and gate).
+# a test keeps the two equal). Every key is documented in docs/gate.md.
 name: default
 seed_set: gate
 families: []

@@ -1,4 +1,4 @@
-"""Render the README's viewer screenshots headless: a failed episode of the pre-stage policy and
+"""Render the documentation's viewer screenshots headless: a failed episode of the pre-stage policy and
 the oracle's takeover of it, each as an ``.rrd`` (``corevla view --save``), then Rerun's native
 viewer under Xvfb on the CPU (Mesa's lavapipe Vulkan) with ``--screenshot-to``.
 

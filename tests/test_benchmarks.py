@@ -189,6 +189,7 @@ def test_the_sweep_reads_the_pool_from_its_export_while_another_process_owns_the
 
 # -- benchmarks/backends.py -------------------------------------------------------------------------
 RESULTS = Path(__file__).resolve().parents[1] / "benchmarks" / "results"
+BENCHMARKS_PAGE = RESULTS.parents[1] / "docs" / "benchmarks.md"  # where the figures are quoted
 
 
 def test_the_committed_backends_report_is_what_its_json_makes():
@@ -304,15 +305,15 @@ def test_the_simulation_benchmark_quick_run(tmp_path):
 
 
 # -- the committed efficacy report ----------------------------------------------------------------
-def test_the_committed_efficacy_report_is_what_its_json_makes_and_the_readme_quotes_it(tmp_path):
+def test_the_committed_efficacy_report_is_what_its_json_makes_and_the_docs_quote_it(tmp_path):
     """The loop run behind the default: the Markdown is the JSON's, every method ran 3 rounds on
-    3 training seeds, and the README's headline figures are the JSON's."""
+    3 training seeds, and the benchmarks page's headline figures are the JSON's."""
     doc = json.loads((RESULTS / "efficacy.json").read_text())
     efficacy.write_report(doc, tmp_path / "efficacy")
     assert (tmp_path / "efficacy.md").read_text() == (RESULTS / "efficacy.md").read_text()
     assert doc["args"]["rounds"] >= 3 and doc["args"]["seeds"] == [0, 1, 2]
     assert {"dpo", "bc", "dpo-no-anchor"} <= set(doc["methods"])
-    readme = (RESULTS.parents[1] / "README.md").read_text()
+    readme = BENCHMARKS_PAGE.read_text()
     assert doc["command"] in readme
     final = doc["methods"]["dpo"]["rounds"][-1]["champion"]
     for group in ("collected", "held-out", "nominal"):
@@ -326,23 +327,23 @@ def test_the_committed_efficacy_report_is_what_its_json_makes_and_the_readme_quo
                                   "efficacy-takeovers-60-pool-long-tail", "efficacy-takeovers-150-pool-long-tail",
                                   "efficacy-floor-0.95", "efficacy-collect-nominal",
                                   "efficacy-pretrain-dagger", "efficacy-pretrain-dagger-pool"])
-def test_the_committed_efficacy_studies_are_what_their_json_makes_and_the_readme_names_them(tmp_path, name):
+def test_the_committed_efficacy_studies_are_what_their_json_makes_and_the_docs_name_them(tmp_path, name):
     """The budget sweep, the grid and the loop at the default gate: each Markdown is its JSON's,
-    and the README quotes the command that made it."""
+    and the benchmarks page quotes the command that made it."""
     doc = json.loads((RESULTS / f"{name}.json").read_text())
     efficacy.write_report(doc, tmp_path / name)
     assert (tmp_path / f"{name}.md").read_text() == (RESULTS / f"{name}.md").read_text()
-    readme = " ".join((RESULTS.parents[1] / "README.md").read_text().split())
+    readme = " ".join(BENCHMARKS_PAGE.read_text().split())
     assert " ".join(doc["command"].split()) in readme, doc["command"]
 
 
 @pytest.mark.parametrize("name", ["ceiling", "ceiling-jobs-2", "ceiling-large", "ceiling-no-occlusion",
                                   "ceiling-frames-10", "ceiling-target-speed", "ceiling-epochs-40",
                                   "ceiling-loop-budget"])
-def test_the_committed_ceiling_report_is_what_its_json_makes_and_the_readme_quotes_it(tmp_path, name):
+def test_the_committed_ceiling_report_is_what_its_json_makes_and_the_docs_quote_it(tmp_path, name):
     """The oracle-cloning ceiling (at the pre-stage's network size and training, and with one of
     them, the observation or the budget changed): behaviour cloning then DAgger rounds, each driven on the
-    efficacy benchmark's report episodes; the README quotes its command and its last stage."""
+    efficacy benchmark's report episodes; the benchmarks page quotes its command and its last stage."""
     from importlib.machinery import PathFinder
 
     import ceiling
@@ -358,7 +359,7 @@ def test_the_committed_ceiling_report_is_what_its_json_makes_and_the_readme_quot
     for s in doc["stages"]:
         assert [s["stats"][g]["episodes"] for g in ("collected", "held-out", "nominal")] == [5 * seeds, 2 * seeds,
                                                                                             2 * seeds]
-    readme = " ".join((RESULTS.parents[1] / "README.md").read_text().split())
+    readme = " ".join(BENCHMARKS_PAGE.read_text().split())
     assert doc["command"] in readme
     last = doc["stages"][-1]["stats"]["collected"]
     assert f"{last['successes']}/{last['episodes']} {efficacy.pct(last['success'])}" in readme
@@ -459,10 +460,10 @@ def test_an_evaluation_may_drive_more_seeds_of_the_nominal_families(tmp_path):
 
 
 @pytest.mark.parametrize("name", ["nominal", "nominal-prestage"])
-def test_the_committed_nominal_report_is_what_its_json_makes_and_the_readme_quotes_it(name):
+def test_the_committed_nominal_report_is_what_its_json_makes_and_the_docs_quote_it(name):
     """Nominal driving on 600 episodes a policy: the Markdown is the JSON's, the floor columns are
     the gate's own test, the anatomy of the failures counts every failed episode once, and the
-    README quotes the command and each policy's pooled figure."""
+    the benchmarks page quotes the command and each policy's pooled figure."""
     import nominal
     from orchestrator.stats import floor_p
 
@@ -473,7 +474,7 @@ def test_the_committed_nominal_report_is_what_its_json_makes_and_the_readme_quot
             a = row["anatomy"]
             assert a["failed"] == len(row["failed"]) == a["no_lane_change"] + a["idm_would_too"] + a["idm_would_not"]
             assert [f"{r['family']}/{r['seed']}" for r in row["anatomy_rows"]] == row["failed"]
-    readme = " ".join((RESULTS.parents[1] / "README.md").read_text().split())
+    readme = " ".join(BENCHMARKS_PAGE.read_text().split())
     assert doc["command"] in readme
     for row in doc["policies"]:
         p = row["pooled"]
