@@ -360,7 +360,10 @@ def test_writer_closes_the_file_when_its_actor_is_killed(tmp_path):
     _kill_when(_WRITER_CHILD, path, "sent")
     deadline = time.time() + 30
     while True:  # the writer reads the rest of the pipe, then the end of it, and closes the file
-        ep = read_episode(path) if path.exists() else None
+        try:  # the writer may have opened the file and not yet written its header
+            ep = read_episode(path) if path.exists() else None
+        except RecordingError:
+            ep = None
         if ep is not None and ep.problem == "no episode summary" or time.time() > deadline:
             break
         time.sleep(0.2)
