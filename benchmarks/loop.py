@@ -1,10 +1,10 @@
 """One round of the loop on the embedded default, timed: the bootstrap, then collect (with the
-oracle's answers), learn, gate and promote.
+oracle's answers), learn, gate and promote (and, on a promotion, the new champion's census).
 
 Runs `corevla run` (the defaults: two actors, one oracle worker, eight takeovers, the round's
 gate) on a fresh workdir and reads the loop's record, the round report and the queue:
 
-    python benchmarks/loop.py            # about 6 minutes on 2 cores
+    python benchmarks/loop.py            # about 10 minutes on 2 cores
 
 Writes ``benchmarks/results/loop.json`` and ``loop.md``.
 """
@@ -49,7 +49,8 @@ def main() -> None:
         answers = [q.show(i).record.timings.get("wall_s") for i in rnd["takeovers"]]
         stats = q.stats().depth
     gate = json.loads((wd / "loop" / f"round-{rnd['number']}" / "gate.json").read_text())
-    result = {"wall_s": wall, "bootstrap_s": state.get("bootstrap_s"), "round": rnd, "episodes": doc["episodes"],
+    result = {"wall_s": wall, "bootstrap_s": state.get("bootstrap_s"),
+              "bootstrap_census_s": state.get("bootstrap_census_s"), "round": rnd, "episodes": doc["episodes"],
               "answer_s": {"median": statistics.median(answers), "max": max(answers), "n": len(answers)},
               "queue": stats, "gate_episodes": gate["episodes"], "gate_looks": len(gate["looks"])}
     args.out.mkdir(parents=True, exist_ok=True)
@@ -59,6 +60,8 @@ def main() -> None:
     md = "\n".join([
         "| phase | time |", "|---|---|",
         f"| bootstrap (the pre-stage, defaults) | {result['bootstrap_s']:.0f} s |",
+        *([f"| … then the first champion's census (once per champion) | {result['bootstrap_census_s']:.0f} s |"]
+          if result.get("bootstrap_census_s") is not None else []),
         f"| collect, until {len(rnd['takeovers'])} takeovers are answered | {t.get('collect', 0):.0f} s |",
         f"| … of which the oracle per answer | median {result['answer_s']['median']:.1f} s, max "
         f"{result['answer_s']['max']:.1f} s |",
@@ -66,6 +69,8 @@ def main() -> None:
         f"| gate ({gate['episodes']} episodes in {len(gate['looks'])} looks) | {t.get('gate', 0):.0f} s |",
         f"| promote (the verdict on the version, champion moved on a promote; part of the gate's time) | "
         f"{t.get('promote', 0):.2f} s |",
+        *([f"| census of the new champion ({rnd.get('census_episodes', 0)} episodes; after a promotion) | "
+           f"{t['census']:.0f} s |"] if "census" in t else []),
         f"| **the round** | **{round_s:.0f} s** |",
         f"| `corevla run`, start to end | {wall:.0f} s |",
         "", f"Verdict: {rnd['verdict']} ({rnd['candidate']} against {rnd['champion']}); takeovers "

@@ -33,4 +33,10 @@ gate:
     seeds: 1000
     sample_seeds: 500
     score_below: 1.0
+    importance:
+      enabled: true
+      epsilon: 0.3
+      min_failures: 20
+      min_gain: 2.0
+      min_ess: 0.3
   floor_seeds: 300

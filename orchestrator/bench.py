@@ -46,6 +46,18 @@ class Margins(_Frozen):
     driving_score: float = Field(0.05, ge=0, lt=1, description="driving-score points (scores are in [0, 1])")
 
 
+class ImportanceSettings(_Frozen):
+    """Importance sampling of the census's sampled stratum (orchestrator.gate_census): its seeds
+    drawn with probabilities from a proposal over the family's declared parameters, fitted on where
+    the references failed, and weighted back."""
+
+    enabled: bool = Field(True, description="fit a proposal for each censused family and use it where it is expected to pay (min_gain, min_ess); off: the sampled stratum is drawn uniformly")
+    epsilon: float = Field(0.3, gt=0, le=1, description="the defensive mixture's nominal share: every weight is at most 1/epsilon")
+    min_failures: int = Field(20, ge=2, description="fit a proposal only on at least this many census seeds where a reference failed")
+    min_gain: float = Field(2.0, ge=0, description="use the proposal only when it concentrates held-out failures at least this much against uniform draws (the variance it saves on a failure rate, cross-validated on the references' failures)")
+    min_ess: float = Field(0.3, gt=0, le=1, description="use the proposal only when its effective sample size is at least this share of the draws (else plain uniform draws)")
+
+
 class CensusSettings(_Frozen):
     """The census design of the nominal families (orchestrator.gate_census): the baseline driven
     once on every census seed, the candidate on the seeds it failed and on a sample of the rest."""
@@ -53,6 +65,7 @@ class CensusSettings(_Frozen):
     seeds: int = Field(1000, ge=0, description="census seeds per nominal family: the population the census cells judge (the first of the seed set; the baseline's and the root's episodes on them are cached by content hash under <workdir>/census); 0: no census, nominal families are paired like the others")
     sample_seeds: int = Field(500, ge=1, description="the candidate's draws per nominal family from the seeds every reference passed cleanly, over the looks (with replacement; a fresh order each round)")
     score_below: float = Field(1.0, ge=0, le=1, description="a census seed where a reference scored below this (or failed, or was flagged) is enumerated: the candidate drives it at the first look")
+    importance: ImportanceSettings = ImportanceSettings()
 
 
 class GateSettings(_Frozen):

@@ -4,7 +4,7 @@ A round, as phases of a durable record (``<workdir>/loop/state.json``, written a
 every transition, so a controller killed at any point resumes where it stopped):
 
 1. **bootstrap** (once, when the registry has no champion): the learner runs the pre-stage
-   (``P/learner/rpc/pretrain``); its v1 becomes the champion.
+   (``P/learner/rpc/pretrain``); its v1 becomes the champion, and its census is driven.
 2. **collect**: actors drive ``registry:@champion``; the oracle workers answer what they flag;
    the phase ends when ``loop.takeovers`` takeovers are answered, or after ``loop.collect_s``
    with at least one. The answered takeovers are then fixed in the record (their ids).
@@ -18,7 +18,10 @@ every transition, so a controller killed at any point resumes where it stopped):
    and a promote moves ``champion`` through the promotion path (compare-and-set against the
    champion the round began with: a repeat after a restart is a no-op). Actors swap to the new
    champion between episodes.
-5. **done**: the round report (Markdown and JSON under ``<workdir>/loop/round-<n>/``).
+5. **census** (after a promotion): the new champion's census of the nominal families
+   (:func:`orchestrator.gate.drive_census`), so that the next round's gate drives only its
+   candidate; what the champion drove in its own gate is reused.
+6. **done**: the round report (Markdown and JSON under ``<workdir>/loop/round-<n>/``).
 
 The controller speaks only zenoh (the registry and queue clients, the learner's RPC); the
 embedded launcher hosts it beside the roles it starts (:mod:`orchestrator.launch`), and
@@ -56,6 +59,7 @@ class Phase(enum.StrEnum):
     COLLECT = "collect"
     LEARN = "learn"
     GATE = "gate"
+    CENSUS = "census"
     DONE = "done"
 
 
@@ -83,6 +87,7 @@ class RoundState(BaseModel):
     report: str | None = None
     gate_seeds: dict[str, Any] = {}  # the seeds the gate drove: set, offset, pairs per family
     bank: dict[str, int] = {}  # what the gate added to the regression bank
+    census_episodes: int = 0  # what the new champion's census drove after a promotion
     error: str | None = None
 
 
@@ -92,6 +97,7 @@ class LoopState(BaseModel):
     schema_: str = Field("corevla.loop/1", alias="schema")
     bootstrapped: str | None = None  # the version the pre-stage published, when the loop ran it
     bootstrap_s: float | None = None  # how long the pre-stage took [s]
+    bootstrap_census_s: float | None = None  # how long the first champion's census took after it [s]
     rounds: list[RoundState] = []
 
 
@@ -227,6 +233,11 @@ class Controller:
             self.state.bootstrap_s = time.time() - t0
             self.save()
             self.say(f"bootstrap: {entry.get('version')} is the champion ({time.time() - t0:.0f} s)")
+            if self.cfg.loop.gate_census_seeds and not stop.is_set():
+                t1 = time.time()
+                self._census(entry["version"], None)
+                self.state.bootstrap_census_s = time.time() - t1
+                self.save()
             return
 
     def step(self, r: RoundState, stop: threading.Event) -> None:
@@ -237,6 +248,8 @@ class Controller:
             self.learn(r, stop)
         elif r.phase == Phase.GATE:
             self.gate(r)
+        elif r.phase == Phase.CENSUS:
+            self.census(r)
         if r.phase == Phase.DONE:
             self.finish(r)
 
@@ -308,14 +321,16 @@ class Controller:
             self._enter(r, Phase.GATE)
             return
 
-    def gate_suite(self, r: RoundState):
+    def gate_suite(self, r: RoundState | None):
+        """The suite round ``r``'s gate runs (None: the nominal families alone, for a census)."""
         from orchestrator.bench import load_suite
 
         lc = self.cfg.loop
-        families = list(lc.gate_families) or sorted(
-            set(r.families) | {f.name for f in self.scenarios.by_kind(FamilyKind.NOMINAL)},
-            key=self.scenarios.names().index)
-        return load_suite(None, self.scenarios, [f"name=loop-round-{r.number}", f"families={families}",
+        nominal = {f.name for f in self.scenarios.by_kind(FamilyKind.NOMINAL)}
+        families = sorted(nominal if r is None else (set(lc.gate_families) or set(r.families) | nominal),
+                          key=self.scenarios.names().index)
+        name = "loop-census" if r is None else f"loop-round-{r.number}"
+        return load_suite(None, self.scenarios, [f"name={name}", f"families={families}",
                                                  f"gate.look_seeds={lc.gate_look_seeds}",
                                                  f"gate.max_seeds={lc.gate_max_seeds}",
                                                  f"gate.pool_long_tail={str(lc.gate_pool_long_tail).lower()}",
@@ -352,7 +367,30 @@ class Controller:
         r.verdict, r.reasons, r.promoted = res.verdict.value, res.reasons, res.promoted
         r.report, r.gate_seeds = res.report, res.seeds
         self.say(f"round {r.number}: {res.verdict.value}" + (f" — {res.promoted}" if res.promoted else ""))
+        self._enter(r, Phase.CENSUS if res.promoted and self.cfg.loop.gate_census_seeds else Phase.DONE)
+
+    def census(self, r: RoundState) -> None:
+        """The new champion's census (cached by content hash: a repeat after a restart drives nothing)."""
+        r.census_episodes = self._census(r.candidate, r)
         self._enter(r, Phase.DONE)
+
+    def _census(self, version: str, r: RoundState | None) -> int:
+        """Drive ``version``'s census of the nominal families (what its first gate as the champion
+        would drive) and bank what failed; a failure leaves it to that gate. Returns the episodes."""
+        from orchestrator.bench import resolve_policy
+        from orchestrator.gate import drive_census
+
+        try:
+            n, outcomes = drive_census(self.cfg, resolve_policy(version, self.registry), self.gate_suite(None),
+                                       say=self.say, progress=lambda label, d, t: self._status(
+                                           r, **({} if r else {"phase": "census"}),
+                                           gate=f"{label}: {d}/{t} episodes", done=d, total=t))
+            if outcomes:
+                self.queue.bank_record(outcomes)
+            return n
+        except CorevlaError as exc:  # the next gate drives it instead
+            self.say(f"census of {version}: left to the next gate ({exc})")
+            return 0
 
     def finish(self, r: RoundState) -> None:
         """The round report: takeovers per family, the learner's metrics, the gate, time per phase."""

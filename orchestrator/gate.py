@@ -585,7 +585,10 @@ def run_gate(cfg: CorevlaConfig, candidate: ResolvedPolicy, baseline: ResolvedPo
                 pool, censused, seeds_of, refs, gate_census.CensusCache(cfg.run.workdir / "census"),
                 cfg.detectors.model_dump(mode="json"), score_below=g.census.score_below,
                 sample_seeds=g.census.sample_seeds, offset=seed_offset, extra=cfg.scenarios.extra, say=say,
-                progress=progress)
+                progress=progress, importance=g.census.importance, scenarios=scenarios)
+            for f, st in strata.items():
+                if st.importance is not None:
+                    say(f"census: {f}: importance {'on' if st.importance.used else 'off'}, {st.importance.why}")
             seen += [(labels[who], row) for who, row in rows]
             if n:
                 looks.append({"look": 0, "seeds": 0, "families": censused, "episodes": n, "alpha_spent": 0.0,
@@ -669,6 +672,11 @@ def run_gate(cfg: CorevlaConfig, candidate: ResolvedPolicy, baseline: ResolvedPo
                 and sup.decided):
             driven = {(c["family"], c["seed"]): c for f in floor.families for c, _ in pairs[f]}
             drive_floor(floor, pool, scenarios, suite, driven, seed_offset=seed_offset, say=say, progress=progress)
+    census_cache = gate_census.CensusCache(cfg.run.workdir / "census")
+    for f, rows in ((f, r) for f, r in cand_census.items() if f in strata):  # promoted, its census drives the rest
+        census_cache.put_partial(gate_census.census_key(candidate.ref, f, strata[f].seeds,
+                                                        cfg.detectors.model_dump(mode="json"), cfg.scenarios.extra),
+                                 strata[f].seeds, rows)
     if any(x["look"] >= 1 for x in looks):  # what each rejection test could see, at the last look's first Holm step
         last = looks[-1]["alpha_increment"] * reject_scale
         share = g.pooled_alpha_share if pooled else 0.0
@@ -722,6 +730,27 @@ def run_gate(cfg: CorevlaConfig, candidate: ResolvedPolicy, baseline: ResolvedPo
                       reasons=reasons, floor=floor, seeds=used, drift=drift,
                       root=root.label if drift else None, outcomes=bank_outcomes(seen, BankSource.GATE),
                       bank=banked, census={f: gate_census.describe(strata[f], draws) for f in strata})
+
+
+def drive_census(cfg: CorevlaConfig, policy: ResolvedPolicy, suite: Suite, *, say: Say | None = None,
+                 progress: Callable[[str, int, int], None] | None = None) -> tuple[int, list[BankOutcome]]:
+    """Drive ``policy``'s census of the suite's nominal families now (what its first gate as the
+    baseline would drive), reusing what its own gate as a candidate drove; cached under
+    ``<workdir>/census``. The loop calls it on a promotion, so that the next gate drives only the
+    candidate. Returns (episodes driven, the bank outcomes of those episodes)."""
+    scenarios = ScenarioSuite.default(cfg.scenarios.extra)
+    g = suite.gate
+    nominal = [f for f in suite.family_names(scenarios) if scenarios.get(f).kind is FamilyKind.NOMINAL]
+    if not g.census.seeds or not nominal:
+        return 0, []
+    seeds_of = {f: [int(x) for x in list(scenarios.get(f).seeds.of(suite.seed_set))[:g.census.seeds]] for f in nominal}
+    with EpisodePool({"baseline": policy.ref}, processes=cfg.learner.processes, extra_families=cfg.scenarios.extra,
+                     detectors=cfg.detectors.model_dump(mode="json")) as pool:
+        _, _, rows, n = gate_census.prepare(
+            pool, nominal, seeds_of, {"baseline": policy.ref}, gate_census.CensusCache(cfg.run.workdir / "census"),
+            cfg.detectors.model_dump(mode="json"), score_below=g.census.score_below,
+            sample_seeds=g.census.sample_seeds, offset=0, extra=cfg.scenarios.extra, say=say, progress=progress)
+    return n, bank_outcomes([(policy.label, row) for _, row in rows], BankSource.GATE)
 
 
 def record_verdict(res: GateResult, registry: Registry, candidate: ResolvedPolicy, baseline: ResolvedPolicy, *,

@@ -45,7 +45,7 @@ import json
 import math
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, Callable
 
 import numpy as np
 from scipy import stats
@@ -109,12 +109,136 @@ class CensusCache:
             return None
 
     def put(self, key: str, census: Census) -> None:
+        self._write(f"{key}.json", census.__dict__)
+        if self.root is not None:
+            (self.root / f"{key}.partial").unlink(missing_ok=True)
+
+    def put_partial(self, key: str, seeds: list[int], rows: dict[int, dict]) -> None:
+        """Keep a policy's episodes on some census seeds (by index; a candidate's at its gate), so
+        that its census, if it is promoted, drives only the rest."""
+        if self.root is None or not rows or (self.root / f"{key}.json").is_file():
+            return
+        known = self.partial(key, seeds)
+        known.update({int(i): (bool(r["success"]), float(r["metrics"]["driving_score"]), bool(r["flagged"]))
+                      for i, r in rows.items()})
+        self._write(f"{key}.partial", {"seeds": seeds, "rows": {str(i): list(v) for i, v in known.items()}})
+
+    def partial(self, key: str, seeds: list[int]) -> dict[int, tuple[bool, float, bool]]:
+        """The episodes :meth:`put_partial` kept for ``key`` (none when they are of other seeds or unreadable)."""
+        if self.root is None:
+            return {}
+        try:
+            doc = json.loads((self.root / f"{key}.partial").read_text())
+            if doc["seeds"] != seeds:
+                return {}
+            out = {int(i): (bool(v[0]), float(v[1]), bool(v[2])) for i, v in doc["rows"].items()}
+            return {i: v for i, v in out.items() if 0 <= i < len(seeds)}
+        except (OSError, ValueError, KeyError, TypeError, IndexError):
+            return {}
+
+    def get_importance(self, key: str) -> Importance | None:
+        """The importance design fitted on a set of censuses (None: not fitted, or unreadable)."""
+        if self.root is None:
+            return None
+        try:
+            return Importance(**json.loads((self.root / f"{key}.importance").read_text()))
+        except (OSError, ValueError, TypeError):
+            return None
+
+    def put_importance(self, key: str, imp: Importance) -> None:
+        self._write(f"{key}.importance", imp.__dict__)
+
+    def _write(self, name: str, doc: Any) -> None:
         if self.root is None:
             return
         self.root.mkdir(parents=True, exist_ok=True)
-        tmp = self.root / f".{key}.tmp"
-        tmp.write_text(json.dumps(census.__dict__))
-        tmp.replace(self.root / f"{key}.json")
+        tmp = self.root / f".{name}.tmp"
+        tmp.write_text(json.dumps(doc))
+        tmp.replace(self.root / name)
+
+
+@dataclass
+class Importance:
+    """The importance design of one family's sampled stratum A (see :func:`fit_importance`).
+
+    ``probs`` are the selection probabilities of A's seeds (in the order of ``Strata.sampled``):
+    π_i = ε/N_A + (1 − ε)·r_i/Σr, with r_i = g(θ_i)/p(θ_i) the proposal's density ratio at the
+    seed's declared parameters θ_i. A draw of seed i weighs w_i = 1/(N_A·π_i) ≤ 1/ε, and
+    E_π[w·d] = Σ π_i d_i/(N_A π_i) = m_A: the weighted mean of the draws is unbiased for A's mean
+    (Hansen and Hurwitz, 1943), whatever the proposal."""
+
+    family: str
+    used: bool
+    why: str
+    fitted_on: int = 0
+    gain: float = 0.0  # held-out concentration of the references' failures against uniform draws
+    ess_fraction: float = 0.0  # the draws' effective sample size per draw, 1 / E_π[w²]
+    epsilon: float = 1.0
+    probs: list[float] | None = None
+    proposal: list[dict] | None = None
+
+    def describe(self) -> dict[str, Any]:
+        return {"used": self.used, "why": self.why, "fitted_on": self.fitted_on, "gain": round(self.gain, 4),
+                "ess_fraction": round(self.ess_fraction, 4), "epsilon": self.epsilon}
+
+
+def selection_probs(ratios: np.ndarray, epsilon: float) -> np.ndarray:
+    """π_i = ε/N + (1 − ε)·r_i/Σr over a finite population (uniform where every ratio is 0)."""
+    r = np.asarray(ratios, float)
+    n = len(r)
+    if n == 0:
+        return r
+    if not np.all(np.isfinite(r)) or np.any(r < 0):
+        raise ValueError("density ratios must be finite and non-negative")
+    share = r / r.sum() if r.sum() > 0 else np.full(n, 1.0 / n)
+    return epsilon / n + (1.0 - epsilon) * share
+
+
+def fit_importance(family: str, params: list | None, values: list[dict] | None, references: list[Census],
+                   sampled: list[int], settings: Any) -> Importance:
+    """The proposal of A's draws: the cross-entropy fit (:func:`corevla.scenarios.proposal.fit_cem`)
+    of the declared parameters of the census seeds where a reference failed, mixed with the
+    nominal (``settings.epsilon``). Used only where it is expected to pay: its **gain**, the
+    concentration of the failures it was not fitted on (two halves, each fitted on the other),
+    Σ_{held-out} π / (|held-out| / N) over the whole census, at least ``settings.min_gain``
+    (a failure rate's variance shrinks about that much), and its effective sample size at least
+    ``settings.min_ess`` of the draws. Otherwise A is drawn uniformly, and ``why`` says why."""
+    from corevla.scenarios.params import log_density
+    from corevla.scenarios.proposal import fit_cem
+
+    eps = float(settings.epsilon)
+    if not settings.enabled:
+        return Importance(family, False, "off (gate.census.importance.enabled)")
+    if not params or values is None:
+        return Importance(family, False, "the family declares no parameters to fit a proposal on")
+    failed = np.zeros(len(values), bool)
+    for r in references:
+        failed |= ~np.asarray(r.success, bool)
+    fi = [int(i) for i in np.flatnonzero(failed)]
+    if len(fi) < settings.min_failures:
+        return Importance(family, False, f"{len(fi)} census failure(s): fewer than the {settings.min_failures} a "
+                                         "proposal is fitted on", fitted_on=len(fi), epsilon=eps)
+
+    def fit(on: list[int]) -> tuple[Any, np.ndarray]:  # the proposal g and r = g/p at every census seed
+        g = fit_cem(params, [values[i] for i in on])
+        return g, np.array([math.exp(g.log_density(v) - log_density(params, v)) for v in values])
+
+    halves = (fi[0::2], fi[1::2])
+    gains = []
+    for fit_on, held in (halves, halves[::-1]):
+        pi = selection_probs(fit(fit_on)[1], eps)
+        gains.append(float(pi[held].sum() / (len(held) / len(values))))
+    gain = float(np.mean(gains))
+    q, r_all = fit(fi)
+    probs = selection_probs(r_all[sampled], eps) if sampled else np.array([])
+    n_a = len(sampled)
+    ess = float(1.0 / np.sum(1.0 / (n_a * n_a * probs))) if n_a else 0.0
+    used = gain >= settings.min_gain and ess >= settings.min_ess
+    why = (f"gain ×{gain:.2f} (held-out failures), effective sample size {ess:.0%} of the draws"
+           + ("" if used else f": below gate.census.importance.{'min_gain' if gain < settings.min_gain else 'min_ess'}"
+              "; drawn uniformly"))
+    return Importance(family, used, why, fitted_on=len(fi), gain=gain, ess_fraction=ess, epsilon=eps,
+                      probs=[float(x) for x in probs] if used else None, proposal=q.to_json())
 
 
 @dataclass
@@ -126,14 +250,18 @@ class Strata:
     enumerated: list[int]  # indexes into seeds
     sampled: list[int]  # indexes into seeds (the stratum A)
     draws: list[int]  # indexes into seeds, the sampling order (with replacement), sample_seeds long
+    weights: dict[int, float] | None = None  # importance: a draw's weight by seed index (None: uniform draws)
+    importance: Importance | None = None
 
     @property
     def weight_enumerated(self) -> float:
         return len(self.enumerated) / len(self.seeds)
 
 
-def stratify(family: str, references: list[Census], score_below: float, sample_seeds: int, offset: int) -> Strata:
-    """Split the census population by every reference's outcome; draw A's order from ``offset``."""
+def stratify(family: str, references: list[Census], score_below: float, sample_seeds: int, offset: int,
+             importance: Callable[[list[int]], Importance] | None = None) -> Strata:
+    """Split the census population by every reference's outcome; draw A's order from ``offset``
+    (uniformly, or from the importance design ``importance(sampled)`` returns when it is used)."""
     seeds = references[0].seeds
     for r in references[1:]:
         if r.seeds != seeds:
@@ -145,8 +273,15 @@ def stratify(family: str, references: list[Census], score_below: float, sample_s
     enumerated = [int(i) for i in np.flatnonzero(~clean)]
     salt = int.from_bytes(hashlib.sha256(f"census/{family}".encode()).digest()[:4], "little")
     rng = np.random.default_rng([salt, int(offset)])
+    imp = importance(sampled) if importance is not None and sampled else None
+    if imp is not None and imp.used:
+        probs = np.asarray(imp.probs, float)
+        picks = rng.choice(len(sampled), size=sample_seeds, p=probs / probs.sum())
+        draws = [sampled[int(i)] for i in picks]
+        weights = {sampled[j]: float(1.0 / (len(sampled) * probs[j])) for j in range(len(sampled))}
+        return Strata(family, seeds, enumerated, sampled, draws, weights, imp)
     draws = [sampled[int(i)] for i in rng.integers(0, len(sampled), size=sample_seeds)] if sampled else []
-    return Strata(family, seeds, enumerated, sampled, draws)
+    return Strata(family, seeds, enumerated, sampled, draws, None, imp)
 
 
 def _success_p(fails: int, n: int, threshold: float, alternative: str) -> float:
@@ -165,20 +300,20 @@ def _success_p(fails: int, n: int, threshold: float, alternative: str) -> float:
     return float(stats.binom.sf(fails - 1, n, threshold)) if n else 1.0
 
 
-def _mean_p(diffs: list[float], threshold: float, alternative: str) -> float:
-    """p of H0 on the mean m of differences in [−1, 1]: ``"greater"`` H0: m ≤ threshold;
-    ``"less"`` H0: m ≥ threshold (a threshold outside the bounds decides exactly)."""
+def _mean_p(diffs: list[float], threshold: float, alternative: str, low: float = -1.0, high: float = 1.0) -> float:
+    """p of H0 on the mean m of differences in [low, high]: ``"greater"`` H0: m ≤ threshold;
+    ``"less"`` H0: m ≥ threshold (a threshold at or outside the bounds decides exactly)."""
     if alternative == "greater":
-        if threshold < -1.0:
+        if threshold < low:
             return 0.0
-        if threshold >= 1.0:
+        if threshold >= high:
             return 1.0
     else:
-        if threshold > 1.0:
+        if threshold > high:
             return 0.0
-        if threshold <= -1.0:
+        if threshold <= low:
             return 1.0
-    return bounded_mean_p(diffs, threshold, alternative=alternative) if diffs else 1.0
+    return bounded_mean_p(diffs, threshold, alternative=alternative, low=low, high=high) if diffs else 1.0
 
 
 def update_census_cell(cell: Any, strata: Strata, reference: Census, candidate: dict[int, dict], draws: int,
@@ -195,7 +330,9 @@ def update_census_cell(cell: Any, strata: Strata, reference: Census, candidate: 
         return float(row["success"]) if metric == "success" else float(row["metrics"][metric])
 
     sum_u = sum(value(i) - ref[i] for i in strata.enumerated)
-    d_a = [value(i) - ref[i] for i in strata.draws[:draws]]
+    w = strata.weights
+    # importance draws: each difference times its weight 1/(N_A π_i), whose mean is unbiased for m_A
+    d_a = [(value(i) - ref[i]) * (w[i] if w is not None else 1.0) for i in strata.draws[:draws]]
     n = len(d_a)
     mean_a = float(np.mean(d_a)) if n else 0.0
     cell.n = len(strata.enumerated) + n
@@ -211,7 +348,14 @@ def update_census_cell(cell: Any, strata: Strata, reference: Census, candidate: 
         return
     ni = (-cell.margin * n_all - sum_u) / n_a  # H0 of non-inferiority: m_A ≤ ni
     inf = (-cell.reject_at * n_all - sum_u) / n_a  # H0 of the rejection side: m_A ≥ inf
-    if metric == "success":  # m_A = −f_A: the candidate's failures on A
+    if w is not None:  # the bet, on bounds known before drawing: w_i·(0 − ref_i) ≤ w·d ≤ w_i·(1 − ref_i)
+        low = -max(w[i] * ref[i] for i in strata.sampled)
+        high = max(w[i] * (1.0 - ref[i]) for i in strata.sampled)
+        if high - low <= 0:  # nothing can differ
+            high = low + 1e-12
+        cell.p_noninferior = _mean_p(d_a, ni, "greater", low, high)
+        cell.p_inferior = _mean_p(d_a, inf, "less", low, high)
+    elif metric == "success":  # m_A = −f_A: the candidate's failures on A
         fails = sum(v < 0 for v in d_a)
         cell.p_noninferior = _success_p(fails, n, -ni, "less")
         cell.p_inferior = _success_p(fails, n, -inf, "greater")
@@ -242,6 +386,18 @@ def census_mde(cell: Any, strata: Strata, reference: Census, candidate: dict[int
     if f0 >= 1.0:
         return math.inf
     f0 = max(f0, 0.0)
+    cost = 1.0 if cell.metric == "success" else float(np.mean(ref[strata.sampled])) or 1.0
+    if strata.weights is not None:  # importance draws: a normal approximation, the rise spread evenly over A
+        ess = strata.importance.ess_fraction if strata.importance else 1.0
+        z = float(stats.norm.isf(level) + stats.norm.ppf(power))
+        lo, hi = f0, 1.0
+        if (hi - f0) < z * math.sqrt(max(hi / ess - hi * hi, 0.0) / draws):
+            return math.inf
+        for _ in range(40):
+            mid = (lo + hi) / 2
+            seen = (mid - f0) >= z * math.sqrt(max(mid / ess - mid * mid, 1e-12) / draws)
+            lo, hi = (lo, mid) if seen else (mid, hi)
+        return hi * cost * n_a / n_all - sum_u / n_all
     crit = int(stats.binom.isf(level, draws, f0)) + 1 if f0 > 0 else 1  # smallest count with sf ≤ level
     while crit > 0 and stats.binom.sf(crit - 2, draws, f0) <= level:
         crit -= 1
@@ -253,43 +409,78 @@ def census_mde(cell: Any, strata: Strata, reference: Census, candidate: dict[int
     for _ in range(40):
         mid = (lo + hi) / 2
         lo, hi = (lo, mid) if stats.binom.sf(crit - 1, draws, mid) >= power else (mid, hi)
-    cost = 1.0 if cell.metric == "success" else float(np.mean(ref[strata.sampled])) or 1.0
     return hi * cost * n_a / n_all - sum_u / n_all
 
 
 def prepare(pool: Any, families: list[str], seeds_of: dict[str, list[int]], references: dict[str, PolicyRef],
             cache: CensusCache, detectors: dict, *, score_below: float, sample_seeds: int, offset: int,
-            extra: Any = None, say: Any = None, progress: Any = None
+            extra: Any = None, say: Any = None, progress: Any = None, importance: Any = None,
+            scenarios: Any = None
             ) -> tuple[dict[str, dict[str, Census]], dict[str, Strata], list[tuple[str, dict]], int]:
     """Each reference's census of each family (from the cache, else driven now and cached) and the
     families' strata. ``references`` maps the pool's policy names (baseline, root) to their refs.
+    With ``importance`` (:class:`~orchestrator.bench.ImportanceSettings`) and ``scenarios`` (the
+    scenario suite), each family's sampled stratum gets its importance design
+    (:func:`fit_importance`, stored beside the censuses it was fitted on).
     Returns (censuses by family and name, strata by family, the (name, row) of every episode
     driven, their count)."""
     found: dict[str, dict[str, Census]] = {f: {} for f in families}
     keys: dict[tuple[str, str], str] = {}
     tasks: list[tuple[str, str, int]] = []
+    known: dict[tuple[str, str], dict[int, tuple[bool, float, bool]]] = {}
     for f in families:
         for name, ref in references.items():
             keys[f, name] = key = census_key(ref, f, seeds_of[f], detectors, extra)
             hit = cache.get(key)
             if hit is not None and hit.seeds == seeds_of[f]:
                 found[f][name] = hit
-            else:
-                tasks += [(name, f, s) for s in seeds_of[f]]
+            else:  # what its gate as a candidate drove is known; the rest is driven now
+                known[f, name] = part = cache.partial(key, seeds_of[f])
+                tasks += [(name, f, s) for i, s in enumerate(seeds_of[f]) if i not in part]
     driven: list[tuple[str, dict]] = []
-    if tasks:
-        if say:
+    if known:
+        if say and tasks:
+            reused = sum(len(v) for v in known.values())
             say(f"census: {len(tasks)} episodes ({', '.join(sorted({n for n, _, _ in tasks}))} on "
-                f"{', '.join(sorted({f for _, f, _ in tasks}))}; cached for the next gate)")
-        rows = pool.run(tasks, progress=(lambda d, t: progress("census", d, t)) if progress else None)
-        by: dict[tuple[str, str], list[dict]] = {}
-        for (name, f, _), row in zip(tasks, rows):
-            by.setdefault((name, f), []).append(row)
+                f"{', '.join(sorted({f for _, f, _ in tasks}))}"
+                + (f"; {reused} known from the policy's own gate" if reused else "") + "; cached for the next gate)")
+        rows = pool.run(tasks, progress=(lambda d, t: progress("census", d, t)) if progress else None) if tasks else []
+        by: dict[tuple[str, str], dict[int, tuple[bool, float, bool]]] = {k: dict(v) for k, v in known.items()}
+        index = {(f, s): i for f in families for i, s in enumerate(seeds_of[f])}
+        for (name, f, s), row in zip(tasks, rows):
+            by[f, name][index[f, s]] = (bool(row["success"]), float(row["metrics"]["driving_score"]),
+                                        bool(row["flagged"]))
             driven.append((name, row))
-        for (name, f), rs in by.items():
-            found[f][name] = c = Census.of_rows(f, rs)
+        for (f, name), got in by.items():
+            order = [got[i] for i in range(len(seeds_of[f]))]
+            found[f][name] = c = Census(f, list(seeds_of[f]), [o[0] for o in order], [o[1] for o in order],
+                                        [o[2] for o in order])
             cache.put(keys[f, name], c)
-    strata = {f: stratify(f, [found[f][n] for n in references], score_below, sample_seeds, offset) for f in families}
+    def design(f: str) -> Callable[[list[int]], Importance] | None:
+        if importance is None or scenarios is None:
+            return None
+        key = hashlib.sha256(json.dumps([sorted(keys[f, n] for n in references), importance.model_dump(mode="json"),
+                                         score_below]).encode()).hexdigest()[:32]
+
+        def fitted(sampled: list[int]) -> Importance:
+            hit = cache.get_importance(key)
+            if hit is not None:
+                return hit
+            fam = scenarios.get(f)
+            params = fam.parameters()
+            values = None
+            if params:
+                from corevla.scenarios.params import draw
+
+                values = [draw(params, fam._rng(int(s))) for s in seeds_of[f]]
+            imp = fit_importance(f, params, values, [found[f][n] for n in references], sampled, importance)
+            cache.put_importance(key, imp)
+            return imp
+
+        return fitted
+
+    strata = {f: stratify(f, [found[f][n] for n in references], score_below, sample_seeds, offset, design(f))
+              for f in families}
     return found, strata, driven, len(tasks)
 
 
@@ -303,4 +494,5 @@ def look_indexes(strata: Strata, look: int, per_look: int, total: int, driven: d
 def describe(strata: Strata, draws: int) -> dict[str, Any]:
     """What the report says of one family's census design."""
     return {"seeds": len(strata.seeds), "enumerated": len(strata.enumerated), "sampled": len(strata.sampled),
-            "draws": draws, "distinct_draws": len(set(strata.draws[:draws]))}
+            "draws": draws, "distinct_draws": len(set(strata.draws[:draws])),
+            **({"importance": strata.importance.describe()} if strata.importance is not None else {})}

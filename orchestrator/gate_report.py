@@ -79,8 +79,16 @@ def render_markdown(res: GateResult) -> str:
 
 def _census_line(res: GateResult) -> str:
     g = res.suite.gate.census
+    def importance(d: dict) -> str:
+        imp = d.get("importance")
+        if not imp:
+            return ""
+        return (f", importance-sampled ({imp['why']})" if imp["used"] else
+                f", drawn uniformly (importance sampling off: {imp['why']})")
+
     fams = "; ".join(f"{f}: {d['seeds']} seeds, {d['enumerated']} enumerated, {d['draws']} draws "
-                     f"({d['distinct_draws']} distinct) of the {d['sampled']} sampled" for f, d in res.census.items())
+                     f"({d['distinct_draws']} distinct) of the {d['sampled']} sampled{importance(d)}"
+                     for f, d in res.census.items())
     return (f"Census (orchestrator.gate_census): the baseline's episodes on the first {g.seeds} seeds of each nominal "
             f"family are known (cached by content hash); the candidate drives every seed a reference failed, was "
             f"flagged on or scored below {g.score_below:g} on, and draws from the rest ({fams}). The census cells "

@@ -187,3 +187,144 @@ def test_a_census_gate_rejects_a_worse_candidate_on_few_episodes_and_caches_the_
     per = {f: d for f, d in doc["census"].items()}
     # the candidate drove the enumerated seeds and its distinct draws, nothing else
     assert doc["episodes"] == sum(d["enumerated"] + d["distinct_draws"] for d in per.values())
+
+
+def test_a_promoted_candidate_s_census_reuses_its_gate_and_equals_one_driven_afresh(cli, suite_file, tmp_path):
+    from corevla.config import load_config
+    from corevla.scenarios.suite import ScenarioSuite
+    from orchestrator.bench import load_suite, resolve_policy
+    from orchestrator.gate import drive_census
+
+    wd = tmp_path / "w"
+    r = cli("gate", "--candidate", "constant", "--baseline", "idm", "--suite", str(suite_file), "--no-bank",
+            "--report", str(tmp_path / "r1"), "--workdir", str(wd), "--set", "learner.processes=2")
+    assert r.returncode == 1, r.stdout + r.stderr
+    gated = json.loads((tmp_path / "r1" / "gate.json").read_text())["census"]
+    kept = sorted((wd / "census").glob("*.partial"))
+    assert len(kept) == 2  # the candidate's episodes on the census seeds, one file a family
+    suite = load_suite(suite_file, ScenarioSuite.default())
+    constant = resolve_policy("constant", None)
+    n, outcomes = drive_census(load_config(None, ["learner.processes=2"], wd), constant, suite)
+    reused = sum(d["enumerated"] + d["distinct_draws"] for d in gated.values())
+    assert 0 < reused and n == 2 * 40 - reused  # only the seeds its gate did not drive
+    assert all(o.version == "constant" for o in outcomes) and outcomes  # constant fails: bank cases
+    assert not list((wd / "census").glob("*.partial"))  # the whole census replaces the part
+    fresh = tmp_path / "fresh"
+    n2, _ = drive_census(load_config(None, ["learner.processes=2"], fresh), constant, suite)
+    assert n2 == 80
+    ours = {p.name: json.loads(p.read_text()) for p in (wd / "census").glob("*.json")}
+    theirs = {p.name: json.loads(p.read_text()) for p in (fresh / "census").glob("*.json")}
+    assert set(theirs) <= set(ours) and all(ours[k] == theirs[k] for k in theirs)  # to the episode
+    assert drive_census(load_config(None, ["learner.processes=2"], wd), constant, suite)[0] == 0  # cached
+
+
+# -- importance sampling of the sampled stratum -------------------------------------------------
+def _gap_census(n: int, fail_where, seed: int = 0):
+    """A census over one declared parameter ``gap`` ∈ [0, 10] (m), failing where ``fail_where(gap)``
+    (with its probability); returns (params, values, census)."""
+    from corevla.scenarios.params import Dist, Param
+
+    rng = np.random.default_rng(seed)
+    params = [Param("gap", Dist.UNIFORM, 0.0, 10.0)]
+    values = [{"gap": round(float(rng.uniform(0, 10)), 3)} for _ in range(n)]
+    success = [not rng.random() < fail_where(v["gap"]) for v in values]
+    return params, values, Census("f", list(range(n)), success, [1.0 if s else 0.2 for s in success], [False] * n)
+
+
+def _settings(**kw):
+    from orchestrator.bench import ImportanceSettings
+
+    return ImportanceSettings(**kw)
+
+
+def test_importance_weights_are_exactly_unbiased_and_bounded_on_a_small_population():
+    from orchestrator.gate_census import selection_probs
+
+    rng = np.random.default_rng(3)
+    for eps in (0.1, 0.3, 1.0):
+        r = rng.gamma(0.5, size=7)
+        r[2] = 0.0  # a seed the proposal gives no mass: the defensive share still reaches it
+        pi = selection_probs(r, eps)
+        assert math.isclose(pi.sum(), 1.0) and np.all(pi >= eps / 7 - 1e-15)
+        w = 1.0 / (7 * pi)
+        assert w.max() <= 1.0 / eps + 1e-12
+        for _ in range(5):  # E_π[w·d] is the population mean, to rounding, for any outcomes d
+            d = rng.uniform(-1, 1, size=7)
+            assert math.isclose(float(pi @ (w * d)), float(d.mean()), abs_tol=1e-12)
+    with pytest.raises(ValueError, match="finite and non-negative"):
+        selection_probs(np.array([1.0, -1.0]), 0.3)
+
+
+def test_importance_is_fitted_where_failures_cluster_and_refused_where_they_do_not():
+    from orchestrator.gate_census import fit_importance
+
+    params, values, near = _gap_census(1000, lambda gap: 0.5 if gap < 1.5 else 0.0)
+    sampled = [i for i in range(1000) if near.success[i]]
+    imp = fit_importance("f", params, values, [near], sampled, _settings())
+    assert imp.used and imp.gain >= 2.0 and imp.ess_fraction >= 0.3, imp.why
+    st = stratify("f", [near], 1.0, 400, offset=0, importance=lambda s: imp)
+    assert st.weights is not None and max(st.weights.values()) <= 1 / 0.3 + 1e-9
+    drawn_near = sum(values[i]["gap"] < 1.5 for i in st.draws) / 400
+    assert drawn_near > 2 * sum(values[i]["gap"] < 1.5 for i in sampled) / len(sampled)  # concentrated there
+    # failures spread evenly: nothing to concentrate, drawn uniformly, and the report says why
+    params, values, spread = _gap_census(1000, lambda gap: 0.07)
+    imp = fit_importance("f", params, values, [spread], [i for i in range(1000) if spread.success[i]], _settings())
+    assert not imp.used and "min_gain" in imp.why and imp.gain < 2.0
+    few = fit_importance("f", params, values[:100], [Census("f", list(range(100)), spread.success[:100],
+                                                            spread.score[:100], [False] * 100)], [], _settings())
+    assert not few.used and "fewer than the 20" in few.why
+    assert "declares no parameters" in fit_importance("f", None, None, [spread], [], _settings()).why
+    assert "off" in fit_importance("f", params, values, [spread], [], _settings(enabled=False)).why
+
+
+def test_the_importance_cell_holds_its_level_at_the_boundary_by_simulation():
+    """The candidate's extra failures sit where the draws rarely go (the largest weights): the
+    hardest case for a weighted test. At Δ exactly at the rejection margin the rejection rate stays
+    at most the level (2,000 simulated gates, with 2.5 standard errors of slack)."""
+    from orchestrator.gate_census import fit_importance
+
+    params, values, base = _gap_census(600, lambda gap: 0.6 if gap < 1.0 else 0.0, seed=5)
+    sampled = [i for i in range(600) if base.success[i]]
+    imp = fit_importance("f", params, values, [base], sampled, _settings(min_gain=0.0))
+    assert imp.used, imp.why
+    st = stratify("f", [base], 1.0, 200, offset=0, importance=lambda s: imp)
+    delta, level, n_draws = 0.03, 0.05, 200
+    # the candidate fails the 18 sampled seeds of largest weight: Δ = −18/600 = −0.03 exactly
+    worst = sorted(sampled, key=lambda i: -st.weights[i])[:18]
+    success = np.array(base.success)
+    success[worst] = False
+    rows = _rows(success, np.where(success, 1.0, 0.2))
+    probs = np.asarray(imp.probs)
+    rng = np.random.default_rng(11)
+    rejected, deltas = 0, []
+    runs = 2000
+    for _ in range(runs):
+        st.draws = [sampled[int(j)] for j in rng.choice(len(sampled), size=n_draws, p=probs / probs.sum())]
+        cell = Cell("f", "success", 0.05, reject_margin=delta, census="f")
+        update_census_cell(cell, st, base, rows, n_draws, level)
+        rejected += cell.p_inferior <= level
+        deltas.append(cell.delta)
+    assert rejected / runs <= level + 2.5 * math.sqrt(level * (1 - level) / runs), rejected
+    # and the weighted estimate is unbiased for the true −0.03
+    assert abs(np.mean(deltas) + 0.03) <= 3 * np.std(deltas) / math.sqrt(runs)
+
+
+def test_a_real_gate_draws_its_census_by_importance_where_told_and_keeps_the_design_with_the_census(cli, tmp_path):
+    suite = tmp_path / "suite.yaml"
+    suite.write_text(yaml.safe_dump({
+        "name": "importance", "seed_set": "gate", "families": ["highway-dense", "merge-ramp"],
+        "gate": {"margins": {"success": 0.05, "driving_score": 0.05}, "look_seeds": 10, "max_seeds": 30,
+                 "census": {"seeds": 40, "sample_seeds": 30,
+                            "importance": {"min_gain": 0.0, "min_ess": 0.05, "min_failures": 4}}}}))
+    wd = tmp_path / "w"
+    # the constant policy fails often: a census with failures to fit on; idm, the candidate, is no worse
+    r = cli("gate", "--candidate", "idm", "--baseline", "constant", "--suite", str(suite), "--no-bank",
+            "--report", str(tmp_path / "r"), "--workdir", str(wd), "--set", "learner.processes=2")
+    assert r.returncode in (0, 12), r.stdout + r.stderr
+    doc = json.loads((tmp_path / "r" / "gate.json").read_text())
+    used = {f: d["importance"] for f, d in doc["census"].items()}
+    assert any(u["used"] for u in used.values()), used
+    assert all(u["fitted_on"] >= 4 and u["ess_fraction"] > 0 for u in used.values() if u["used"])
+    assert all(c["decision"] != "inferior" for c in doc["cells"])
+    assert "importance-sampled" in (tmp_path / "r" / "gate.md").read_text()
+    assert len(list((wd / "census").glob("*.importance"))) == 2  # fitted once, kept beside the censuses
