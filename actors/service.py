@@ -12,6 +12,7 @@ serial mode they are the queue's store and the launcher's own list.
 from __future__ import annotations
 
 import logging
+import time
 from pathlib import Path
 from typing import Callable
 
@@ -109,6 +110,7 @@ class Actor:
         publish: called with every episode summary, and with a failure report when ``submit`` is None.
         writer: records through this writer process instead of in the actor's own process.
         heartbeat: beats after each episode (a :class:`~corevla.transport.Heartbeat`), closed with the actor.
+        hold: asked before each episode; while it says True the actor waits (beating ``paused``).
         submitter: what ``submit`` hands reports to, when it keeps them until acknowledged (a
             :class:`~corevla.queue_client.SpoolingSubmitter`): flushed by :meth:`flush`, closed with the actor.
     """
@@ -117,12 +119,13 @@ class Actor:
                  submit: Callable[[FailureReport], object] | None,
                  publish: Callable[[EpisodeSummary | FailureReport], None],
                  writer: RecordingWriter | None = None, suite: ScenarioSuite | None = None,
-                 heartbeat=None, submitter=None) -> None:
+                 heartbeat=None, submitter=None, hold: Callable[[], bool] | None = None) -> None:
         self.cfg, self.ident = cfg, ident
         self.suite = suite or ScenarioSuite.default(cfg.scenarios.extra)
         self.plan = EpisodePlan(cfg, self.suite, index)
         self.policy, self.submit, self.publish, self.writer = policy, submit, publish, writer
         self.heartbeat, self.submitter = heartbeat, submitter
+        self.hold = hold  # true while the actor is to wait between episodes (the loop gates on its cores)
         self.record_dir = Path(cfg.run.workdir) / "episodes" / ident if cfg.actor.record else None
         self.done = 0
         self.live = None  # the live view of its episodes (corevla run --rerun: the first rerun.actors actors)
@@ -152,6 +155,13 @@ class Actor:
         """Drive ``episodes`` episodes (forever when None, or until ``stop`` is set); returns how many."""
         self.beat(state="starting")
         while (episodes is None or self.done < episodes) and not (stop is not None and stop.is_set()):
+            if self.hold is not None and self.hold():
+                self.beat(state="paused")
+                if stop is not None:
+                    stop.wait(1.0)
+                else:
+                    time.sleep(1.0)
+                continue
             self.episode()
         return self.done
 
@@ -168,6 +178,6 @@ class Actor:
         return left
 
     def close(self) -> None:
-        for part in (self.writer, self.submitter, self.heartbeat):
-            if part is not None:
+        for part in (self.writer, self.submitter, self.heartbeat, self.hold):
+            if part is not None and hasattr(part, "close"):
                 part.close()

@@ -438,6 +438,102 @@ def importance(args, say) -> dict:
     return out
 
 
+def census_importance(args, say) -> dict:
+    """Importance sampling inside the census (the gate's design, :func:`orchestrator.gate_census.fit_importance`)
+    against uniform draws, on the table's population, where the truth is known: the champion's and
+    the candidate's episodes on every census seed. Per family: the proposal fitted on the
+    champion's census failures (forced on: ``min_gain`` 0), then ``--repeats`` gates' worth of
+    ``--draws`` draws each way, by lookup; the mean of each design's estimate of Δ (candidate −
+    champion success on the population) against the true Δ, the spread of the estimates (the
+    variance ratio is what importance buys), and how often each design's final-look rejection test
+    rejects at ``--reject`` (level 0.05, one family's metric alone)."""
+    import numpy as np
+
+    from corevla.scenarios.params import draw
+    from corevla.scenarios.suite import FamilyKind, ScenarioSuite
+    from orchestrator.bench import ImportanceSettings
+    from orchestrator.gate import Cell
+    from orchestrator.gate_census import Census, fit_importance, stratify, update_census_cell
+
+    doc = _load_tables(args.work, args.table)
+    label = args.candidate or f"p={args.probability:g}"
+    suite = ScenarioSuite.default()
+    fams = [f.name for f in suite.by_kind(FamilyKind.NOMINAL)]
+    out = {"machine": _machine(), "candidate": label, "reference": args.reference, "epsilon": args.epsilon,
+           "draws": args.draws, "repeats": args.repeats, "reject_margin": args.reject, "families": {}}
+    settings = ImportanceSettings(epsilon=args.epsilon, min_gain=0.0, min_ess=0.01, min_failures=args.min_failures)
+    default = ImportanceSettings()
+    for f in fams:
+        fam = suite.get(f)
+        params = fam.parameters()
+        idx = [i for i, (g, _) in enumerate(doc["tasks"]) if g == f]
+        seeds = [int(doc["tasks"][i][1]) for i in idx]
+
+        def census(who: str) -> Census:
+            p = doc["policies"][who]
+            return Census(f, seeds, [p["success"][i] == "1" for i in idx], [float(p["driving_score"][i]) for i in idx],
+                          [p["flagged"][i] == "1" for i in idx])
+
+        base, cand = census(args.reference), census(label)
+        rows = {j: {"success": cand.success[j], "metrics": {"driving_score": cand.score[j]}} for j in range(len(seeds))}
+        truth = float(np.mean(np.asarray(cand.success, float) - np.asarray(base.success, float)))
+        values = [draw(params, fam._rng(s)) for s in seeds]
+        plain = stratify(f, [base], 1.0, args.draws, 0)
+        imp = fit_importance(f, params, values, [base], plain.sampled, settings)
+        verdict = fit_importance(f, params, values, [base], plain.sampled, default)
+        res = {}
+        for design in ("uniform", "importance"):
+            est, rejected = [], 0
+            for k in range(args.repeats):
+                st = stratify(f, [base], 1.0, args.draws, k + 1, (lambda s: imp) if design == "importance" else None)
+                cell = Cell(f, "success", args.margin, reject_margin=args.reject, census=f)
+                update_census_cell(cell, st, base, rows, args.draws, 0.05)
+                est.append(cell.delta)
+                rejected += cell.p_inferior <= 0.05
+            e = np.asarray(est)
+            sd = float(e.std(ddof=1))
+            gap = float(e.mean()) - truth
+            z = gap / (sd / math.sqrt(len(e))) if sd > 1e-12 else (0.0 if abs(gap) < 1e-12 else math.inf)
+            res[design] = {"mean": float(e.mean()), "sd": sd, "mc_se": sd / math.sqrt(len(e)), "z_vs_truth": z,
+                           "rejected": rejected / args.repeats}
+        sd_u, sd_i = res["uniform"]["sd"], res["importance"]["sd"]
+        res["variance_ratio"] = (sd_u / sd_i) ** 2 if sd_i > 1e-12 else (1.0 if sd_u <= 1e-12 else math.inf)
+        out["families"][f] = {"truth": truth, "fitted_on": imp.fitted_on, "gain": imp.gain,
+                              "ess_fraction": imp.ess_fraction, "default_uses_it": verdict.used,
+                              "default_why": verdict.why, **res}
+        say(f"{f}: Δ {truth:+.4f}; uniform {res['uniform']['mean']:+.4f} (sd {res['uniform']['sd']:.4f}, z "
+            f"{res['uniform']['z_vs_truth']:+.2f}), importance {res['importance']['mean']:+.4f} (sd "
+            f"{res['importance']['sd']:.4f}, z {res['importance']['z_vs_truth']:+.2f}); variance ratio "
+            f"{res['variance_ratio']:.2f}; gain ×{imp.gain:.2f}, ESS {imp.ess_fraction:.0%}")
+    return out
+
+
+def render_census_importance(doc: dict) -> str:
+    lines = ["# The gate's sensitivity: importance sampling inside the census", "",
+             f"Measured with `{doc.get('command', 'python benchmarks/sensitivity.py census-importance')}` on "
+             f"{doc['machine']}. The population: the table's 1,000 gate seeds of each nominal family, where the reference "
+             f"(`{doc['reference']}`) and the candidate (`{doc['candidate']}`) were both driven, so the true Δ (candidate − champion "
+             f"success) is known. Each design estimates it {doc['repeats']} times from the enumerated stratum and "
+             f"{doc['draws']} draws of the sampled one (each time a fresh order): uniform draws, or draws from the "
+             f"proposal fitted on the reference's census failures (ε = {doc['epsilon']:g}) with Hansen–Hurwitz weights. "
+             f"Rejected: the share of those final looks whose rejection test (success, margin {doc['reject_margin']:g}, "
+             "level 0.05, one cell alone) rejects.", "",
+             "| family | true Δ | design | mean estimate (z against the truth) | sd of the estimate | rejected |",
+             "|---|---|---|---|---|---|"]
+    for f, d in doc["families"].items():
+        for design in ("uniform", "importance"):
+            x = d[design]
+            lines.append(f"| {f} | {d['truth']:+.4f} | {design} | {x['mean']:+.4f} ({x['z_vs_truth']:+.2f}) | "
+                         f"{x['sd']:.4f} | {x['rejected']:.0%} |")
+    lines.append("")
+    for f, d in doc["families"].items():
+        lines.append(f"- {f}: fitted on {d['fitted_on']} failures; held-out gain ×{d['gain']:.2f}, effective sample "
+                     f"size {d['ess_fraction']:.0%} of the draws; variance ratio (uniform / importance) "
+                     f"{d['variance_ratio']:.2f}. The default settings {'use' if d['default_uses_it'] else 'do not use'} "
+                     f"it: {d['default_why']}.")
+    return "\n".join(lines) + "\n"
+
+
 def _public_args(argv: list[str]) -> str:
     """The command's arguments without where this machine keeps its files (--work, --out)."""
     out, skip = [], False
@@ -545,7 +641,11 @@ def render(doc: dict) -> str:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("stage", choices=["calibrate", "table", "gates", "importance"])
+    ap.add_argument("stage", choices=["calibrate", "table", "gates", "importance", "census-importance"])
+    ap.add_argument("--repeats", type=int, default=2000, help="census-importance: estimates per design and family")
+    ap.add_argument("--reference", default="champion", help="census-importance: the table's policy whose census it is")
+    ap.add_argument("--candidate", default="", help="census-importance: the table's candidate (default p=--probability)")
+    ap.add_argument("--min-failures", type=int, default=20, help="census-importance: fit on at least this many failures")
     ap.add_argument("--probability", type=float, default=0.33, help="importance: the candidate of the table to estimate")
     ap.add_argument("--epsilon", type=float, default=0.3, help="importance: the nominal's share of the defensive mixture")
     ap.add_argument("--draws", type=int, default=500, help="importance: draws of the proposal per family")
@@ -578,14 +678,16 @@ def main() -> None:
     ap.add_argument("--name", default="sensitivity-calibration", help="the results' file name (without .json / .md)")
     args = ap.parse_args()
     say = lambda m: print(m, flush=True)  # noqa: E731
-    if args.stage in ("gates", "importance"):
-        doc = gates(args, say) if args.stage == "gates" else importance(args, say)
+    if args.stage in ("gates", "importance", "census-importance"):
+        stage = {"gates": gates, "importance": importance, "census-importance": census_importance}[args.stage]
+        doc = stage(args, say)
         args.out.mkdir(parents=True, exist_ok=True)
         (args.out / f"{args.name}.json").write_text(json.dumps(doc, indent=1))
         doc["command"] = "python benchmarks/sensitivity.py " + _public_args(sys.argv[1:])
         (args.out / f"{args.name}.json").write_text(json.dumps(doc, indent=1))
         (args.out / f"{args.name}.md").write_text(
-            render_gates(doc, doc["command"]) if args.stage == "gates" else render_importance(doc))
+            render_gates(doc, doc["command"]) if args.stage == "gates" else
+            render_importance(doc) if args.stage == "importance" else render_census_importance(doc))
         (args.out / f"{args.name}.json.partial").unlink(missing_ok=True)
         say(f"wrote {args.out / (args.name + '.json')}")
         return

@@ -140,6 +140,7 @@ loop:
   gate_pool_long_tail: false
   gate_nominal_floor: 0.0
   gate_floor_seeds: 300
+  pause_actors: true
   gate_census_seeds: 1000
   gate_max_seeds: 40
   hang_s: 300.0

@@ -297,6 +297,7 @@ class LoopSection(_Frozen):
     gate_pool_long_tail: bool = Field(False, description="the round's gate: the long-tail families may be shown non-inferior together (gate.pool_long_tail)")
     gate_nominal_floor: float = Field(0.0, ge=0, lt=1, description="the round's gate: the candidate's nominal success must also be shown at least this, absolute (gate.nominal_floor; 0: no floor)")
     gate_floor_seeds: int = Field(300, ge=1, description="the round's gate: seeds per nominal family the floor drives (gate.floor_seeds; 300 on two nominal families show 0.99 with none failed, at alpha 0.05)")
+    pause_actors: bool = Field(True, description="in the embedded run, the actors stop between episodes while the controller drives the gate's and a new champion's census episodes (they compete for the same cores); the loop's phase is published on <prefix>/<run>/loop/phase about once a second, and an actor that hears nothing for 5 s drives on")
     gate_census_seeds: int = Field(1000, ge=0, description="the round's gate: census seeds per nominal family (gate.census.seeds: the champion driven once on them, cached in <workdir>/census; 0: the nominal families paired like the others)")
     gate_max_seeds: int = Field(40, ge=1, description="the round's gate: seeds per family at most (with looks of 20, 40 lets a candidate that succeeds on every nominal seed, as the champion does, be shown non-inferior at the 0.10 margin; 30 could not)")
     hang_s: float = Field(300.0, gt=0, description="[s] a role whose progress heartbeat is this late is restarted")

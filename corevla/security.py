@@ -67,10 +67,10 @@ ROLE_RULES: dict[str, dict[str, dict[str, list[str]]]] = {
         "send": {"put": ["{P}/actors/*/episode", "{P}/actors/*/failure"],
                  "query": _rpc("queue", ("ping", "submit")) + _rpc("registry", REGISTRY_READ)
                  + ["{P}/registry/blob/*"],
-                 "declare_subscriber": ["{P}/registry/events/**"]},
+                 "declare_subscriber": ["{P}/registry/events/**", "{P}/loop/phase"]},
         "receive": {"reply": _rpc("queue", ("ping", "submit")) + _rpc("registry", REGISTRY_READ)
                     + ["{P}/registry/blob/*"],
-                    "put": ["{P}/registry/events/**"]},
+                    "put": ["{P}/registry/events/**", "{P}/loop/phase"]},
     },
     "worker": {
         "send": {"query": _rpc("queue", ("ping", *WORK)) + _rpc("registry", REGISTRY_READ) + ["{P}/registry/blob/*"]},
@@ -89,7 +89,8 @@ ROLE_RULES: dict[str, dict[str, dict[str, list[str]]]] = {
         "send": {"query": _rpc("queue", QUEUE_READ) + _rpc("registry", CONTROL) + ["{P}/registry/blob/*",
                                                                                   "{P}/learner/**"],
                  "declare_subscriber": ["{P}/actors/*/episode", "{P}/actors/*/failure", "{P}/heartbeat/**",
-                                        "{P}/registry/events/**"]},
+                                        "{P}/registry/events/**"],
+                 "put": ["{P}/loop/phase"]},
         "receive": {"reply": _rpc("queue", QUEUE_READ) + _rpc("registry", CONTROL) + ["{P}/registry/blob/*",
                                                                                       "{P}/learner/**"],
                     "put": ["{P}/actors/*/episode", "{P}/actors/*/failure", "{P}/heartbeat/**",

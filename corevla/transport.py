@@ -105,6 +105,10 @@ class Keys:
     def learner(self) -> ServiceKeys:
         return ServiceKeys(f"{self.root}/learner")
 
+    def loop_phase(self) -> str:
+        """Where the loop's controller says its phase (``collect``, ``gate``, …), about once a second."""
+        return f"{self.root}/loop/phase"
+
     def registry_event(self, model: str = "*", alias: str = "*") -> str:
         return f"{self.root}/registry/events/{model}/{alias}"
 
@@ -205,3 +209,29 @@ class Heartbeat:
 
     def close(self) -> None:
         self.token.undeclare()
+
+
+#: the loop's phases in which the embedded run's actors wait (the controller drives episodes then)
+HOLD_PHASES = frozenset({"gate", "census"})
+
+
+class PhaseListener:
+    """An actor's ear on the loop's phase (:meth:`Keys.loop_phase`): called, it says whether to
+    wait before the next episode: the last phase heard is one of :data:`HOLD_PHASES` and was heard
+    within ``stale_s`` (a controller that stopped speaking holds nobody)."""
+
+    def __init__(self, session: zenoh.Session, keys: Keys, stale_s: float = 5.0) -> None:
+        self.phase, self.at, self.stale_s = "", 0.0, stale_s
+        self._sub = session.declare_subscriber(keys.loop_phase(), self._heard)
+
+    def _heard(self, sample) -> None:
+        try:
+            self.phase, self.at = sample.payload.to_bytes().decode()[:32], time.monotonic()
+        except (UnicodeDecodeError, AttributeError):
+            pass
+
+    def __call__(self) -> bool:
+        return self.phase in HOLD_PHASES and time.monotonic() - self.at < self.stale_s
+
+    def close(self) -> None:
+        self._sub.undeclare()

@@ -553,11 +553,14 @@ def run_gate(cfg: CorevlaConfig, candidate: ResolvedPolicy, baseline: ResolvedPo
     plan = bank_plan(bank, families, baseline.label, g.bank_cases) if bank is not None and g.bank_cases else {}
     reject_scale = 1.0 - g.bank_alpha_share if plan else 1.0
     banked: list[BankCell] = []
+    bank_tasks: list[tuple[str, str, int]] = []
+    bank_rows: list[dict] = []
     strata: dict[str, gate_census.Strata] = {}
     censuses: dict[str, dict[str, gate_census.Census]] = {}
     cand_census: dict[str, dict[int, dict]] = {f: {} for f in censused}
     per_look = math.ceil(g.census.sample_seeds / looks_n)
     draws = 0
+    drawn: dict[str, int] = {}  # the draws each censused family drove, through its last look
     own = pool is None
     if own:
         pool = EpisodePool(policies, processes=cfg.learner.processes, extra_families=cfg.scenarios.extra,
@@ -569,6 +572,7 @@ def run_gate(cfg: CorevlaConfig, candidate: ResolvedPolicy, baseline: ResolvedPo
             say(f"bank: {len(tasks)} episodes on {sum(len(c) for c, _ in plan.values())} case(s) of "
                 f"{', '.join(plan)}")
             rows = pool.run(tasks, progress=(lambda d, t: progress("bank", d, t)) if progress else None)
+            bank_tasks, bank_rows = tasks, rows
             seen += [(labels[who], row) for (who, _, _), row in zip(tasks, rows)]
             banked = bank_cells(plan, {t: row for t, row in zip(tasks, rows)}, baseline.label, g.bank_margin,
                                 g.alpha * g.bank_alpha_share)
@@ -595,6 +599,11 @@ def run_gate(cfg: CorevlaConfig, candidate: ResolvedPolicy, baseline: ResolvedPo
                               "alpha_increment": 0.0, "decided": 0, "superior": False, "census": True})
             for f in censused:  # the drift cells judge the root's census (the baseline's, when it is the root)
                 censuses[f].setdefault("root", censuses[f]["baseline"])
+            # a bank case on a census seed was driven by the candidate already: its census row
+            at = {(f, s): i for f in censused for i, s in enumerate(strata[f].seeds)}
+            for (who, f, seed), row in zip(bank_tasks, bank_rows):
+                if who == "candidate" and (f, seed) in at:
+                    cand_census[f][at[f, seed]] = row
         for k in range(1, looks_n + 1 if verdict is None else 1):
             drift_open = not all(c.settled for c in drift if c.census is None)
             # the pairs drive while a family's own cells or the superiority claim need them; the root
@@ -620,6 +629,7 @@ def run_gate(cfg: CorevlaConfig, candidate: ResolvedPolicy, baseline: ResolvedPo
                     if f in rooted:
                         tasks.append(("root", f, int(seeds[i % len(seeds)])))
             draws = min(k * per_look, g.census.sample_seeds)
+            drawn.update({f: draws for f in censusing})
             census_idx = [(f, i) for f in censusing
                           for i in gate_census.look_indexes(strata[f], k, per_look, draws, cand_census[f])]
             paired_n = len(tasks)
@@ -639,8 +649,8 @@ def run_gate(cfg: CorevlaConfig, candidate: ResolvedPolicy, baseline: ResolvedPo
             t = hi / g.max_seeds
             increment = SPENDING[g.spending](t, g.alpha) - spent
             spent += increment
-            for c in (*cells, *drift, *sup_cells):
-                if c.census is not None and not c.settled:
+            for c in (*cells, *drift, *sup_cells):  # a family that drove no census this look keeps its cells
+                if c.census is not None and not c.settled and c.census in censusing:
                     who = "root" if c.family == "root" else "baseline"
                     gate_census.update_census_cell(c, strata[c.census], censuses[c.census][who], cand_census[c.census],
                                                    draws, g.alpha)
@@ -684,7 +694,7 @@ def run_gate(cfg: CorevlaConfig, candidate: ResolvedPolicy, baseline: ResolvedPo
             if c.census is not None:
                 c.mde_level = last * (1 - share) / len(cells)
                 c.mde = gate_census.census_mde(c, strata[c.census], censuses[c.census]["baseline"],
-                                               cand_census[c.census], draws, c.mde_level)
+                                               cand_census[c.census], drawn.get(c.census, 0), c.mde_level)
             else:
                 detectable(c, pairs[c.family], last * (1 - share) / len(cells))
         for c in pooled:
@@ -729,7 +739,7 @@ def run_gate(cfg: CorevlaConfig, candidate: ResolvedPolicy, baseline: ResolvedPo
                       superiority=sup, pooled=pooled, looks=looks, episodes=episodes, wall_s=time.perf_counter() - t0,
                       reasons=reasons, floor=floor, seeds=used, drift=drift,
                       root=root.label if drift else None, outcomes=bank_outcomes(seen, BankSource.GATE),
-                      bank=banked, census={f: gate_census.describe(strata[f], draws) for f in strata})
+                      bank=banked, census={f: gate_census.describe(strata[f], drawn.get(f, 0)) for f in strata})
 
 
 def drive_census(cfg: CorevlaConfig, policy: ResolvedPolicy, suite: Suite, *, say: Say | None = None,

@@ -392,6 +392,8 @@ def run_loop(cfg: CorevlaConfig, *, say: Say | None = None, on_tick: Callable[[L
     from corevla.learner_api import LearnerClient
     from corevla.queue_client import QueueClient
     from corevla.registry_client import RemoteRegistry
+    import zenoh
+
     from corevla.transport import concrete_endpoints, open_session
     from orchestrator.controller import Controller
 
@@ -473,6 +475,10 @@ def run_loop(cfg: CorevlaConfig, *, say: Say | None = None, on_tick: Callable[[L
                 for name, target, kwargs, beat, nice in _actor_specs(cfg, endpoint):
                     roles.start(name, target, heartbeat=beat, nice=nice, **kwargs)
                 say(f"{cfg.actor.count} actor(s) drive registry:@champion")
+            try:  # the actors wait while the controller drives episodes (loop.pause_actors)
+                session.put(keys.loop_phase(), str(status.controller.get("phase", "idle")).encode())
+            except zenoh.ZError as exc:  # a closing session: the actors stop waiting after 5 s
+                log.debug("loop phase not published: %s", exc)
             roles.supervise()
             summary = roles.summary()
             write_file_atomic(run_dir / "status.json", json.dumps(

@@ -259,9 +259,14 @@ def build_actor(cfg: CorevlaConfig, ident: str, index: int, *, session=None, que
             put_reliable(session, key, encode(msg))
 
         beat = Heartbeat(session, keys, "actor", ident)
+    hold = None
+    if session is not None and cfg.loop.pause_actors:  # the embedded run's controller says when it gates
+        from corevla.transport import PhaseListener
+
+        hold = PhaseListener(session, keys)
     writer = RecordingWriter() if cfg.actor.record and cfg.actor.record_writer else None
     return Actor(cfg, ident, index, policy, submit=submit, publish=publish, writer=writer, heartbeat=beat,
-                 submitter=submitter)
+                 submitter=submitter, hold=hold)
 
 
 def build_worker(cfg: CorevlaConfig, queue: TakeoverQueue, kind: WorkerKind | str, ident: str, *,

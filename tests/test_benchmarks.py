@@ -564,11 +564,11 @@ def test_the_sensitivity_gates_quick_run(tmp_path):
 
     script = str(Path(efficacy.__file__).with_name("sensitivity.py"))
     work, out = tmp_path / "work", tmp_path / "out"
-    r = subprocess.run([sys.executable, script, "table", "--champion", "idm", "--seeds", "30", "--probabilities", "1",
+    r = subprocess.run([sys.executable, script, "table", "--champion", "idm", "--seeds", "30", "--probabilities", "0.5,1",
                         "--gap", "150", "--jobs", "1", "--work", str(work)], capture_output=True, text=True, timeout=600)
     assert r.returncode == 0, r.stderr[-3000:]
     table = json.loads((work / "table.json").read_text())
-    assert len(table["tasks"]) == 60 and set(table["policies"]) == {"champion", "p=1"}
+    assert len(table["tasks"]) == 60 and set(table["policies"]) == {"champion", "p=0.5", "p=1"}
     r = subprocess.run([sys.executable, script, "gates", "--work", str(work), "--out", str(out), "--gates", "2",
                         "--looks", "1", "--census-budgets", "20", "--plain-budgets", "10", "--ancestor", "p=1",
                         "--forgets", "p=1", "--name", "g"], capture_output=True, text=True, timeout=600)
@@ -585,6 +585,22 @@ def test_the_sensitivity_gates_quick_run(tmp_path):
     assert forgot["rejected"] == 2 and forgot["reason"].startswith("forgets fixes")
     assert runs["forgets", "census+bank", "champion"]["rejected"] == 0
     assert (out / "g.md").read_text().startswith("# The gate's sensitivity: gates")
+    # importance sampling inside the census, against the known population: both designs estimate
+    # the true Δ (p=0.5's census as the reference: it fails often enough to fit a proposal on; p=1
+    # fails more of the seeds it passes)
+    r = subprocess.run([sys.executable, script, "census-importance", "--work", str(work), "--out", str(out),
+                        "--reference", "p=0.5", "--candidate", "p=1", "--min-failures", "2", "--draws", "20",
+                        "--repeats", "200", "--name", "ci"], capture_output=True, text=True, timeout=600)
+    assert r.returncode == 0, r.stderr[-3000:]
+    doc = json.loads((out / "ci.json").read_text())
+    assert set(doc["families"]) == {"highway-dense", "merge-ramp"}
+    fitted = [f for f, d in doc["families"].items() if d["fitted_on"] >= 2]
+    assert fitted and all(0 < doc["families"][f]["ess_fraction"] <= 1 for f in fitted)
+    for f, d in doc["families"].items():
+        for design in ("uniform", "importance"):
+            assert d[design]["sd"] > 0, (f, design, d)  # the candidate fails some of the sampled seeds
+            assert abs(d[design]["z_vs_truth"]) < 4, (f, design, d)  # unbiased, 200 estimates each
+    assert (out / "ci.md").read_text().startswith("# The gate's sensitivity: importance sampling inside the census")
 
 
 def test_the_committed_sensitivity_gates_are_what_their_json_makes():

@@ -328,3 +328,39 @@ def test_a_real_gate_draws_its_census_by_importance_where_told_and_keeps_the_des
     assert all(c["decision"] != "inferior" for c in doc["cells"])
     assert "importance-sampled" in (tmp_path / "r" / "gate.md").read_text()
     assert len(list((wd / "census").glob("*.importance"))) == 2  # fitted once, kept beside the censuses
+
+
+def test_bank_cases_on_census_seeds_are_not_driven_twice(cli, suite_file, tmp_path):
+    """The bank holds what a gate's census failed; the next gate drives the candidate on those
+    cases first, and its census look takes those rows instead of driving the seeds again."""
+    from takeover.queue_store import QueueStore
+
+    wd = tmp_path / "w"
+    QueueStore(wd / "queue" / "queue.db").close()  # a workdir with a queue: the gate keeps its bank there
+
+    def gate(name: str) -> dict:
+        r = cli("gate", "--candidate", "idm", "--baseline", "constant", "--suite", str(suite_file),
+                "--report", str(tmp_path / name), "--workdir", str(wd), "--set", "learner.processes=2")
+        assert r.returncode in (0, 12), r.stdout + r.stderr
+        return json.loads((tmp_path / name / "gate.json").read_text())
+
+    first, second = gate("r1"), gate("r2")
+    with QueueStore(wd / "queue" / "queue.db") as q:
+        cases = {f: {c.seed for c in q.bank_cases(f)} for f in ("highway-dense", "merge-ramp")}
+    looks = [{x["look"]: x for x in doc["looks"] if not x.get("bank") and not x.get("census")} for doc in (first, second)]
+    assert not [x for x in first["looks"] if x.get("bank")]  # the bank was empty
+    bank_look = [x for x in second["looks"] if x.get("bank")]
+    assert bank_look and bank_look[0]["episodes"] > 0
+    seeds = {f: set(list(ScenarioSuiteSeeds(f))[:40]) for f in cases}
+    on_census = sum(len(cases[f] & seeds[f]) for f in cases)
+    assert on_census > 0  # constant's census failures are bank cases
+    # the same strata, draws and decisions (same census, same offset): every bank case is a seed the
+    # first gate's candidate drove, so the looks drive exactly that many fewer
+    assert sorted(looks[1]) == sorted(looks[0])
+    assert sum(x["episodes"] for x in looks[1].values()) == sum(x["episodes"] for x in looks[0].values()) - on_census
+
+
+def ScenarioSuiteSeeds(family: str):
+    from corevla.scenarios.suite import ScenarioSuite
+
+    return ScenarioSuite.default().get(family).seeds.gate

@@ -55,3 +55,37 @@ def test_learn_from_the_queue_reads_the_store_through_the_same_opener(tmp_path):
         assert counts["answered"] == 1 and counts["recovered"] == 1
         [taken] = queue.answered().items
         assert taken.report == res.failure_report and taken.record.worker_id == "oracle-t"
+
+
+def test_an_actor_waits_while_the_loop_gates_and_drives_on_when_the_controller_falls_silent():
+    """The embedded launcher says the loop's phase every second; an actor built over zenoh holds
+    between episodes in the gate and census phases, not in collect, and not once the phase is
+    older than its staleness (real zenoh on loopback)."""
+    import time
+
+    from corevla.transport import Keys, PhaseListener, free_port, open_session
+
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    router = open_session("router", listen=[endpoint])
+    client = open_session("client", connect=[endpoint])
+    keys = Keys("corevla-test", "phase")
+    ear = PhaseListener(client, keys, stale_s=1.0)
+    try:
+        def heard(phase: str) -> bool:
+            router.put(keys.loop_phase(), phase.encode())
+            deadline = time.monotonic() + 5
+            while ear.phase != phase and time.monotonic() < deadline:
+                time.sleep(0.02)
+            assert ear.phase == phase
+            return ear()
+
+        assert not ear()  # nothing heard: drive
+        assert heard("gate") and heard("census")
+        assert not heard("collect") and not heard("learn")
+        assert heard("gate")
+        time.sleep(1.2)
+        assert not ear()  # the controller fell silent: drive on
+    finally:
+        ear.close()
+        client.close()
+        router.close()
