@@ -11,10 +11,18 @@ success minus the candidate's, with its paired 95% interval (bootstrap over seed
 
 Writes ``--name``.json and .md (default ``sensitivity-calibration``) under ``--out``.
 
+Then ``table`` (every policy on the first gate seeds of each nominal family, driven once),
+``gates`` (20 gates per design and budget, their episodes looked up in the table),
+``importance`` (a proposal over the declared parameters against 5,000 plain episodes) and
+``census-importance`` (the gate's importance design inside the census against uniform draws,
+where the table gives the truth).
+
 Usage:
     python benchmarks/sensitivity.py calibrate [--probabilities 0.02,0.05,0.1,0.2] [--gap 60]
         [--seeds 1000] [--work DIR] [--champion v1|idm] [--jobs 2] [--out benchmarks/results]
         [--name sensitivity-calibration]
+    python benchmarks/sensitivity.py table --probabilities 0.33 --seeds 1000 --work DIR
+    python benchmarks/sensitivity.py census-importance --work DIR --probability 0.33 --draws 500 --repeats 2000
 """
 
 from __future__ import annotations

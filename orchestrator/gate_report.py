@@ -24,7 +24,7 @@ def render_markdown(res: GateResult) -> str:
              f"{res.episodes} episodes in {len(res.looks)} look(s), {res.wall_s:.0f} s; suite `{res.suite.name}` "
              f"({res.suite.seed_set} seeds, at most {g.max_seeds} per family, {g.look_seeds} per look), "
              f"alpha {g.alpha:g} per side, margins success {g.margins.success:g}, driving score "
-             f"{g.margins.driving_score:g}. Intervals: paired bootstrap, {1 - 2 * g.alpha:.0%} two-sided, at the full "
+             f"{g.margins.driving_score:g}" + _nominal_margins(g) + ". Intervals: paired bootstrap, {1 - 2 * g.alpha:.0%} two-sided, at the full "
              f"alpha: they describe the effect. The decisions are the tests': a cell is decided at a look when "
              f"its p-value is at most that look's share of alpha (level; the rejection side's Holm procedure "
              f"divides it further among the open cells), so a cell whose interval clears the margin may stay "
@@ -75,6 +75,15 @@ def render_markdown(res: GateResult) -> str:
                   f"test, once, at alpha {g.alpha:g}; {f.episodes} episodes driven for it alone)."
                   + (f" Failed: {', '.join(f.failed)}." if f.failed else "")]
     return "\n".join(lines) + "\n"
+
+
+def _nominal_margins(g) -> str:
+    """The nominal families' own margins, where they have them."""
+    m, r = g.margins_of(True)
+    if (m, r) == g.margins_of(False):
+        return ""
+    rejected = f"; rejected when shown worse than success {r.success:g}, driving score {r.driving_score:g}" if r else ""
+    return f" (nominal families: success {m.success:g}, driving score {m.driving_score:g}{rejected})"
 
 
 def _census_line(res: GateResult) -> str:

@@ -603,6 +603,18 @@ def test_the_sensitivity_gates_quick_run(tmp_path):
     assert (out / "ci.md").read_text().startswith("# The gate's sensitivity: importance sampling inside the census")
 
 
+def test_the_committed_census_importance_is_what_its_json_makes_and_both_designs_are_unbiased():
+    import sensitivity
+
+    doc = json.loads((RESULTS / "sensitivity-census-importance.json").read_text())
+    assert (RESULTS / "sensitivity-census-importance.md").read_text() == sensitivity.render_census_importance(doc)
+    assert "--work" not in doc["command"] and "--out" not in doc["command"]
+    for f, d in doc["families"].items():
+        assert not d["default_uses_it"] and d["gain"] < 2.0  # why the gate draws these families uniformly
+        for design in ("uniform", "importance"):
+            assert abs(d[design]["z_vs_truth"]) < 3, (f, design)
+
+
 def test_the_committed_sensitivity_gates_are_what_their_json_makes():
     import sensitivity
 
