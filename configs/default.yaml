@@ -103,6 +103,7 @@ learner:
   processes: 2
   threads: 2
   batch_size: 256
+  curves: auto
   pretrain_expert: idm
   demo_episodes: 120
   dagger_rounds: 2

@@ -251,6 +251,7 @@ class LearnerSection(_Frozen):
     processes: int = Field(2, ge=1, le=64, description="processes that collect demonstrations and evaluate")
     threads: int = Field(2, ge=1, le=256, description="torch threads of the pre-stage and of a round (fitting, and what they drive in this process): the same seed and data give the same weights on every machine only at the same count (corevla.numerics)")
     batch_size: int = Field(256, ge=1, description="minibatch size (states or pairs)")
+    curves: Literal["auto", "csv", "tensorboard", "off"] = Field("auto", description="training curves of the pre-stage and of every round, one point per optimiser step (learner.curves): auto = CSV, plus TensorBoard when the tensorboard package is installed; csv; tensorboard; off")
     # pre-stage (behaviour cloning from the idm demonstrator on nominal collection seeds, then DAgger)
     pretrain_expert: Literal["idm", "oracle"] = Field("idm", description="the pre-stage's demonstrator, who drives the demonstrations and labels the DAgger states: idm, or the lookahead oracle (idm overridden where its lookahead foresees a failure; about 2.5 times slower to label)")
     demo_episodes: int = Field(120, ge=1, description="demonstration episodes, spread over the nominal families")

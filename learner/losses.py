@@ -131,13 +131,14 @@ class RefinementLoss:
     trajectory_margins: torch.Tensor | None = None  # mean summed reward(chosen) - reward(rejected)
     anchor_nll: torch.Tensor | None = None  # weighted mean -log pi(takeover action | s) [nats]
     kl: torch.Tensor | None = None  # mean KL(pi || ref) on the retention states [nats]
+    agreement: torch.Tensor | None = None  # share of the retention states where pi's and ref's best action agree
     anchor_weight: float = 0.0  # alpha
     kl_weight: float = 0.0  # lambda
 
     def metrics(self) -> dict[str, torch.Tensor]:
         """The logged values, detached and still on the device (no host sync): ``loss``,
         ``loss/preference``, ``rewards/*``, ``logps/*`` and, when present, ``loss/trajectory``,
-        ``trajectory/*``, ``nll`` and ``kl``."""
+        ``trajectory/*``, ``nll``, ``kl`` and ``agreement``."""
         row = {"loss/preference": self.preference, "rewards/chosen": self.rewards_chosen,
                "rewards/rejected": self.rewards_rejected, "rewards/accuracies": self.rewards_accuracies,
                "rewards/margins": self.rewards_margins, "logps/chosen": self.logps_chosen,
@@ -150,6 +151,8 @@ class RefinementLoss:
             row["nll"] = self.anchor_nll
         if self.kl is not None:
             row["kl"] = self.kl
+        if self.agreement is not None:
+            row["agreement"] = self.agreement
         row["loss"] = self.loss
         return {k: v.detach() for k, v in row.items()}
 
@@ -269,5 +272,6 @@ def refinement_loss(policy, state_batch: Batch, trajectory_batch: Batch | None, 
         kl_term = kl_to_reference(lp, retention_batch["ref_logp"]).mean()
         loss = loss + kl * kl_term
         parts["kl"] = kl_term
+        parts["agreement"] = (lp.detach().argmax(-1) == retention_batch["ref_logp"].argmax(-1)).float().mean()
     return RefinementLoss(loss=loss, anchor_weight=float(anchor) if anchor_batch is not None else 0.0,
                           kl_weight=float(kl) if retention_batch is not None else 0.0, **parts)

@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import logging
 import math
+import shutil
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -41,6 +42,7 @@ from corevla.policy.network import PolicySpec, build_policy, observation_spec
 from corevla.registry_api import AliasConflictError, Registry, VersionDraft, code_version
 from corevla.scenarios import ScenarioSuite
 from corevla.scenarios.suite import FamilyKind, ScenarioFamily
+from learner.curves import CURVES_DIR, Curves
 from learner.data import save_dataset
 from learner.demos import collect, nominal_tasks
 from learner.train import bc_eval, check_device, fit_bc
@@ -187,6 +189,11 @@ def collect_demonstrations(cfg: CorevlaConfig, plan: PretrainPlan, *, say: Say,
                           collect_s=collect_s)
 
 
+def curves_dir(cfg: CorevlaConfig) -> Path:
+    """Where the pre-stage's training curves go (:mod:`learner.curves`)."""
+    return Path(cfg.run.workdir) / "learner" / "pretrain" / CURVES_DIR
+
+
 def fit_pretrain(cfg: CorevlaConfig, plan: PretrainPlan, demos: Demonstrations, *, say: Say,
                  progress: ProgressFn | None = None) -> PretrainFit:
     """Behaviour cloning on the demonstrations, then ``learner.dagger_rounds`` DAgger rounds: the
@@ -200,8 +207,12 @@ def fit_pretrain(cfg: CorevlaConfig, plan: PretrainPlan, demos: Demonstrations, 
     before = bc_eval(net, holdout, device) if n_hold else {}
     t0 = time.perf_counter()
     train = demos.train
+    folder = curves_dir(cfg)
+    shutil.rmtree(folder, ignore_errors=True)  # a rerun's curves start afresh
+    curves = Curves(folder, "bc", lc.curves)
     history = fit_bc(net, train, epochs=lc.pretrain_epochs, lr=lc.pretrain_lr, batch_size=lc.batch_size,
-                     seed=lc.seed, device=device, holdout=holdout if n_hold else None)
+                     seed=lc.seed, device=device, holdout=holdout if n_hold else None, on_step=curves)
+    curves.close()
     dagger = []
     offset = math.ceil(plan.episodes / len(nominal))
     for r in range(1, lc.dagger_rounds + 1):
@@ -216,8 +227,10 @@ def fit_pretrain(cfg: CorevlaConfig, plan: PretrainPlan, demos: Demonstrations, 
                             expert=lc.pretrain_expert)
         td["episode"] = td["episode"] + 10_000 * r
         train = torch.cat([train, td])
+        curves = Curves(folder, f"dagger-{r}", lc.curves)
         history += fit_bc(net, train, epochs=lc.pretrain_epochs, lr=lc.pretrain_lr, batch_size=lc.batch_size,
-                          seed=lc.seed + r, device=device, holdout=holdout if n_hold else None)
+                          seed=lc.seed + r, device=device, holdout=holdout if n_hold else None, on_step=curves)
+        curves.close()
         dagger.append({"round": r, "beta": beta, "episodes": len(d_tasks), "states": int(td.batch_size[0]),
                        "clone_success": sum(s["success"] for s in d_sum) / len(d_sum)})
     fit_s = time.perf_counter() - t0

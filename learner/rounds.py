@@ -38,6 +38,7 @@ from __future__ import annotations
 import hashlib
 import json
 import logging
+import shutil
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -57,6 +58,7 @@ from corevla.rpc import validation_problems
 from corevla.scenarios import ScenarioSuite
 from corevla.scenarios.suite import FamilyKind
 from corevla.takeover import AnsweredTakeover, QueueItem, TakeoverQueue, all_answered
+from learner.curves import CURVES_DIR, Curves
 from learner.data import load_dataset, save_dataset
 from learner.demos import collect, nominal_tasks
 from learner.pairs import NoPairsError, PairSet, build_pairs, record_sha256
@@ -340,8 +342,9 @@ def round_data(cfg: CorevlaConfig, prep: PreparedRound, say: Say) -> RoundData:
     return RoundData(pairs=pairs, retention=retention)
 
 
-def train_round(prep: PreparedRound, data: RoundData, on_epoch=None) -> TrainedRound:
-    """Train a copy of the reference on the round's data (``bc``: supervised; else DPO)."""
+def train_round(prep: PreparedRound, data: RoundData, on_epoch=None, on_step=None) -> TrainedRound:
+    """Train a copy of the reference on the round's data (``bc``: supervised; else DPO);
+    ``on_step`` gets every optimiser step's metrics (:class:`learner.curves.Curves`)."""
     hp, pairs, retention = prep.hp, data.pairs, data.retention
     policy = clone(prep.reference)
     t0 = time.perf_counter()
@@ -351,9 +354,10 @@ def train_round(prep: PreparedRound, data: RoundData, on_epoch=None) -> TrainedR
                          TensorDict({"observation": retention["observation"], "action": retention["action"],
                                      "weight": torch.ones(retention.batch_size[0])}, batch_size=retention.batch_size)])
         history = fit_bc(policy, agg, epochs=hp.epochs, lr=hp.lr, batch_size=hp.batch_size, seed=hp.seed,
-                         device=prep.device, on_epoch=on_epoch)
+                         device=prep.device, on_epoch=on_epoch, on_step=on_step)
     else:
-        history = dpo_round(policy, prep.reference, pairs, retention, hp, device=prep.device, on_epoch=on_epoch)
+        history = dpo_round(policy, prep.reference, pairs, retention, hp, device=prep.device, on_epoch=on_epoch,
+                            on_step=on_step)
     train_s = time.perf_counter() - t0
     prep.reference.cpu()
     return TrainedRound(policy=policy.cpu().eval(), history=history, train_s=train_s)
@@ -444,7 +448,12 @@ def run_round(cfg: CorevlaConfig, registry: Registry, takeovers: Sequence[Answer
         say(f"{m['state_pairs']} per-state pairs, {m['trajectory_pairs']} trajectory pairs, {m['anchor_states']} "
             f"anchor states, {data.retention.batch_size[0]} retention states; training ({prep.device}, "
             f"{cfg.learner.threads} threads)")
-        trained = train_round(prep, data, on_epoch=on_epoch)
+        shutil.rmtree(prep.directory / CURVES_DIR, ignore_errors=True)  # a rerun's curves start afresh
+        curves = Curves(prep.directory / CURVES_DIR, "round", cfg.learner.curves)
+        try:
+            trained = train_round(prep, data, on_epoch=on_epoch, on_step=curves)
+        finally:
+            curves.close()
         metrics = measure_round(prep, data, trained)
     record = publish_round(cfg, registry, prep, data, trained, metrics)
     say(f"published {record.label} (parent {prep.base.label}, round {prep.number})")

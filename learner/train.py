@@ -147,9 +147,11 @@ def _batch(rb, device) -> TensorDict:
 
 
 def fit_bc(net, data: TensorDict, *, epochs: int, lr: float, batch_size: int, seed: int, device: str = "cpu",
-           holdout: TensorDict | None = None, on_epoch: EpochLog | None = None) -> list[dict]:
+           holdout: TensorDict | None = None, on_epoch: EpochLog | None = None,
+           on_step: EpochLog | None = None) -> list[dict]:
     """Cross-entropy on ``data`` (``observation``, ``action``, optional ``weight``); trains ``net``
-    in place. Returns one log row per epoch (train loss and accuracy; held-out ones with ``holdout``)."""
+    in place. Returns one log row per epoch (train loss and accuracy; held-out ones with ``holdout``).
+    ``on_step`` gets each optimiser step's ``loss/bc`` and ``accuracy/bc`` (a :class:`learner.curves.Curves`)."""
     dev = check_device(device)
     seeded(seed)
     net.to(dev).train()
@@ -168,9 +170,12 @@ def fit_bc(net, data: TensorDict, *, epochs: int, lr: float, batch_size: int, se
             opt.zero_grad()
             loss.backward()
             opt.step()
+            hits = (logits.detach().argmax(-1) == batch["action"]).sum()
             total += loss.detach() * len(ce)
-            correct += (logits.detach().argmax(-1) == batch["action"]).sum()
+            correct += hits
             n += len(ce)
+            if on_step:
+                on_step({"loss/bc": loss.item(), "accuracy/bc": hits.item() / len(ce)})
         row = {"epoch": epoch, "loss": total.item() / n, "accuracy": correct.item() / n, "steps": b + 1,
                "wall_s": time.perf_counter() - t0}
         if holdout is not None and holdout.batch_size[0] > 0:
@@ -243,7 +248,7 @@ def steps_per_epoch(hp: RoundParams, state_pairs: int, takeovers: int) -> int:
 
 
 def dpo_round(policy, reference, pairs, retention: TensorDict | None, hp: RoundParams, *, device: str = "cpu",
-              on_epoch: EpochLog | None = None) -> list[dict]:
+              on_epoch: EpochLog | None = None, on_step: EpochLog | None = None) -> list[dict]:
     """One refinement round on ``pairs`` (a :class:`learner.pairs.PairSet`); trains ``policy`` in place.
 
     An epoch is one pass over the per-state pairs, at least ``min_steps_per_epoch`` batches and at
@@ -253,7 +258,8 @@ def dpo_round(policy, reference, pairs, retention: TensorDict | None, hp: RoundP
     per-state pairs (weighted), + the same on a few trajectory pairs (summed log-likelihoods), +
     ``anchor`` x NLL of the takeover actions on a batch of anchor states, + ``kl`` x KL(pi || pi_ref)
     on a batch of retention states. The batches are drawn in that order (state, trajectory,
-    anchor, retention); each epoch's row holds the means of :meth:`RefinementLoss.metrics`.
+    anchor, retention); each epoch's row holds the means of :meth:`RefinementLoss.metrics`, and
+    ``on_step`` gets each step's (with ``loss/total``).
     """
     takeovers = pairs.manifest.get("takeovers")
     if not isinstance(takeovers, list):
@@ -291,9 +297,12 @@ def dpo_round(policy, reference, pairs, retention: TensorDict | None, hp: RoundP
             torch.nn.utils.clip_grad_norm_(policy.parameters(), hp.max_grad_norm)
             opt.step()
             # metrics stay tensors (detached) until the end of the epoch: no host sync per value
-            for k, v in parts.metrics().items():
+            step = parts.metrics()
+            for k, v in step.items():
                 sums[k] = sums[k] + v if k in sums else v
             n_batches += 1
+            if on_step:  # one host sync per value: the curves' price
+                on_step({"loss/total": loss.item(), **{k: float(v) for k, v in step.items()}})
         out = {"epoch": epoch, **{k: (v / n_batches).item() for k, v in sums.items()}, "steps": n_batches,
                "wall_s": time.perf_counter() - t0}
         history.append(out)

@@ -154,6 +154,7 @@ class LearnerWorker:
             res = fn()
             entry = {**what, "ok": True, "version": res.version,  # a RoundResult or a PretrainResult
                      "round": getattr(res, "round", None), "consumed": len(getattr(res, "consumed", [])),
+                     **({"round_dir": res.round_dir} if getattr(res, "round_dir", None) else {}),
                      "finished_at": time.time()}
             self.say(f"{what.get('job', 'round')} done: {entry['version']}")
         except CorevlaError as exc:  # no data, bad base, divergence: reported, the worker goes on

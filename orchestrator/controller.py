@@ -310,7 +310,8 @@ class Controller:
                     return
                 self.say(f"round {r.number}: {exc}; asking again")
                 continue
-            r.learner = {k: v for k, v in entry.items() if k in ("ok", "version", "round", "consumed", "error")}
+            r.learner = {k: v for k, v in entry.items() if k in ("ok", "version", "round", "consumed", "error",
+                                                                 "round_dir")}
             if not entry.get("ok"):
                 r.verdict, r.error = "failed", str(entry.get("error"))
                 self.say(f"round {r.number}: the learner published nothing: {r.error}")
@@ -322,13 +323,19 @@ class Controller:
             return
 
     def gate_suite(self, r: RoundState | None):
-        """The suite round ``r``'s gate runs (None: the nominal families alone, for a census)."""
+        """The suite round ``r``'s gate runs (None: the nominal families the gates judge, for a
+        census; None back when there are none)."""
         from orchestrator.bench import load_suite
 
         lc = self.cfg.loop
         nominal = {f.name for f in self.scenarios.by_kind(FamilyKind.NOMINAL)}
-        families = sorted(nominal if r is None else (set(lc.gate_families) or set(r.families) | nominal),
-                          key=self.scenarios.names().index)
+        if r is None:  # the nominal families the rounds' gates judge
+            families = nominal & set(lc.gate_families) if lc.gate_families else nominal
+        else:
+            families = set(lc.gate_families) or set(r.families) | nominal
+        families = sorted(families, key=self.scenarios.names().index)
+        if not families:  # a census of no family
+            return None
         name = "loop-census" if r is None else f"loop-round-{r.number}"
         return load_suite(None, self.scenarios, [f"name={name}", f"families={families}",
                                                  f"gate.look_seeds={lc.gate_look_seeds}",
@@ -380,8 +387,11 @@ class Controller:
         from orchestrator.bench import resolve_policy
         from orchestrator.gate import drive_census
 
+        suite = self.gate_suite(None)
+        if suite is None:  # the rounds' gates judge no nominal family
+            return 0
         try:
-            n, outcomes = drive_census(self.cfg, resolve_policy(version, self.registry), self.gate_suite(None),
+            n, outcomes = drive_census(self.cfg, resolve_policy(version, self.registry), suite,
                                        say=self.say, progress=lambda label, d, t: self._status(
                                            r, **({} if r else {"phase": "census"}),
                                            gate=f"{label}: {d}/{t} episodes", done=d, total=t))

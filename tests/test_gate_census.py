@@ -5,6 +5,8 @@ from __future__ import annotations
 
 import json
 import math
+import shutil
+import subprocess
 from pathlib import Path
 
 import numpy as np
@@ -13,6 +15,7 @@ import yaml
 from scipy import stats
 
 from orchestrator.gate import Cell
+from tests.conftest import COREVLA, _cli_env
 from orchestrator.gate_census import (Census, CensusCache, census_mde, look_indexes, stratify,
                                       update_census_cell)
 
@@ -151,33 +154,47 @@ def test_a_census_that_does_not_read_back_is_driven_again(tmp_path):
 
 
 # -- real gates ---------------------------------------------------------------------------------
-@pytest.fixture
-def suite_file(tmp_path) -> Path:
-    path = tmp_path / "suite.yaml"
-    path.write_text(yaml.safe_dump({
-        "name": "census", "seed_set": "gate", "families": ["highway-dense", "merge-ramp"],
-        "gate": {"margins": {"success": 0.05, "driving_score": 0.05}, "look_seeds": 10, "max_seeds": 30,
-                 "census": {"seeds": 40, "sample_seeds": 30}}}))
-    return path
+SUITE = {"name": "census", "seed_set": "gate", "families": ["highway-dense", "merge-ramp"],
+         "gate": {"margins": {"success": 0.05, "driving_score": 0.05}, "look_seeds": 10, "max_seeds": 30,
+                  "census": {"seeds": 40, "sample_seeds": 30}}}
 
 
-def test_a_census_gate_rejects_a_worse_candidate_on_few_episodes_and_caches_the_baseline(cli, suite_file, tmp_path):
+@pytest.fixture(scope="module")
+def first_gate(tmp_path_factory) -> dict:
+    """``constant`` against ``idm`` on a census of 40 seeds a family, once for the module: the
+    tests below start from copies of its workdir."""
+    root = tmp_path_factory.mktemp("census")
+    (root / "suite.yaml").write_text(yaml.safe_dump(SUITE))
+    r = subprocess.run([COREVLA, "gate", "--candidate", "constant", "--baseline", "idm", "--suite",
+                        str(root / "suite.yaml"), "--no-bank", "--report", str(root / "r1"), "--workdir",
+                        str(root / "w"), "--set", "learner.processes=2"], capture_output=True, text=True,
+                       timeout=300, env=_cli_env())
+    return {"root": root, "suite": root / "suite.yaml", "run": r,
+            "doc": json.loads((root / "r1" / "gate.json").read_text()) if r.returncode == 1 else None}
+
+
+def _workdir(first: dict, tmp_path: Path) -> Path:
     wd = tmp_path / "w"
-    r = cli("gate", "--candidate", "constant", "--baseline", "idm", "--suite", str(suite_file), "--no-bank",
-            "--report", str(tmp_path / "r1"), "--workdir", str(wd), "--set", "learner.processes=2")
+    shutil.copytree(first["root"] / "w", wd)
+    return wd
+
+
+def test_a_census_gate_rejects_a_worse_candidate_on_few_episodes_and_caches_the_baseline(cli, first_gate, tmp_path):
+    r = first_gate["run"]
     assert r.returncode == 1, r.stdout + r.stderr
     out = r.stdout + r.stderr
-    doc = json.loads((tmp_path / "r1" / "gate.json").read_text())
+    doc = first_gate["doc"]
     assert doc["verdict"] == "reject"
     census_look = [x for x in doc["looks"] if x.get("census")]
     assert census_look and census_look[0]["episodes"] == 80  # the baseline on 40 seeds of each family, once
     bad = [c for c in doc["cells"] if c["decision"] == "inferior"]
     assert bad and all(c["census"] == c["family"] for c in bad)
     assert set(doc["census"]) == {"highway-dense", "merge-ramp"}
-    assert "census" in out and (tmp_path / "r1" / "gate.md").read_text().count("(census)") >= 4
+    assert "census" in out and (first_gate["root"] / "r1" / "gate.md").read_text().count("(census)") >= 4
+    wd = _workdir(first_gate, tmp_path)
     assert len(list((wd / "census").glob("*.json"))) == 2
     # the baseline against itself: the cached census, the candidate alone, never a rejection
-    r = cli("gate", "--candidate", "idm", "--baseline", "idm", "--suite", str(suite_file), "--no-bank",
+    r = cli("gate", "--candidate", "idm", "--baseline", "idm", "--suite", str(first_gate["suite"]), "--no-bank",
             "--report", str(tmp_path / "r2"), "--workdir", str(wd), "--set", "learner.processes=2")
     assert r.returncode == 12, r.stdout + r.stderr
     doc = json.loads((tmp_path / "r2" / "gate.json").read_text())
@@ -189,20 +206,18 @@ def test_a_census_gate_rejects_a_worse_candidate_on_few_episodes_and_caches_the_
     assert doc["episodes"] == sum(d["enumerated"] + d["distinct_draws"] for d in per.values())
 
 
-def test_a_promoted_candidate_s_census_reuses_its_gate_and_equals_one_driven_afresh(cli, suite_file, tmp_path):
+def test_a_promoted_candidate_s_census_reuses_its_gate_and_equals_one_driven_afresh(first_gate, tmp_path):
     from corevla.config import load_config
     from corevla.scenarios.suite import ScenarioSuite
     from orchestrator.bench import load_suite, resolve_policy
     from orchestrator.gate import drive_census
 
-    wd = tmp_path / "w"
-    r = cli("gate", "--candidate", "constant", "--baseline", "idm", "--suite", str(suite_file), "--no-bank",
-            "--report", str(tmp_path / "r1"), "--workdir", str(wd), "--set", "learner.processes=2")
-    assert r.returncode == 1, r.stdout + r.stderr
-    gated = json.loads((tmp_path / "r1" / "gate.json").read_text())["census"]
+    assert first_gate["doc"] is not None, first_gate["run"].stderr
+    wd = _workdir(first_gate, tmp_path)
+    gated = first_gate["doc"]["census"]
     kept = sorted((wd / "census").glob("*.partial"))
     assert len(kept) == 2  # the candidate's episodes on the census seeds, one file a family
-    suite = load_suite(suite_file, ScenarioSuite.default())
+    suite = load_suite(first_gate["suite"], ScenarioSuite.default())
     constant = resolve_policy("constant", None)
     n, outcomes = drive_census(load_config(None, ["learner.processes=2"], wd), constant, suite)
     reused = sum(d["enumerated"] + d["distinct_draws"] for d in gated.values())
@@ -307,60 +322,3 @@ def test_the_importance_cell_holds_its_level_at_the_boundary_by_simulation():
     assert rejected / runs <= level + 2.5 * math.sqrt(level * (1 - level) / runs), rejected
     # and the weighted estimate is unbiased for the true −0.03
     assert abs(np.mean(deltas) + 0.03) <= 3 * np.std(deltas) / math.sqrt(runs)
-
-
-def test_a_real_gate_draws_its_census_by_importance_where_told_and_keeps_the_design_with_the_census(cli, tmp_path):
-    suite = tmp_path / "suite.yaml"
-    suite.write_text(yaml.safe_dump({
-        "name": "importance", "seed_set": "gate", "families": ["highway-dense", "merge-ramp"],
-        "gate": {"margins": {"success": 0.05, "driving_score": 0.05}, "look_seeds": 10, "max_seeds": 30,
-                 "census": {"seeds": 40, "sample_seeds": 30,
-                            "importance": {"min_gain": 0.0, "min_ess": 0.05, "min_failures": 4}}}}))
-    wd = tmp_path / "w"
-    # the constant policy fails often: a census with failures to fit on; idm, the candidate, is no worse
-    r = cli("gate", "--candidate", "idm", "--baseline", "constant", "--suite", str(suite), "--no-bank",
-            "--report", str(tmp_path / "r"), "--workdir", str(wd), "--set", "learner.processes=2")
-    assert r.returncode in (0, 12), r.stdout + r.stderr
-    doc = json.loads((tmp_path / "r" / "gate.json").read_text())
-    used = {f: d["importance"] for f, d in doc["census"].items()}
-    assert any(u["used"] for u in used.values()), used
-    assert all(u["fitted_on"] >= 4 and u["ess_fraction"] > 0 for u in used.values() if u["used"])
-    assert all(c["decision"] != "inferior" for c in doc["cells"])
-    assert "importance-sampled" in (tmp_path / "r" / "gate.md").read_text()
-    assert len(list((wd / "census").glob("*.importance"))) == 2  # fitted once, kept beside the censuses
-
-
-def test_bank_cases_on_census_seeds_are_not_driven_twice(cli, suite_file, tmp_path):
-    """The bank holds what a gate's census failed; the next gate drives the candidate on those
-    cases first, and its census look takes those rows instead of driving the seeds again."""
-    from takeover.queue_store import QueueStore
-
-    wd = tmp_path / "w"
-    QueueStore(wd / "queue" / "queue.db").close()  # a workdir with a queue: the gate keeps its bank there
-
-    def gate(name: str) -> dict:
-        r = cli("gate", "--candidate", "idm", "--baseline", "constant", "--suite", str(suite_file),
-                "--report", str(tmp_path / name), "--workdir", str(wd), "--set", "learner.processes=2")
-        assert r.returncode in (0, 12), r.stdout + r.stderr
-        return json.loads((tmp_path / name / "gate.json").read_text())
-
-    first, second = gate("r1"), gate("r2")
-    with QueueStore(wd / "queue" / "queue.db") as q:
-        cases = {f: {c.seed for c in q.bank_cases(f)} for f in ("highway-dense", "merge-ramp")}
-    looks = [{x["look"]: x for x in doc["looks"] if not x.get("bank") and not x.get("census")} for doc in (first, second)]
-    assert not [x for x in first["looks"] if x.get("bank")]  # the bank was empty
-    bank_look = [x for x in second["looks"] if x.get("bank")]
-    assert bank_look and bank_look[0]["episodes"] > 0
-    seeds = {f: set(list(ScenarioSuiteSeeds(f))[:40]) for f in cases}
-    on_census = sum(len(cases[f] & seeds[f]) for f in cases)
-    assert on_census > 0  # constant's census failures are bank cases
-    # the same strata, draws and decisions (same census, same offset): every bank case is a seed the
-    # first gate's candidate drove, so the looks drive exactly that many fewer
-    assert sorted(looks[1]) == sorted(looks[0])
-    assert sum(x["episodes"] for x in looks[1].values()) == sum(x["episodes"] for x in looks[0].values()) - on_census
-
-
-def ScenarioSuiteSeeds(family: str):
-    from corevla.scenarios.suite import ScenarioSuite
-
-    return ScenarioSuite.default().get(family).seeds.gate

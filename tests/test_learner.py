@@ -229,7 +229,7 @@ def test_refinement_loss_returns_named_parts_that_add_up_to_the_total():
     assert parts.loss.requires_grad and not parts.rewards_margins.requires_grad
     assert list(parts.metrics()) == ["loss/preference", "rewards/chosen", "rewards/rejected", "rewards/accuracies",
                                      "rewards/margins", "logps/chosen", "logps/rejected", "loss/trajectory",
-                                     "trajectory/accuracies", "trajectory/margins", "nll", "kl", "loss"]
+                                     "trajectory/accuracies", "trajectory/margins", "nll", "kl", "agreement", "loss"]
     assert not any(v.requires_grad for v in parts.metrics().values())
     # absent batches: absent parts, not in the sum nor in the metrics; the kind may be a string
     bare = refinement_loss(policy, state, None, None, None, beta=0.5, kind="ipo", anchor=0.7, kl=0.3)
@@ -243,7 +243,7 @@ def test_refinement_loss_returns_named_parts_that_add_up_to_the_total():
     assert row["steps"] >= 1  # the optimiser steps of the epoch
     assert set(row) - {"epoch", "wall_s", "steps"} == {"loss", "loss/preference", "rewards/chosen", "rewards/rejected",
                                               "rewards/accuracies", "rewards/margins", "logps/chosen",
-                                              "logps/rejected", "nll", "kl"}
+                                              "logps/rejected", "nll", "kl", "agreement"}
 
 
 def test_loss_shape_mismatches_are_refused_naming_the_shapes():
@@ -408,6 +408,16 @@ def test_pretrain_publishes_v1_as_champion_with_lineage(trained):
     store.close()
     data, manifest = load_dataset(trained["workdir"] / "learner" / "demos")
     assert manifest["kind"] == "demonstrations" and data.batch_size[0] > 0
+    # its training curves: a point per optimiser step of the clone and of each DAgger round
+    from learner.curves import read_curves
+    from learner.pretrain import curves_dir
+
+    curves = read_curves(curves_dir(trained["cfg"]))
+    assert sorted(curves) == ["bc", *(f"dagger-{r + 1}" for r in range(trained["cfg"].learner.dagger_rounds))]
+    for fit in curves.values():
+        steps = [st for st, _ in fit["loss/bc"]]
+        assert steps == list(range(1, len(steps) + 1)) and len(steps) >= trained["cfg"].learner.pretrain_epochs
+        assert all(0.0 <= v <= 1.0 for _, v in fit["accuracy/bc"])
 
 
 def test_the_pre_stage_may_clone_the_oracle_instead_of_idm(tmp_path):
@@ -475,6 +485,16 @@ def test_round_publishes_a_candidate_whose_lineage_names_parent_and_takeovers(tr
                     "retention/agreement", "pairs/chosen_greedy"):
             assert key in rec.metrics
         assert len(res["history"]) == cfg.learner.epochs
+        # the round's curves: every optimiser step, read back; their means are the epochs' rows
+        from learner.curves import read_curves
+
+        curves = read_curves(Path(res["round_dir"]) / "curves")["round"]
+        total = sum(row["steps"] for row in res["history"])
+        for name in ("loss/total", "loss/preference", "rewards/accuracies", "kl", "agreement"):
+            assert [st for st, _ in curves[name]] == list(range(1, total + 1)), name
+        first = res["history"][0]
+        head = [v for _, v in curves["rewards/accuracies"][:first["steps"]]]
+        assert sum(head) / len(head) == pytest.approx(first["rewards/accuracies"], rel=1e-5)
         assert (Path(res["round_dir"]) / "done.json").is_file() and not pending_rounds(cfg)
         state, manifest = load_dataset(Path(res["round_dir"]) / "pairs" / "state")
         assert manifest["state_pairs"] == state.batch_size[0] == rec.metrics["data/state_pairs"]
@@ -757,3 +777,24 @@ def test_embedded_run_drives_the_champion_then_learn_from_the_workdir_queue(trai
     res = json.loads(learn.stdout)
     assert res["version"] == "policy@v2" and res["parent"] == "policy@v1"
     assert len(res["consumed"]) == doc["queue"]["depth"]["answered"]
+
+
+def test_curves_are_written_through_torchrls_loggers_and_read_back(tmp_path):
+    from corevla.errors import ConfigError
+    from learner.curves import Curves, read_curves
+
+    log = Curves(tmp_path / "c", "fit", "csv")
+    for i in range(3):
+        log({"loss/total": 1.0 / (i + 1), "kl": float("nan") if i == 1 else 0.1 * i})
+    log.close()
+    got = read_curves(tmp_path / "c")
+    assert got["fit"]["loss/total"] == [(1, 1.0), (2, 0.5), (3, pytest.approx(1 / 3))]
+    assert [st for st, _ in got["fit"]["kl"]] == [1, 3]  # a non-finite value is left out, its step kept
+    with open(tmp_path / "c" / "fit" / "scalars" / "kl.csv", "a") as f:
+        f.write("4,0.")  # a run killed mid-write: what parses is kept
+    assert read_curves(tmp_path / "c")["fit"]["kl"][-1] == (4, 0.0)
+    off = Curves(tmp_path / "off", "fit", "off")
+    off({"loss": 1.0})
+    assert not (tmp_path / "off").exists() and read_curves(tmp_path / "off") == {}
+    with pytest.raises(ConfigError, match="expected one of auto, csv, tensorboard, off"):
+        Curves(tmp_path / "x", "fit", "wandb")

@@ -233,6 +233,8 @@ def test_the_serial_loop_runs_the_same_rounds_in_one_process_and_resumes(bootstr
     entities = set(RrdReader(out).store().schema().entity_paths())
     assert "/round/report" in entities and "/rounds/takeovers" in entities and "/rounds/takeover_rate" in entities
     assert any(e.startswith("/rounds/success/") and e.endswith("/candidate") for e in entities), entities
+    # and round 2's training curves, one point per optimiser step, from its learner round folder
+    assert {"/learner/loss/round/total", "/learner/rewards/round/accuracies", "/learner/kl/round"} <= entities, entities
     bad = subprocess.run([COREVLA, "view", "--round", "9", "--workdir", wd], capture_output=True, text=True,
                          timeout=60, env=_cli_env())
     assert bad.returncode == 2 and "done rounds: [1, 2]" in " ".join(bad.stderr.split()), bad.stderr

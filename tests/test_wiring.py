@@ -71,11 +71,11 @@ def test_an_actor_waits_while_the_loop_gates_and_drives_on_when_the_controller_f
     keys = Keys("corevla-test", "phase")
     ear = PhaseListener(client, keys, stale_s=1.0)
     try:
-        def heard(phase: str) -> bool:
-            router.put(keys.loop_phase(), phase.encode())
+        def heard(phase: str) -> bool:  # said again until heard, as the launcher says it every second
             deadline = time.monotonic() + 5
             while ear.phase != phase and time.monotonic() < deadline:
-                time.sleep(0.02)
+                router.put(keys.loop_phase(), phase.encode())
+                time.sleep(0.05)
             assert ear.phase == phase
             return ear()
 

@@ -3,7 +3,9 @@
 On the ``round`` timeline (sequence: the round number), ``rounds/success/FAMILY/{candidate,
 champion}`` and ``rounds/driving_score/...`` (the gate's means on its seeds), the takeovers
 per round and the takeover rate of the collection; a Markdown document with round N's table,
-its verdict and, per takeover used, the command that views it.
+its verdict and, per takeover used, the command that views it; and the round's training curves
+(``learner/<group>/round/…`` on the ``step`` timeline, :mod:`learner.curves`) where the learner's
+round folder is on this machine.
 """
 
 from __future__ import annotations
@@ -61,10 +63,40 @@ def view_round(loop_dir: Path, number: int) -> tuple[rr.RecordingStream, rrb.Blu
             rec.log("rounds/takeover_rate", rr.Scalars(st.get("flagged", 0) / st["episodes"]))
     last = next(r for r in rounds if r["number"] == number)
     rec.log("round/report", rr.TextDocument(round_markdown(last), media_type=rr.MediaType.MARKDOWN), static=True)
+    curves = log_curves(rec, round_curves(last))
+    views = [rrb.TimeSeriesView(origin="rounds/success", name="success per family (gate seeds)"),
+             rrb.TimeSeriesView(origin="rounds/driving_score", name="driving score per family")]
+    if curves:  # the round's training curves, one view per kind of value
+        views.append(rrb.Vertical(*[rrb.TimeSeriesView(origin=f"learner/{group}", name=f"round {number}: {group}")
+                                    for group in curves]))
     bp = rrb.Blueprint(rrb.Horizontal(
-        rrb.Vertical(rrb.TimeSeriesView(origin="rounds/success", name="success per family (gate seeds)"),
-                     rrb.TimeSeriesView(origin="rounds/driving_score", name="driving score per family")),
+        rrb.Vertical(*views),
         rrb.Vertical(rrb.TextDocumentView(origin="round/report", name=f"round {number}"),
                      rrb.TimeSeriesView(origin="rounds", contents=["rounds/takeovers", "rounds/takeover_rate"],
                                         name="takeovers and takeover rate"))), collapse_panels=True)
     return rec, bp, rounds
+
+
+def round_curves(r: dict) -> dict:
+    """The training curves of a loop round's candidate (:func:`learner.curves.read_curves` of its
+    learner round folder, where this machine has it; {} otherwise)."""
+    from learner.curves import CURVES_DIR, read_curves
+
+    folder = ((r.get("state") or {}).get("learner") or {}).get("round_dir")
+    return read_curves(Path(folder) / CURVES_DIR) if folder else {}
+
+
+def log_curves(rec: rr.RecordingStream, curves: dict) -> list[str]:
+    """Log curves (fit → name → [(step, value)]) on the ``step`` timeline as ``learner/<group>/<fit>/<rest>``,
+    grouped by the name's first part (``loss``, ``rewards``, ``kl`` …); returns the groups."""
+    groups: list[str] = []
+    for fit, named in curves.items():
+        for name, points in named.items():
+            group, _, rest = name.partition("/")
+            path = f"learner/{group}/{fit}" + (f"/{rest}" if rest else "")
+            if group not in groups:
+                groups.append(group)
+            for step, value in points:
+                rec.set_time("step", sequence=step)
+                rec.log(path, rr.Scalars(value))
+    return groups
