@@ -42,7 +42,7 @@ from corevla.policy.network import PolicySpec, build_policy, observation_spec
 from corevla.registry_api import AliasConflictError, Registry, VersionDraft, code_version
 from corevla.scenarios import ScenarioSuite
 from corevla.scenarios.suite import FamilyKind, ScenarioFamily
-from learner.curves import CURVES_DIR, Curves
+from corevla.curves import CURVES_DIR, Curves
 from learner.data import save_dataset
 from learner.demos import collect, nominal_tasks
 from learner.train import bc_eval, check_device, fit_bc
@@ -190,7 +190,7 @@ def collect_demonstrations(cfg: CorevlaConfig, plan: PretrainPlan, *, say: Say,
 
 
 def curves_dir(cfg: CorevlaConfig) -> Path:
-    """Where the pre-stage's training curves go (:mod:`learner.curves`)."""
+    """Where the pre-stage's training curves go (:mod:`corevla.curves`)."""
     return Path(cfg.run.workdir) / "learner" / "pretrain" / CURVES_DIR
 
 

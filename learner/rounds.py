@@ -58,7 +58,7 @@ from corevla.rpc import validation_problems
 from corevla.scenarios import ScenarioSuite
 from corevla.scenarios.suite import FamilyKind
 from corevla.takeover import AnsweredTakeover, QueueItem, TakeoverQueue, all_answered
-from learner.curves import CURVES_DIR, Curves
+from corevla.curves import CURVES_DIR, Curves
 from learner.data import load_dataset, save_dataset
 from learner.demos import collect, nominal_tasks
 from learner.pairs import NoPairsError, PairSet, build_pairs, record_sha256
@@ -344,7 +344,7 @@ def round_data(cfg: CorevlaConfig, prep: PreparedRound, say: Say) -> RoundData:
 
 def train_round(prep: PreparedRound, data: RoundData, on_epoch=None, on_step=None) -> TrainedRound:
     """Train a copy of the reference on the round's data (``bc``: supervised; else DPO);
-    ``on_step`` gets every optimiser step's metrics (:class:`learner.curves.Curves`)."""
+    ``on_step`` gets every optimiser step's metrics (:class:`corevla.curves.Curves`)."""
     hp, pairs, retention = prep.hp, data.pairs, data.retention
     policy = clone(prep.reference)
     t0 = time.perf_counter()

@@ -151,7 +151,7 @@ def fit_bc(net, data: TensorDict, *, epochs: int, lr: float, batch_size: int, se
            on_step: EpochLog | None = None) -> list[dict]:
     """Cross-entropy on ``data`` (``observation``, ``action``, optional ``weight``); trains ``net``
     in place. Returns one log row per epoch (train loss and accuracy; held-out ones with ``holdout``).
-    ``on_step`` gets each optimiser step's ``loss/bc`` and ``accuracy/bc`` (a :class:`learner.curves.Curves`)."""
+    ``on_step`` gets each optimiser step's ``loss/bc`` and ``accuracy/bc`` (a :class:`corevla.curves.Curves`)."""
     dev = check_device(device)
     seeded(seed)
     net.to(dev).train()

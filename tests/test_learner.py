@@ -409,7 +409,7 @@ def test_pretrain_publishes_v1_as_champion_with_lineage(trained):
     data, manifest = load_dataset(trained["workdir"] / "learner" / "demos")
     assert manifest["kind"] == "demonstrations" and data.batch_size[0] > 0
     # its training curves: a point per optimiser step of the clone and of each DAgger round
-    from learner.curves import read_curves
+    from corevla.curves import read_curves
     from learner.pretrain import curves_dir
 
     curves = read_curves(curves_dir(trained["cfg"]))
@@ -486,7 +486,7 @@ def test_round_publishes_a_candidate_whose_lineage_names_parent_and_takeovers(tr
             assert key in rec.metrics
         assert len(res["history"]) == cfg.learner.epochs
         # the round's curves: every optimiser step, read back; their means are the epochs' rows
-        from learner.curves import read_curves
+        from corevla.curves import read_curves
 
         curves = read_curves(Path(res["round_dir"]) / "curves")["round"]
         total = sum(row["steps"] for row in res["history"])
@@ -781,7 +781,7 @@ def test_embedded_run_drives_the_champion_then_learn_from_the_workdir_queue(trai
 
 def test_curves_are_written_through_torchrls_loggers_and_read_back(tmp_path):
     from corevla.errors import ConfigError
-    from learner.curves import Curves, read_curves
+    from corevla.curves import Curves, read_curves
 
     log = Curves(tmp_path / "c", "fit", "csv")
     for i in range(3):

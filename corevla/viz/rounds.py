@@ -4,7 +4,7 @@ On the ``round`` timeline (sequence: the round number), ``rounds/success/FAMILY/
 champion}`` and ``rounds/driving_score/...`` (the gate's means on its seeds), the takeovers
 per round and the takeover rate of the collection; a Markdown document with round N's table,
 its verdict and, per takeover used, the command that views it; and the round's training curves
-(``learner/<group>/round/…`` on the ``step`` timeline, :mod:`learner.curves`) where the learner's
+(``learner/<group>/round/…`` on the ``step`` timeline, :mod:`corevla.curves`) where the learner's
 round folder is on this machine.
 """
 
@@ -78,9 +78,9 @@ def view_round(loop_dir: Path, number: int) -> tuple[rr.RecordingStream, rrb.Blu
 
 
 def round_curves(r: dict) -> dict:
-    """The training curves of a loop round's candidate (:func:`learner.curves.read_curves` of its
+    """The training curves of a loop round's candidate (:func:`corevla.curves.read_curves` of its
     learner round folder, where this machine has it; {} otherwise)."""
-    from learner.curves import CURVES_DIR, read_curves
+    from corevla.curves import CURVES_DIR, read_curves
 
     folder = ((r.get("state") or {}).get("learner") or {}).get("round_dir")
     return read_curves(Path(folder) / CURVES_DIR) if folder else {}
