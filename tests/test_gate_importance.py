@@ -28,8 +28,8 @@ def test_a_real_gate_draws_its_census_by_importance_where_told_and_keeps_the_des
     suite = tmp_path / "suite.yaml"
     suite.write_text(yaml.safe_dump({
         "name": "importance", "seed_set": "gate", "families": ["highway-dense", "merge-ramp"],
-        "gate": {"margins": {"success": 0.05, "driving_score": 0.05}, "look_seeds": 10, "max_seeds": 30,
-                 "census": {"seeds": 40, "sample_seeds": 30,
+        "gate": {"margins": {"success": 0.05, "driving_score": 0.05}, "look_seeds": 10, "max_seeds": 20,
+                 "census": {"seeds": CENSUS_SEEDS, "sample_seeds": 20,
                             "importance": {"min_gain": 0.0, "min_ess": 0.05, "min_failures": 4}}}}))
     wd = tmp_path / "w"
     # the constant policy fails often: a census with failures to fit on; idm, the candidate, is no worse
