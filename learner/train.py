@@ -146,6 +146,17 @@ def _batch(rb, device) -> TensorDict:
     return rb.sample().to(device)
 
 
+def _log_steps(steps: list[dict[str, torch.Tensor]], on_step: EpochLog | None) -> None:
+    """Hand an epoch's per-step values to ``on_step``, step by step, after one transfer per name
+    (the values stay on the device during the epoch: no host sync per step)."""
+    if not on_step or not steps:
+        return
+    names = [k for k in steps[0] if all(k in s for s in steps)]
+    values = {k: torch.stack([s[k].float() for s in steps]).tolist() for k in names}
+    for i in range(len(steps)):
+        on_step({k: values[k][i] for k in names})
+
+
 def fit_bc(net, data: TensorDict, *, epochs: int, lr: float, batch_size: int, seed: int, device: str = "cpu",
            holdout: TensorDict | None = None, on_epoch: EpochLog | None = None,
            on_step: EpochLog | None = None) -> list[dict]:
@@ -160,6 +171,7 @@ def fit_bc(net, data: TensorDict, *, epochs: int, lr: float, batch_size: int, se
     history = []
     for epoch in range(1, epochs + 1):
         t0, total, correct, n = time.perf_counter(), torch.zeros((), device=dev), torch.zeros((), device=dev), 0
+        per_step: list[dict[str, torch.Tensor]] = []
         for b, batch in enumerate(rb):
             batch = batch.to(dev)
             logits = net(batch["observation"])
@@ -175,7 +187,8 @@ def fit_bc(net, data: TensorDict, *, epochs: int, lr: float, batch_size: int, se
             correct += hits
             n += len(ce)
             if on_step:
-                on_step({"loss/bc": loss.item(), "accuracy/bc": hits.item() / len(ce)})
+                per_step.append({"loss/bc": loss.detach(), "accuracy/bc": hits / len(ce)})
+        _log_steps(per_step, on_step)
         row = {"epoch": epoch, "loss": total.item() / n, "accuracy": correct.item() / n, "steps": b + 1,
                "wall_s": time.perf_counter() - t0}
         if holdout is not None and holdout.batch_size[0] > 0:
@@ -281,6 +294,7 @@ def dpo_round(policy, reference, pairs, retention: TensorDict | None, hp: RoundP
     for epoch in range(1, hp.epochs + 1):
         t0 = time.perf_counter()
         sums: dict[str, torch.Tensor] = {}
+        per_step: list[dict[str, torch.Tensor]] = []
         n_batches = 0
         for b in range(steps):
             # sampled in this order (each draw advances the global RNG): state, trajectory, anchor, retention
@@ -301,8 +315,9 @@ def dpo_round(policy, reference, pairs, retention: TensorDict | None, hp: RoundP
             for k, v in step.items():
                 sums[k] = sums[k] + v if k in sums else v
             n_batches += 1
-            if on_step:  # one host sync per value: the curves' price
-                on_step({"loss/total": loss.item(), **{k: float(v) for k, v in step.items()}})
+            if on_step:
+                per_step.append({"loss/total": loss.detach(), **step})
+        _log_steps(per_step, on_step)
         out = {"epoch": epoch, **{k: (v / n_batches).item() for k, v in sums.items()}, "steps": n_batches,
                "wall_s": time.perf_counter() - t0}
         history.append(out)
