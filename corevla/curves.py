@@ -19,28 +19,25 @@ them beside the round's gate.
 from __future__ import annotations
 
 import importlib.util
-import logging
 import math
 from pathlib import Path
 from typing import Any
 
 from corevla.errors import ConfigError
 
-log = logging.getLogger(__name__)
-
 KINDS = ("auto", "csv", "tensorboard", "off")
 CURVES_DIR = "curves"  # under a round's folder and under <workdir>/learner/pretrain/
 
 
 class Curves:
-    """The loggers of one fit under ``folder`` (``None``: a no-op). Call it with a step's metrics."""
+    """The loggers of one fit under ``folder``. Call it with a step's metrics."""
 
-    def __init__(self, folder: Path | None, fit: str, kind: str = "auto") -> None:
+    def __init__(self, folder: Path, fit: str, kind: str = "auto") -> None:
         if kind not in KINDS:
             raise ConfigError([f"learner.curves: {kind!r}: expected one of {', '.join(KINDS)}"])
         self.loggers: list[Any] = []
         self.step = 0
-        if folder is None or kind == "off":
+        if kind == "off":
             return
         folder = Path(folder)
         folder.mkdir(parents=True, exist_ok=True)

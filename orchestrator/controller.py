@@ -329,11 +329,11 @@ class Controller:
 
         lc = self.cfg.loop
         nominal = {f.name for f in self.scenarios.by_kind(FamilyKind.NOMINAL)}
+        order = self.scenarios.names().index
         if r is None:  # the nominal families the rounds' gates judge
-            families = nominal & set(lc.gate_families) if lc.gate_families else nominal
+            families = sorted(nominal & set(lc.gate_families) if lc.gate_families else nominal, key=order)
         else:
-            families = set(lc.gate_families) or set(r.families) | nominal
-        families = sorted(families, key=self.scenarios.names().index)
+            families = list(lc.gate_families) or sorted(set(r.families) | nominal, key=order)
         if not families:  # a census of no family
             return None
         name = "loop-census" if r is None else f"loop-round-{r.number}"
